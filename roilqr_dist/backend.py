@@ -1,0 +1,75 @@
+"""Where rollouts run: the interface the loop talks to, and the in-process backend.
+
+The solver never simulates anything itself.  It hands each iteration's nominal
+trajectory and basis to a backend once (:meth:`RolloutBackend.set_nominal`),
+then asks for the perturbation snapshots and the line-search candidates.  The
+Ray pool in ``workers/`` implements the same interface, so the loop does not
+know where rollouts ran.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+import pyarrow as pa
+
+from .problems.base import Problem
+from .rollouts import Gains, Nominal, PerturbSpec, closed_loop_candidates, forward, perturbation_rollouts
+
+
+class RolloutBackend(ABC):
+    """Forward pass, perturbation rollouts and line-search candidates of one problem."""
+
+    @abstractmethod
+    def forward(self, controls: np.ndarray) -> np.ndarray:
+        """States [T+1, n_x] under open-loop ``controls`` [T, n_u] from x0."""
+
+    @abstractmethod
+    def set_nominal(self, nominal: Nominal) -> None:
+        """Publish this iteration's nominal trajectory and basis (once per iteration)."""
+
+    @abstractmethod
+    def perturb(self, spec: PerturbSpec) -> pa.RecordBatch:
+        """Antithetic one-step rollouts at every t, as reduced snapshots (see ``snapshot_schema``)."""
+
+    @abstractmethod
+    def candidates(self, gains: Gains, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closed-loop costs [E] and applied controls [E, T, n_u] for each step size."""
+
+    def workers_alive(self) -> int:
+        return 1
+
+    def close(self) -> None:
+        """Release whatever the backend holds."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class SerialBackend(RolloutBackend):
+    """Runs every rollout in this process, all T * N * 2 perturbations as one batched call."""
+
+    def __init__(self, problem: Problem) -> None:
+        self.problem = problem
+        self._nominal: Nominal | None = None
+
+    def forward(self, controls: np.ndarray) -> np.ndarray:
+        return forward(self.problem, controls)
+
+    def set_nominal(self, nominal: Nominal) -> None:
+        self._nominal = nominal
+
+    def perturb(self, spec: PerturbSpec) -> pa.RecordBatch:
+        return perturbation_rollouts(self.problem, self._require(), spec, range(self.problem.horizon))
+
+    def candidates(self, gains: Gains, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return closed_loop_candidates(self.problem, self._require(), gains, steps)
+
+    def _require(self) -> Nominal:
+        if self._nominal is None:
+            raise RuntimeError("set_nominal must be called before perturb or candidates")
+        return self._nominal

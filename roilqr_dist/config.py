@@ -1,0 +1,213 @@
+"""Typed, validated solver configuration, presets, and the run-config resolver.
+
+A run is configured in layers, later ones winning: the preset, a TOML file,
+``--set key=value`` pairs, then explicit CLI flags.  Keys are flat: every
+problem field and every solver field has a unique name, so ``--set N=32`` and
+``--set max_iter=50`` need no section prefix.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from . import validation as v
+from .errors import ConfigError
+from .problems import PROBLEM_CONFIGS
+
+BASES = ("pod", "identity")
+LINE_SEARCHES = ("best", "first")
+PRESETS = ("default", "paper")
+EXPANDING_STEPS = tuple(2.0**e for e in range(2, -11, -1))  # 4, 2, 1, ..., 2^-10
+PAPER_STEPS = tuple(2.0**e for e in range(0, -11, -1))  # 1, ..., 2^-10
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """RO-ILQR settings.  Defaults are the measured-best ones (see README); ``preset = paper`` gives the paper's."""
+
+    basis: str = "pod"
+    energy: float = 1.0 - 1e-7
+    snapshots_include_goal: bool = True
+    max_modes: int = 0  # 0: no cap
+    pairs: int = 0  # antithetic perturbation pairs per step; 0: p + n_u
+    sigma: float = 1e-4
+    max_iter: int = 100
+    tol: float = 1e-4  # Gamma: stop when cost_m / cost_{m-1} >= 1 - tol
+    steps: tuple[float, ...] = EXPANDING_STEPS
+    line_search: str = "best"  # best admissible of the batch, or the first (largest) admissible
+    armijo: float = 1e-4
+    mu_init: float = 1e-6
+    mu_min: float = 1e-9
+    mu_max: float = 1e10
+    mu_factor: float = 10.0
+    seed: int = 0
+    init: str = "random"  # random | zeros | path to a .npy/.npz control sequence
+    init_std: float = 0.1
+    preset: str = "default"
+
+    def __post_init__(self) -> None:
+        v.one_of("basis", self.basis, BASES)
+        v.one_of("line_search", self.line_search, LINE_SEARCHES)
+        v.one_of("preset", self.preset, PRESETS)
+        if not (0.0 < self.energy <= 1.0):
+            raise ConfigError(f"energy must be in (0, 1], got {self.energy!r}")
+        if not isinstance(self.snapshots_include_goal, bool):
+            raise ConfigError(f"snapshots_include_goal must be true or false, got {self.snapshots_include_goal!r}")
+        v.positive_int("max_modes", self.max_modes, 0)
+        v.positive_int("pairs", self.pairs, 0)
+        v.positive("sigma", self.sigma)
+        v.positive_int("max_iter", self.max_iter, 0)
+        if not (0.0 <= self.tol < 1.0):
+            raise ConfigError(f"tol must be in [0, 1), got {self.tol!r}")
+        if not self.steps or not all(isinstance(s, float) and math.isfinite(s) and s > 0 for s in self.steps):
+            raise ConfigError(f"steps must be a non-empty list of numbers > 0, got {self.steps!r}")
+        if not (0.0 <= self.armijo < 1.0):
+            raise ConfigError(f"armijo must be in [0, 1), got {self.armijo!r}")
+        for name in ("mu_init", "mu_min", "mu_max"):
+            v.non_negative(name, getattr(self, name))
+        if self.mu_factor <= 1.0:
+            raise ConfigError(f"mu_factor must be > 1, got {self.mu_factor!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"seed must be an integer >= 0, got {self.seed!r}")
+        v.positive("init_std", self.init_std)
+        if self.init not in ("random", "zeros") and not Path(self.init).suffix in (".npy", ".npz"):
+            raise ConfigError(f"init must be random, zeros or a path to a .npy/.npz control sequence; got {self.init!r}")
+
+
+PRESET_VALUES: dict[str, dict[str, Any]] = {
+    "default": {},
+    "paper": {
+        "energy": 0.99999,
+        "snapshots_include_goal": False,
+        "steps": PAPER_STEPS,
+        "line_search": "first",
+        "preset": "paper",
+    },
+}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What to solve and how: a problem name, its config, and the solver config."""
+
+    problem: str
+    problem_config: Any
+    solver: SolverConfig = field(default_factory=SolverConfig)
+
+    def build_problem(self):
+        return self.problem_config.build()
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "problem": self.problem,
+            "problem_config": dataclasses.asdict(self.problem_config),
+            "solver": dataclasses.asdict(self.solver),
+        }
+
+
+def _coerce(name: str, hint: Any, value: Any) -> Any:
+    """Turn a TOML/CLI value into the field's declared type, or explain why not."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin is typing.Union or type(hint).__name__ == "UnionType":
+        inner = [a for a in args if a is not type(None)]
+        return None if value is None else _coerce(name, inner[0], value)
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{name} must be true or false, got {value!r}")
+    if hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ConfigError(f"{name} must be an integer, got {value!r}")
+    if hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"{name} must be a number, got {value!r}")
+    if hint is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"{name} must be a string, got {value!r}")
+    if origin is tuple:
+        items = value if isinstance(value, (list, tuple)) else [value]
+        return tuple(_coerce(name, args[0], item) for item in items)
+    return value  # pragma: no cover
+
+
+def _field_hints(cls) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def parse_value(text: str) -> Any:
+    """Parse a --set value as TOML (numbers, booleans, lists), falling back to a bare string."""
+    try:
+        return tomllib.loads(f"value = {text}")["value"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def parse_set(pairs: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set takes key=value, got {pair!r}")
+        out[key.strip()] = parse_value(text.strip())
+    return out
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Flat keys, or keys under [problem] and [solver] tables."""
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"--config: no such file {str(path)!r}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"--config {path}: not valid TOML ({exc})") from None
+    flat: dict[str, Any] = {}
+    for key, value in data.items():
+        if key in ("problem", "solver") and isinstance(value, dict):
+            flat.update(value)
+        else:
+            flat[key] = value
+    return flat
+
+
+def resolve(problem: str, overrides: Mapping[str, Any] = ()) -> RunConfig:
+    """Build a validated RunConfig from a problem name and flat key/value overrides."""
+    if problem not in PROBLEM_CONFIGS:
+        raise ConfigError(f"unknown problem {problem!r}; choose one of {', '.join(PROBLEM_CONFIGS)}")
+    overrides = dict(overrides)
+    problem_cls = PROBLEM_CONFIGS[problem]
+    problem_hints, solver_hints = _field_hints(problem_cls), _field_hints(SolverConfig)
+    preset = overrides.get("preset", "default")
+    if preset not in PRESET_VALUES:
+        raise ConfigError(f"preset must be one of {', '.join(PRESETS)}; got {preset!r}")
+    problem_kw: dict[str, Any] = {}
+    solver_kw: dict[str, Any] = dict(PRESET_VALUES[preset])
+    for key, value in overrides.items():
+        if key in problem_hints:
+            problem_kw[key] = _coerce(key, problem_hints[key], value)
+        elif key in solver_hints:
+            solver_kw[key] = _coerce(key, solver_hints[key], value)
+        else:
+            allowed = ", ".join(list(problem_hints) + list(solver_hints))
+            raise ConfigError(f"unknown key {key!r} for problem {problem}; allowed keys: {allowed}")
+    try:
+        return RunConfig(problem, problem_cls(**problem_kw), SolverConfig(**solver_kw))
+    except TypeError as exc:  # pragma: no cover - guarded by the key check above
+        raise ConfigError(str(exc)) from None
+
+
+def from_dict(data: Mapping[str, Any]) -> RunConfig:
+    """Rebuild a RunConfig from :meth:`RunConfig.to_dict` output (checkpoints, remote workers)."""
+    flat = dict(data["problem_config"])
+    flat.update(data["solver"])
+    return resolve(data["problem"], flat)

@@ -1,0 +1,29 @@
+"""The quadratic tracking cost and its derivatives along a trajectory."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .problems.base import QuadraticCost
+
+
+def trajectory_cost(cost: QuadraticCost, goal: np.ndarray, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+    """J for trajectories ``states`` [..., T+1, n_x] under ``controls`` [..., T, n_u]; shape [...].
+
+    Non-finite trajectories cost +inf, so a blown-up candidate can never be chosen.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        err = states - goal
+        sq = np.einsum("...i,...i->...", err, err)  # [..., T+1]
+        running = cost.q * cost.cell_volume * sq[..., :-1].sum(-1)
+        terminal = cost.q_terminal * cost.cell_volume * sq[..., -1]
+        effort = cost.r * np.einsum("...ti,...ti->...", controls, controls)
+        total = running + terminal + effort
+    return np.where(np.isfinite(total), total, np.inf)
+
+
+def state_weights(cost: QuadraticCost, horizon: int) -> np.ndarray:
+    """Per-step weight of |x_t - g|^2: q w for t < T and qT w at t = T, shape [T+1]."""
+    weights = np.full(horizon + 1, cost.q * cost.cell_volume)
+    weights[-1] = cost.q_terminal * cost.cell_volume
+    return weights

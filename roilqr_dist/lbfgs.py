@@ -1,0 +1,48 @@
+"""The black-box peer: scipy's L-BFGS-B over the whole control sequence.
+
+This is what a practitioner would try first, and it is the independent truth
+the tests hold RO-ILQR against.  Gradients are central finite differences,
+all 2 T n_u perturbed sequences simulated as one batched rollout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+
+from .cost import trajectory_cost
+from .problems.base import Problem
+from .rollouts import open_loop_many
+
+
+@dataclass(frozen=True)
+class LbfgsResult:
+    controls: np.ndarray
+    cost: float
+    iterations: int
+    simulations: int  # trajectories simulated (each T control steps)
+    message: str
+
+
+def lbfgs_reference(problem: Problem, initial: np.ndarray, fd_step: float = 1e-6, max_iter: int = 2000, gtol: float = 1e-10) -> LbfgsResult:
+    shape = initial.shape
+    n = initial.size
+    simulations = 0
+
+    def costs(batch: np.ndarray) -> np.ndarray:
+        nonlocal simulations
+        simulations += batch.shape[0]
+        return trajectory_cost(problem.cost, problem.goal, open_loop_many(problem, batch), batch)
+
+    def fun_grad(flat: np.ndarray) -> tuple[float, np.ndarray]:
+        base = flat.reshape(1, *shape)
+        bumps = np.eye(n).reshape(n, *shape) * fd_step
+        batch = np.concatenate([base, base + bumps, base - bumps])
+        c = costs(batch)
+        grad = (c[1 : n + 1] - c[n + 1 :]) / (2.0 * fd_step)
+        return float(c[0]), grad
+
+    res = minimize(fun_grad, initial.ravel(), jac=True, method="L-BFGS-B", options={"maxiter": max_iter, "gtol": gtol, "ftol": 1e-15})
+    return LbfgsResult(res.x.reshape(shape), float(res.fun), int(res.nit), simulations, str(res.message))

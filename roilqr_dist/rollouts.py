@@ -1,0 +1,214 @@
+"""The three kinds of rollout the loop needs, as pure functions of a problem.
+
+Every backend (in-process, Ray pool) calls exactly these functions, on all of
+the work or on a chunk of it.  They are written so that a row's result does
+not depend on which chunk or batch it travels in: the simulators are
+elementwise over the batch, random draws are keyed by (seed, iteration, t),
+and every projection onto the basis is done per time step (perturbations) or
+per row (candidates).  That is what makes a run bit-identical for any number
+of workers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import pyarrow as pa
+
+from .cost import trajectory_cost
+from .errors import SimulationError
+from .problems.base import Problem
+
+# Domain tags of the seed tree, so that the initial guess and the
+# perturbations never share a random stream.
+INIT_STREAM = 0
+PERTURB_STREAM = 1
+NOISE_STREAM = 2
+
+# Rows of one simulator call are capped at this many state entries (~256 MB).
+MAX_BATCH_ENTRIES = 1 << 25
+
+
+@dataclass(frozen=True)
+class Nominal:
+    """The current iterate: what every rollout of an iteration is taken around."""
+
+    states: np.ndarray  # [T+1, n_x]
+    controls: np.ndarray  # [T, n_u]
+    modes: np.ndarray | None  # [n_x, p] orthonormal basis, None for the identity
+
+    @property
+    def p(self) -> int:
+        return self.states.shape[1] if self.modes is None else self.modes.shape[1]
+
+    def project(self, x: np.ndarray) -> np.ndarray:
+        """alpha = Phi^T x for rows x [B, n_x]."""
+        return x.copy() if self.modes is None else x @ self.modes
+
+    def lift(self, alpha: np.ndarray) -> np.ndarray:
+        """x = Phi alpha for rows alpha [B, p]."""
+        return alpha.copy() if self.modes is None else alpha @ self.modes.T
+
+
+@dataclass(frozen=True)
+class PerturbSpec:
+    seed: int
+    iteration: int
+    n_pairs: int
+    sigma: float
+
+
+@dataclass(frozen=True)
+class Gains:
+    k: np.ndarray  # [T, n_u] feed-forward
+    K: np.ndarray  # [T, n_u, p] feedback on the projected deviation Phi^T (x - xbar)
+
+
+def snapshot_schema(p: int, n_u: int) -> pa.Schema:
+    """Reduced snapshots of one iteration: one row per (t, antithetic pair).
+
+    d_alpha and d_u are the perturbation applied at step t (the rollouts start
+    at xbar_t +/- Phi d_alpha under ubar_t +/- d_u); d_alpha_next is the central
+    difference Phi^T (x+_{t+1} - x-_{t+1}) / 2, so that second-order terms cancel.
+    """
+    return pa.schema(
+        [
+            pa.field("t", pa.int32(), nullable=False),
+            pa.field("pair", pa.int32(), nullable=False),
+            pa.field("d_alpha", pa.list_(pa.float64(), p), nullable=False),
+            pa.field("d_u", pa.list_(pa.float64(), n_u), nullable=False),
+            pa.field("d_alpha_next", pa.list_(pa.float64(), p), nullable=False),
+        ],
+        metadata={"p": str(p), "n_u": str(n_u), "format": "roilqr-snapshots/1"},
+    )
+
+
+def stream(seed: int, *key: int) -> np.random.Generator:
+    """A random stream keyed by (seed, *key): independent of who draws it, and when."""
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=key)))
+
+
+def draw_perturbations(spec: PerturbSpec, t: int, p: int, n_u: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = stream(spec.seed, PERTURB_STREAM, spec.iteration, t)
+    draws = rng.standard_normal((spec.n_pairs, p + n_u)) * spec.sigma
+    return draws[:, :p], draws[:, p:]
+
+
+def _checked(problem: Problem, states: np.ndarray, what: str, expected_rows: int) -> np.ndarray:
+    if states.shape != (expected_rows, problem.n_x):
+        raise SimulationError(
+            f"{problem.name}: step returned shape {states.shape} during {what}, expected {(expected_rows, problem.n_x)}"
+        )
+    if not np.all(np.isfinite(states)):
+        raise SimulationError(f"{problem.name}: non-finite state (NaN or inf) during {what}")
+    return states
+
+
+def _step(problem: Problem, states: np.ndarray, controls: np.ndarray, what: str) -> np.ndarray:
+    try:
+        out = np.asarray(problem.step(states, controls), dtype=float)
+    except SimulationError:
+        raise
+    except Exception as exc:  # a user's model raised: name it and the step
+        raise SimulationError(f"{problem.name}: step raised {type(exc).__name__}: {exc} during {what}") from exc
+    return out
+
+
+def forward(problem: Problem, controls: np.ndarray) -> np.ndarray:
+    """Open-loop trajectory [T+1, n_x] from x0 under ``controls`` [T, n_u]."""
+    states = np.empty((controls.shape[0] + 1, problem.n_x))
+    states[0] = problem.x0
+    for t in range(controls.shape[0]):
+        nxt = _step(problem, states[t : t + 1], controls[t : t + 1], f"the forward pass at t = {t}")
+        states[t + 1] = _checked(problem, nxt, f"the forward pass at t = {t}", 1)[0]
+    return states
+
+
+def perturbation_rollouts(problem: Problem, nominal: Nominal, spec: PerturbSpec, steps: Sequence[int]) -> pa.RecordBatch:
+    """One-step antithetic rollouts at each t in ``steps``, returned as reduced snapshots."""
+    p, n_u, n = nominal.p, problem.n_u, spec.n_pairs
+    per_group = max(1, MAX_BATCH_ENTRIES // (2 * n * problem.n_x))
+    t_col, pair_col, da_col, du_col, dy_col = [], [], [], [], []
+    steps = list(steps)
+    for start in range(0, len(steps), per_group):
+        group = steps[start : start + per_group]
+        x_in = np.empty((len(group), 2, n, problem.n_x))
+        u_in = np.empty((len(group), 2, n, n_u))
+        draws = []
+        for g, t in enumerate(group):
+            d_alpha, d_u = draw_perturbations(spec, t, p, n_u)
+            dx = nominal.lift(d_alpha)
+            np.add(nominal.states[t], dx, out=x_in[g, 0])
+            np.subtract(nominal.states[t], dx, out=x_in[g, 1])
+            np.add(nominal.controls[t], d_u, out=u_in[g, 0])
+            np.subtract(nominal.controls[t], d_u, out=u_in[g, 1])
+            draws.append((d_alpha, d_u))
+        rows = len(group) * 2 * n
+        what = f"perturbation rollouts at t = {group[0]}..{group[-1]}"
+        out = _step(problem, x_in.reshape(rows, -1), u_in.reshape(rows, n_u), what)
+        out = _checked(problem, out, what, rows).reshape(len(group), 2, n, problem.n_x)
+        for g, t in enumerate(group):
+            diff = (out[g, 0] - out[g, 1]) * 0.5
+            t_col.append(np.full(n, t, dtype=np.int32))
+            pair_col.append(np.arange(n, dtype=np.int32))
+            da_col.append(draws[g][0])
+            du_col.append(draws[g][1])
+            dy_col.append(nominal.project(diff))
+    return snapshots_to_arrow(p, n_u, t_col, pair_col, da_col, du_col, dy_col)
+
+
+def snapshots_to_arrow(p, n_u, t_col, pair_col, da_col, du_col, dy_col) -> pa.RecordBatch:
+    def fixed(blocks, width):
+        flat = np.concatenate([b.reshape(-1) for b in blocks]) if blocks else np.empty(0)
+        return pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.float64()), width)
+
+    def ints(blocks):
+        return pa.array(np.concatenate(blocks) if blocks else np.empty(0, np.int32), pa.int32())
+
+    schema = snapshot_schema(p, n_u)
+    arrays = [ints(t_col), ints(pair_col), fixed(da_col, p), fixed(du_col, n_u), fixed(dy_col, p)]
+    return pa.RecordBatch.from_arrays(arrays, schema=schema)
+
+
+def closed_loop_candidates(problem: Problem, nominal: Nominal, gains: Gains, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closed-loop rollouts u_t = ubar_t + eps k_t + K_t Phi^T (x_t - xbar_t), one per step size.
+
+    Returns costs [E] (+inf where the simulation blew up) and the controls
+    actually applied [E, T, n_u].  The projection is done row by row so a
+    candidate's controls are the same in any batch.
+    """
+    steps = np.asarray(steps, dtype=float)
+    e, horizon = steps.shape[0], nominal.controls.shape[0]
+    x = np.repeat(problem.x0[None, :], e, axis=0)
+    states = np.empty((e, horizon + 1, problem.n_x))
+    controls = np.empty((e, horizon, problem.n_u))
+    states[:, 0] = x
+    alive = np.ones(e, dtype=bool)
+    with np.errstate(all="ignore"):
+        for t in range(horizon):
+            dx = x - nominal.states[t]
+            feedback = np.stack([gains.K[t] @ nominal.project(dx[i : i + 1])[0] for i in range(e)])
+            u = nominal.controls[t] + steps[:, None] * gains.k[t] + feedback
+            controls[:, t] = u
+            x = _step(problem, x, u, f"the line search at t = {t}")
+            if x.shape != (e, problem.n_x):
+                raise SimulationError(f"{problem.name}: step returned shape {x.shape} during the line search, expected {(e, problem.n_x)}")
+            alive &= np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(u), axis=1)
+            x = np.where(alive[:, None], x, problem.x0)  # a dead candidate stops; keep the others finite
+            states[:, t + 1] = x
+    costs = trajectory_cost(problem.cost, problem.goal, states, controls)
+    costs[~alive] = np.inf
+    return costs, controls
+
+
+def open_loop_many(problem: Problem, controls: np.ndarray) -> np.ndarray:
+    """Open-loop trajectories [B, T+1, n_x] for control sequences [B, T, n_u], as one batched rollout."""
+    b, horizon, _ = controls.shape
+    states = np.empty((b, horizon + 1, problem.n_x))
+    states[:, 0] = problem.x0
+    with np.errstate(all="ignore"):
+        for t in range(horizon):
+            states[:, t + 1] = _step(problem, states[:, t], controls[:, t], f"an open-loop rollout at t = {t}")
+    return states

@@ -1,0 +1,35 @@
+"""Small checks that turn bad config values into one-line ConfigErrors."""
+
+from __future__ import annotations
+
+import math
+
+from .errors import ConfigError
+
+
+def positive(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ConfigError(f"{name} must be a finite number > 0, got {value!r}")
+
+
+def non_negative(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+        raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+
+
+def positive_int(name: str, value: int, minimum: int = 1) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ConfigError(f"{name} must be an integer >= {minimum}, got {value!r}")
+
+
+def one_of(name: str, value: object, allowed: tuple) -> None:
+    if value not in allowed:
+        raise ConfigError(f"{name} must be one of {', '.join(map(str, allowed))}; got {value!r}")
+
+
+def stable_dt(dt: float, limit: float, why: str) -> None:
+    """Refuse a substep that breaks the explicit scheme's linear stability bound."""
+    if dt > limit:
+        raise ConfigError(
+            f"dt = {dt:g} exceeds the explicit-Euler stability limit {limit:.6g} ({why}); use dt <= {limit:.6g}"
+        )
