@@ -1,0 +1,52 @@
+"""Per-iteration progress: a live line on a terminal, plain log lines elsewhere."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import TextIO
+
+from roilqr_dist.solver import IterationRecord
+
+
+class Progress:
+    """Prints one line per iteration; on a TTY it also shows a bar of max_iter."""
+
+    def __init__(self, problem: str, max_iter: int, quiet: bool = False, stream: TextIO | None = None) -> None:
+        self.stream = stream or sys.stdout
+        self.quiet = quiet
+        self.tty = self.stream.isatty()
+        self.max_iter = max_iter
+        self.problem = problem
+        self.started = time.perf_counter()
+
+    def _emit(self, text: str) -> None:
+        if self.quiet:
+            return
+        if not self.tty:
+            text = f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {text}"
+        print(text, file=self.stream, flush=True)
+
+    def start(self, initial_cost: float | None, backend: str, workers: int) -> None:
+        cost = "" if initial_cost is None else f" initial cost {initial_cost:.6e}"
+        self._emit(f"{self.problem}: backend {backend}, workers {workers}{cost}")
+        self._emit(f"{'iter':>4} {'cost':>13} {'rel.decr':>9} {'modes':>5} {'step':>8} {'mu':>8} {'workers':>7} {'sec':>7}")
+
+    def iteration(self, record: IterationRecord) -> None:
+        seconds = sum(record.seconds.values())
+        line = (
+            f"{record.iteration:>4d} {record.cost:>13.6e} {record.relative_decrease:>9.2e} {record.modes:>5d} "
+            f"{record.step:>8.4g} {record.mu:>8.1e} {record.workers:>7d} {seconds:>7.3f}"
+        )
+        if self.tty:
+            done = min(record.iteration + 1, self.max_iter)
+            width = 20
+            filled = int(width * done / max(self.max_iter, 1))
+            line += f"  [{'#' * filled}{'.' * (width - filled)}] {done}/{self.max_iter}"
+        self._emit(line)
+
+    def finish(self, final_cost: float, initial_cost: float, iterations: int, reason: str, seconds: float, out_dir) -> None:
+        self._emit(
+            f"{self.problem}: {reason} after {iterations} iterations, cost {initial_cost:.6e} -> {final_cost:.6e} "
+            f"({final_cost / initial_cost:.3%} of initial), solver {seconds:.2f} s; results in {out_dir}"
+        )

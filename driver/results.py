@@ -1,0 +1,71 @@
+"""What a run leaves behind in its output directory, in open formats."""
+
+from __future__ import annotations
+
+import json
+import platform
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from roilqr_dist.config import RunConfig
+from roilqr_dist.solver import PHASES, SolveResult
+
+from .checkpoint import atomic_write_text
+
+SUMMARY_FORMAT = "roilqr-summary/1"
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for dist in ("roilqr-dist", "numpy", "scipy", "pyarrow", "ray"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
+def phase_seconds(result: SolveResult) -> dict[str, float]:
+    """Solver wall time split by phase; 'overhead' is what no phase accounts for."""
+    split = {phase: float(sum(r.seconds.get(phase, 0.0) for r in result.records)) for phase in PHASES}
+    split["overhead"] = max(result.seconds - sum(split.values()), 0.0)
+    return split
+
+
+def summary(run_config: RunConfig, result: SolveResult, run_info: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "format": SUMMARY_FORMAT,
+        "problem": run_config.problem,
+        "config": run_config.to_dict(),
+        "seed": run_config.solver.seed,
+        "versions": versions(),
+        "run": run_info,
+        "initial_cost": result.initial_cost,
+        "final_cost": result.final_cost,
+        "iterations": result.iterations,
+        "stop_reason": result.stop_reason,
+        "final_modes": result.records[-1].modes if result.records else None,
+        "seconds": result.seconds,
+        "seconds_by_phase": phase_seconds(result),
+        "records": [r.to_dict() for r in result.records],
+    }
+
+
+def write_results(out_dir: Path, run_config: RunConfig, result: SolveResult, run_info: dict[str, Any]) -> dict[str, Any]:
+    """Write summary.json (and the files documented in the README) into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    data = summary(run_config, result, run_info)
+    atomic_write_text(out_dir / "summary.json", json.dumps(data, indent=2, default=_json_default))
+    return data
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
