@@ -56,8 +56,17 @@ class SerialBackend(RolloutBackend):
     def __init__(self, problem: Problem) -> None:
         self.problem = problem
         self._nominal: Nominal | None = None
+        self._last_candidates: tuple[np.ndarray, np.ndarray] | None = None
 
     def forward(self, controls: np.ndarray) -> np.ndarray:
+        # The accepted line-search candidate was already simulated under exactly
+        # these controls; the simulators are batch-invariant, so its states are
+        # bit-identical to a fresh forward pass.
+        if self._last_candidates is not None:
+            applied, states = self._last_candidates
+            for i in range(applied.shape[0]):
+                if np.array_equal(applied[i], controls) and np.all(np.isfinite(states[i])):
+                    return states[i].copy()
         return forward(self.problem, controls)
 
     def set_nominal(self, nominal: Nominal) -> None:
@@ -67,7 +76,9 @@ class SerialBackend(RolloutBackend):
         return perturbation_rollouts(self.problem, self._require(), spec, range(self.problem.horizon))
 
     def candidates(self, gains: Gains, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return closed_loop_candidates(self.problem, self._require(), gains, steps)
+        costs, controls, states = closed_loop_candidates(self.problem, self._require(), gains, steps, return_states=True)
+        self._last_candidates = (controls, states)
+        return costs, controls
 
     def _require(self) -> Nominal:
         if self._nominal is None:

@@ -108,7 +108,8 @@ def _checked(problem: Problem, states: np.ndarray, what: str, expected_rows: int
 
 def _step(problem: Problem, states: np.ndarray, controls: np.ndarray, what: str) -> np.ndarray:
     try:
-        out = np.asarray(problem.step(states, controls), dtype=float)
+        with np.errstate(all="ignore"):  # non-finite results are reported by _checked, by name
+            out = np.asarray(problem.step(states, controls), dtype=float)
     except SimulationError:
         raise
     except Exception as exc:  # a user's model raised: name it and the step
@@ -172,11 +173,11 @@ def snapshots_to_arrow(p, n_u, t_col, pair_col, da_col, du_col, dy_col) -> pa.Re
     return pa.RecordBatch.from_arrays(arrays, schema=schema)
 
 
-def closed_loop_candidates(problem: Problem, nominal: Nominal, gains: Gains, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def closed_loop_candidates(problem: Problem, nominal: Nominal, gains: Gains, steps: np.ndarray, return_states: bool = False):
     """Closed-loop rollouts u_t = ubar_t + eps k_t + K_t Phi^T (x_t - xbar_t), one per step size.
 
     Returns costs [E] (+inf where the simulation blew up) and the controls
-    actually applied [E, T, n_u].  The projection is done row by row so a
+    actually applied [E, T, n_u] (and the states [E, T+1, n_x] if asked).  The projection is done row by row so a
     candidate's controls are the same in any batch.
     """
     steps = np.asarray(steps, dtype=float)
@@ -200,7 +201,7 @@ def closed_loop_candidates(problem: Problem, nominal: Nominal, gains: Gains, ste
             states[:, t + 1] = x
     costs = trajectory_cost(problem.cost, problem.goal, states, controls)
     costs[~alive] = np.inf
-    return costs, controls
+    return (costs, controls, states) if return_states else (costs, controls)
 
 
 def open_loop_many(problem: Problem, controls: np.ndarray) -> np.ndarray:

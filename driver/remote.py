@@ -1,0 +1,130 @@
+"""Remote jobs through the Ray Jobs API: `roilqr submit`, `status`, `logs`.
+
+A submitted job runs the same `roilqr run` on the cluster with `--address
+auto`.  Token authentication stays on: Ray's client reads the token from
+RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH or ~/.ray/auth_token; a missing or wrong
+token, or an unreachable dashboard, becomes one clear line instead of a hang.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import socket
+import sys
+import time
+from urllib.parse import urlparse
+
+from roilqr_dist.errors import ConfigError, RoilqrError
+
+# Seconds to wait for the dashboard's TCP port before declaring it unreachable.
+CONNECT_TIMEOUT = 10.0
+TERMINAL = {"SUCCEEDED", "FAILED", "STOPPED"}
+
+
+def _address(args: argparse.Namespace) -> str:
+    address = args.address or os.environ.get("RAY_ADDRESS")
+    if not address:
+        raise ConfigError("--address is required (the dashboard, e.g. http://127.0.0.1:8265), or set RAY_ADDRESS")
+    if "://" not in address:
+        address = f"http://{address}"
+    parsed = urlparse(address)
+    if parsed.scheme not in ("http", "https") or not parsed.hostname:
+        raise ConfigError(f"--address must be the dashboard URL http(s)://HOST:PORT, got {address!r}")
+    port = parsed.port or (443 if parsed.scheme == "https" else 8265)
+    try:
+        socket.create_connection((parsed.hostname, port), timeout=CONNECT_TIMEOUT).close()
+    except OSError as exc:
+        raise RoilqrError(f"cannot reach the Ray dashboard at {address} ({exc}); is the cluster up and the port right?") from None
+    return address
+
+
+def client(args: argparse.Namespace):
+    from ray.exceptions import AuthenticationError
+    from ray.job_submission import JobSubmissionClient
+
+    address = _address(args)
+    try:
+        return JobSubmissionClient(address)
+    except AuthenticationError as exc:
+        raise RoilqrError(f"authentication with {address} failed: {_first_line(exc)} (set RAY_AUTH_TOKEN or RAY_AUTH_TOKEN_PATH to the cluster's token)") from None
+    except (ConnectionError, RuntimeError) as exc:
+        raise RoilqrError(f"cannot use the Ray Jobs API at {address}: {_first_line(exc)}") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def entrypoint(args: argparse.Namespace) -> str:
+    """The `roilqr run ...` command the job runs on the cluster."""
+    if not args.problem:
+        raise ConfigError("submit needs a PROBLEM (burgers, allen_cahn, cahn_hilliard, or module:Class)")
+    words = ["roilqr", "run", args.problem, "--address", "auto"]
+    for pair in args.sets:
+        words += ["--set", pair]
+    for flag in ("config", "preset", "basis", "seed", "workers", "max_workers", "output"):
+        value = getattr(args, flag)
+        if value is not None:
+            words += [f"--{flag.replace('_', '-')}", str(value)]
+    if args.quiet:
+        words.append("--quiet")
+    return shlex.join(words)
+
+
+def _guarded(call, *a, **kw):
+    from ray.exceptions import AuthenticationError
+
+    try:
+        return call(*a, **kw)
+    except AuthenticationError as exc:
+        raise RoilqrError(f"authentication failed: {_first_line(exc)}") from None
+    except (ConnectionError, RuntimeError) as exc:
+        raise RoilqrError(f"Ray Jobs API request failed: {_first_line(exc)}") from None
+
+
+def follow(jobs, job_id: str, poll: float = 1.0) -> str:
+    """Print the job's logs as they grow, until it ends; return its final status."""
+    shown = 0
+    while True:
+        status = str(_guarded(jobs.get_job_status, job_id).value)
+        logs = _guarded(jobs.get_job_logs, job_id)
+        if len(logs) > shown:
+            sys.stdout.write(logs[shown:])
+            sys.stdout.flush()
+            shown = len(logs)
+        if status in TERMINAL:
+            return status
+        time.sleep(poll)
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.command == "submit":
+        command = entrypoint(args)
+        runtime_env: dict = {"env_vars": {"RAY_USAGE_STATS_ENABLED": "0"}}
+        if args.working_dir:
+            runtime_env["working_dir"] = args.working_dir
+        if args.pip:
+            runtime_env["pip"] = list(args.pip)
+        jobs = client(args)
+        job_id = _guarded(jobs.submit_job, entrypoint=command, runtime_env=runtime_env)
+        print(job_id, flush=True)
+        if not args.wait:
+            return 0
+        status = follow(jobs, job_id)
+        print(f"roilqr: job {job_id} {status}", file=sys.stderr)
+        return 0 if status == "SUCCEEDED" else 1
+    jobs = client(args)
+    if args.command == "status":
+        info = _guarded(jobs.get_job_info, args.job_id)
+        print(f"{args.job_id} {info.status.value}" + (f": {info.message}" if info.message else ""))
+        return 0
+    if args.command == "logs":
+        if args.follow:
+            status = follow(jobs, args.job_id)
+            return 0 if status == "SUCCEEDED" else 1
+        sys.stdout.write(_guarded(jobs.get_job_logs, args.job_id))
+        return 0
+    raise ConfigError(f"unknown remote command {args.command!r}")  # pragma: no cover

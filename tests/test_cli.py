@@ -1,0 +1,114 @@
+"""The `roilqr` CLI: one-line errors with exit 2, summary.json, and resume after a killed driver."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from driver.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_cli(*argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
+    return subprocess.run([sys.executable, "-m", "driver", *argv], capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["run", "no_such_problem"], "unknown problem"),
+        (["run", "allen_cahn", "--set", "N=-4"], "N must be"),
+        (["run", "allen_cahn", "--set", "dt=0.9"], "stability limit"),
+        (["run", "cahn_hilliard", "--set", "dt=0.05"], "stability limit"),
+        (["run", "burgers", "--set", "nu=0.5"], "stability limit"),
+        (["run", "burgers", "--set", "bogus=1"], "unknown key 'bogus'"),
+        (["run", "burgers", "--set", "max_iter=abc"], "max_iter must be an integer"),
+        (["run", "burgers", "--set", "energy=2"], "energy must be in (0, 1]"),
+        (["run", "burgers", "--set", "noequals"], "--set takes key=value"),
+        (["run", "burgers", "--workers", "0"], "--workers"),
+        (["run", "burgers", "--config", "/nonexistent.toml"], "no such file"),
+        (["run", "--resume", "/nonexistent-dir"], "no checkpoint.json"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(argv, needle, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        code = main(argv + ["--backend", "serial", "--quiet"])
+        raise SystemExit(code)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("roilqr: error:") and needle in err, err
+
+
+def test_run_writes_summary(tmp_path):
+    out = tmp_path / "run"
+    code = main(["run", "allen_cahn", "--set", "N=16", "--set", "max_iter=4", "--backend", "serial", "--quiet", "--output", str(out)])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["problem"] == "allen_cahn"
+    assert summary["config"]["problem_config"]["N"] == 16
+    assert summary["config"]["problem_config"]["r"] == pytest.approx(10 * (16 / 50) ** 2)
+    assert summary["config"]["solver"]["max_iter"] == 4
+    assert 1 <= summary["iterations"] <= 4 == len(summary["records"]) or summary["stop_reason"] != "max_iter"
+    assert summary["final_cost"] < summary["initial_cost"]
+    assert summary["final_cost"] == summary["records"][-1]["cost"]
+    costs = [r["cost"] for r in summary["records"]]
+    assert all(b <= a for a, b in zip(costs, costs[1:]))
+    assert set(summary["seconds_by_phase"]) >= {"forward", "rollouts", "identification", "backward", "line_search", "overhead"}
+    assert summary["seconds"] > 0
+
+
+def test_toml_config_and_set_precedence(tmp_path):
+    cfg = tmp_path / "run.toml"
+    cfg.write_text("[problem]\nN = 12\ngoal = 'checkerboard'\n[solver]\nmax_iter = 2\nseed = 7\n")
+    out = tmp_path / "run"
+    code = main(["run", "allen_cahn", "--config", str(cfg), "--set", "max_iter=3", "--seed", "9", "--backend", "serial", "--quiet", "--output", str(out)])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["config"]["problem_config"]["goal"] == "checkerboard"
+    assert summary["config"]["problem_config"]["N"] == 12
+    assert summary["config"]["solver"]["max_iter"] == 3
+    assert summary["seed"] == 9
+
+
+def test_resume_after_killing_the_driver(tmp_path):
+    """SIGKILL the driver mid-run, resume from its checkpoint: same result as an uninterrupted run."""
+    args = ["allen_cahn", "--set", "N=48", "--set", "tol=0", "--set", "max_iter=12", "--backend", "serial", "--quiet"]
+    full = run_cli("run", *args, "--output", str(tmp_path / "full"))
+    assert full.returncode == 0, full.stderr
+    killed_dir = tmp_path / "killed"
+    env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
+    proc = subprocess.Popen([sys.executable, "-m", "driver", "run", *args, "--output", str(killed_dir)], env=env, cwd=ROOT)
+    ckpt = killed_dir / "checkpoint.json"
+    deadline = time.time() + 90
+    try:
+        while time.time() < deadline:
+            if ckpt.exists() and json.loads(ckpt.read_text())["iteration"] >= 3:
+                break
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    state = json.loads(ckpt.read_text())
+    assert 3 <= state["iteration"] < 12, "the driver was not killed mid-run"
+    assert not (killed_dir / "summary.json").exists()
+    resumed = run_cli("run", "--resume", str(killed_dir), "--backend", "serial", "--quiet")
+    assert resumed.returncode == 0, resumed.stderr
+    a = json.loads((tmp_path / "full" / "summary.json").read_text())
+    b = json.loads((killed_dir / "summary.json").read_text())
+    assert b["run"]["resumed"] is True
+    assert [r["cost"] for r in a["records"]] == [r["cost"] for r in b["records"]]
+    assert a["final_cost"] == b["final_cost"] and a["initial_cost"] == b["initial_cost"]
+    np.testing.assert_array_equal(np.array(json.loads((tmp_path / "full" / "checkpoint.json").read_text())["controls"]), np.array(json.loads(ckpt.read_text())["controls"]))
