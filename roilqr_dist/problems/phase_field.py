@@ -31,6 +31,14 @@ def goal_pattern(kind: str, n: int, width: int) -> np.ndarray:
     return np.where(plus, 1.0, -1.0)
 
 
+def goal_width(kind: str, n: int, bands_divisor: int) -> int:
+    """Band width floor(N / bands_divisor) or block width floor(N / 5); refuse a grid too small for it."""
+    divisor = bands_divisor if kind == "bands" else 5
+    if n // divisor < 1:
+        raise ConfigError(f"N must be >= {divisor} for goal = {kind} (width floor(N/{divisor}) >= 1), got {n}")
+    return n // divisor
+
+
 def periodic_laplacian(field_: np.ndarray, out: np.ndarray) -> np.ndarray:
     """5-point Laplacian of ``field_`` [B, N, N] with periodic wrap, written into ``out``.
 
@@ -110,8 +118,7 @@ class AllenCahnConfig:
             object.__setattr__(self, "r", 10.0 * (self.N / 50) ** 2)
         v.positive("r", self.r)
         v.stable_dt(self.dt, 1.0 / (4.0 * self.M * self.gamma), f"Laplacian: 1 / (4 M gamma) with M = {self.M:g}, gamma = {self.gamma:g}")
-        if self.N // 10 < 1 or self.N // 5 < 1:
-            raise ConfigError(f"N must be >= 10 so the goal pattern has cells, got {self.N}")
+        goal_width(self.goal, self.N, 10)
 
     def build(self) -> "AllenCahn":
         return AllenCahn(self)
@@ -123,8 +130,7 @@ class AllenCahn(PhaseField):
     name = "allen_cahn"
 
     def __init__(self, config: AllenCahnConfig) -> None:
-        width = config.N // 10 if config.goal == "bands" else config.N // 5
-        super().__init__(config, width, -1.0)
+        super().__init__(config, goal_width(config.goal, config.N, 10), -1.0)
 
     def stability_limit(self) -> float:
         return 1.0 / (4.0 * self.config.M * self.config.gamma)
@@ -155,7 +161,7 @@ class CahnHilliardConfig:
     goal: str = "bands"
 
     def __post_init__(self) -> None:
-        v.positive_int("N", self.N, 4)
+        v.positive_int("N", self.N, 2)
         for name in ("M", "gamma", "dt"):
             v.positive(name, getattr(self, name))
         v.positive_int("K", self.K)
@@ -163,6 +169,7 @@ class CahnHilliardConfig:
         v.non_negative("q", self.q)
         v.non_negative("qT", self.qT)
         v.one_of("goal", self.goal, GOALS)
+        goal_width(self.goal, self.N, 4)
         if self.r is None:
             object.__setattr__(self, "r", 3.0 * (self.N / 20) ** 2)
         v.positive("r", self.r)
@@ -178,8 +185,7 @@ class CahnHilliard(PhaseField):
     name = "cahn_hilliard"
 
     def __init__(self, config: CahnHilliardConfig) -> None:
-        width = config.N // 4 if config.goal == "bands" else config.N // 5
-        super().__init__(config, width, 0.0)
+        super().__init__(config, goal_width(config.goal, config.N, 4), 0.0)
 
     def stability_limit(self) -> float:
         return 1.0 / (32.0 * self.config.M * self.config.gamma)

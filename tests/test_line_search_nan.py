@@ -1,0 +1,148 @@
+"""Non-finite simulations: a blown-up line-search candidate is never chosen; a bad forward pass is an error."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from roilqr_dist import SerialBackend, solve
+from roilqr_dist.config import SolverConfig
+from roilqr_dist.errors import SimulationError
+from roilqr_dist.problems.base import Problem, QuadraticCost
+from roilqr_dist.rollouts import Nominal, PerturbSpec
+
+
+class Linear(Problem):
+    name = "linear_nan"
+
+    def __init__(self, u_max=np.inf, seed=0):
+        rng = np.random.default_rng(seed)
+        self.n_x, self.n_u, self.horizon = 4, 2, 6
+        self.a = np.eye(4) + 0.1 * rng.standard_normal((4, 4))
+        self.b = rng.standard_normal((4, 2))
+        self.x0 = rng.standard_normal(4)
+        self.goal = rng.standard_normal(4)
+        self.cost = QuadraticCost(1.0, 10.0, 0.1, 1.0)
+        self.u_max = u_max
+
+    def step(self, states, controls):
+        out = states @ self.a.T + controls @ self.b.T
+        big = np.any(np.abs(controls) > self.u_max, axis=1)
+        out[big] = np.nan  # the simulator "blows up" for large controls
+        return out
+
+
+class RecordingBackend(SerialBackend):
+    def __init__(self, problem):
+        super().__init__(problem)
+        self.calls = []
+
+    def candidates(self, gains, steps):
+        costs, controls = super().candidates(gains, steps)
+        self.calls.append((np.asarray(steps).copy(), costs.copy(), controls.copy()))
+        return costs, controls
+
+
+def test_nan_candidates_cost_inf_and_are_never_chosen():
+    # the unconstrained optimum, found without a control limit
+    free = Linear()
+    opt = solve(free, SolverConfig(basis="identity", init="zeros"), SerialBackend(free))
+    u_opt = np.max(np.abs(opt.controls))
+    # NaN above 1.5 max|u*|: from u = 0 the steps 4 and 2 overshoot, step 1 does not
+    prob = Linear(u_max=1.5 * u_opt)
+    backend = RecordingBackend(prob)
+    res = solve(prob, SolverConfig(basis="identity", init="zeros"), backend)
+    steps, costs, controls = backend.calls[0]
+    blown = np.any(np.abs(controls) > prob.u_max, axis=(1, 2))
+    assert blown[steps == 4.0].all() and blown[steps == 2.0].all()
+    assert np.all(np.isinf(costs[blown])) and np.all(costs[blown] > 0)
+    assert np.all(np.isfinite(costs[~blown]))
+    assert res.records[0].step == 1.0
+    assert np.isfinite(res.final_cost)
+    assert res.final_cost == pytest.approx(opt.final_cost, rel=1e-8)
+    costs_seen = [res.initial_cost] + [r.cost for r in res.records]
+    assert all(b <= a for a, b in zip(costs_seen, costs_seen[1:]))
+    assert np.all(np.abs(res.controls) <= prob.u_max)
+
+
+def test_all_candidates_nan_stops_without_exception():
+    """Every step blows up: the iteration records step 0, keeps the nominal and stops."""
+    prob = Linear(u_max=1e-3)
+    backend = RecordingBackend(prob)
+    res = solve(prob, SolverConfig(basis="identity", init="zeros", sigma=1e-5), backend)
+    assert len(backend.calls) >= 1
+    assert all(np.all(np.isinf(costs)) for _, costs, _ in backend.calls)
+    assert res.stop_reason == "no admissible step"
+    assert res.records[-1].step == 0.0
+    assert res.final_cost == res.initial_cost
+    np.testing.assert_array_equal(res.controls, np.zeros((prob.horizon, prob.n_u)))
+
+
+class BadShape(Linear):
+    name = "bad_shape"
+
+    def step(self, states, controls):
+        return np.zeros((states.shape[0], self.n_x + 1))
+
+
+class NanAtStep(Linear):
+    name = "nan_at_3"
+
+    def __init__(self):
+        super().__init__()
+        self.calls = 0
+
+    def step(self, states, controls):
+        self.calls += 1
+        out = super().step(states, controls)
+        if self.calls == 4:  # the forward pass's 4th step: t = 3
+            out[:] = np.nan
+        return out
+
+
+class Raises(Linear):
+    name = "raises"
+
+    def step(self, states, controls):
+        raise ValueError("mesh exploded")
+
+
+def test_wrong_shape_in_forward_pass_raises_simulation_error():
+    prob = BadShape()
+    with pytest.raises(SimulationError) as info:
+        solve(prob, SolverConfig(basis="identity"), SerialBackend(prob))
+    msg = str(info.value)
+    assert "bad_shape" in msg and "forward pass at t = 0" in msg and "shape" in msg
+
+
+def test_nan_in_forward_pass_raises_simulation_error_naming_step():
+    prob = NanAtStep()
+    with pytest.raises(SimulationError) as info:
+        solve(prob, SolverConfig(basis="identity"), SerialBackend(prob))
+    msg = str(info.value)
+    assert "nan_at_3" in msg and "forward pass at t = 3" in msg and "non-finite" in msg
+
+
+def test_step_that_raises_becomes_simulation_error():
+    prob = Raises()
+    with pytest.raises(SimulationError) as info:
+        SerialBackend(prob).forward(np.zeros((prob.horizon, prob.n_u)))
+    msg = str(info.value)
+    assert "raises" in msg and "mesh exploded" in msg and "t = 0" in msg
+    assert isinstance(info.value.__cause__, ValueError)
+
+
+def test_wrong_shape_in_perturbation_rollouts_and_line_search():
+    good = Linear()
+    u = np.zeros((good.horizon, good.n_u))
+    nominal = Nominal(SerialBackend(good).forward(u), u, None)
+    bad = BadShape()
+    backend = SerialBackend(bad)
+    backend.set_nominal(nominal)
+    with pytest.raises(SimulationError, match="bad_shape.*perturbation rollouts"):
+        backend.perturb(PerturbSpec(0, 0, 6, 1e-4))
+    from roilqr_dist.rollouts import Gains
+
+    gains = Gains(np.zeros((bad.horizon, bad.n_u)), np.zeros((bad.horizon, bad.n_u, bad.n_x)))
+    with pytest.raises(SimulationError, match="bad_shape.*line search"):
+        backend.candidates(gains, np.array([1.0, 0.5]))
