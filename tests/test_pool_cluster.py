@@ -1,0 +1,136 @@
+"""The pool on a multi-node ``ray.cluster_utils.Cluster``: nodes joining and leaving mid-run.
+
+A Cluster needs a Ray of its own, which the session's shared one (conftest)
+would get in the way of, so the scenarios run in a subprocess: this file run
+as a script (``python tests/test_pool_cluster.py``) starts the cluster, runs
+both scenarios and prints one JSON line that the tests below check.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import pytest
+
+GROW = {"T": 5, "max_iter": 3}
+# Chunks of ~100 ms or more, so that the node goes while its worker is busy.
+SHRINK = {"T": 3, "max_iter": 2, "K": 5000}
+
+
+@pytest.fixture(scope="module")
+def scenarios():
+    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", PYTHONPATH=os.pathsep.join(filter(None, [os.getcwd(), os.environ.get("PYTHONPATH")])))
+    env.pop("RAY_ADDRESS", None)
+    with tempfile.TemporaryDirectory(prefix="rqc-", dir="/tmp") as temp_dir:  # short: unix socket paths
+        env["RAY_TMPDIR"] = temp_dir
+        proc = subprocess.run([sys.executable, __file__], env=env, capture_output=True, text=True, timeout=240)
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert proc.returncode == 0 and lines, f"cluster script failed (rc {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    return json.loads(lines[-1])
+
+
+def test_node_added_mid_run_grows_the_pool_with_the_same_result(scenarios):
+    grow = scenarios["grow"]
+    assert grow["workers"] == [2, 3, 3]  # the node joined after iteration 0
+    assert grow["nodes_used"] == 3
+    assert grow["same_costs"] and grow["same_controls"]
+    assert grow["failures"] == 0
+
+
+def test_node_removed_mid_run_reruns_its_chunks_with_the_same_result(scenarios):
+    shrink = scenarios["shrink"]
+    assert shrink["removed_during"] == "perturb"
+    assert shrink["failures"] >= 1 and shrink["reruns"] >= 1
+    assert shrink["workers"][-1] == 2 and shrink["alive_at_end"] == 2
+    assert shrink["same_costs"] and shrink["same_controls"]
+
+
+# ---------------------------------------------------------------------- the subprocess
+
+
+def _main() -> None:
+    import numpy as np
+    import ray
+    from ray.cluster_utils import Cluster
+
+    from roilqr_dist import SerialBackend, resolve, solve
+    from workers.pool import WorkerPool
+
+    def reference(overrides):
+        rc = resolve("burgers", overrides)
+        problem = rc.build_problem()
+        return rc, problem, solve(problem, rc.solver, SerialBackend(problem))
+
+    def compare(result, ref):
+        return {
+            "same_costs": [r.cost for r in result.records] == [r.cost for r in ref.records],
+            "same_controls": bool(np.array_equal(result.controls, ref.controls)),
+            "workers": [r.workers for r in result.records],
+        }
+
+    node_args = {"num_cpus": 1, "object_store_memory": 80 * 1024 * 1024}
+    cluster = Cluster(
+        initialize_head=True,
+        connect=True,
+        head_node_args={**node_args, "include_dashboard": False},
+        enable_token_auth=False,  # a private throwaway cluster in this process
+    )
+    out = {}
+    try:
+        cluster.add_node(**node_args)
+        cluster.wait_for_nodes()
+
+        # (a) Grow: 2 nodes, a third joins after iteration 0.
+        rc, problem, ref = reference(GROW)
+        with WorkerPool(rc.to_dict()) as pool:
+
+            def add_node(record, state):
+                if record.iteration == 0:
+                    cluster.add_node(**node_args)
+                    cluster.wait_for_nodes()
+                    # The node table can run ahead of the resource view; the pool reads the latter.
+                    deadline = time.monotonic() + 30
+                    while ray.cluster_resources().get("CPU", 0) < 3 or ray.available_resources().get("CPU", 0) < 1:
+                        assert time.monotonic() < deadline, "the new node's CPU never showed up"
+                        time.sleep(0.05)
+
+            result = solve(problem, rc.solver, pool, on_iteration=add_node)
+            out["grow"] = {**compare(result, ref), "nodes_used": len({w["node_id"] for w in pool.workers()}), "failures": pool.failures}
+
+        # (b) Shrink: 3 nodes, one (not the head) is killed while its worker runs a perturb chunk.
+        rc, problem, ref = reference(SHRINK)
+        head_id = cluster.head_node.node_id
+        with WorkerPool(rc.to_dict()) as pool:
+            assert pool.workers_alive() == 3, pool.workers()
+            removed = []
+
+            def remove_node(phase, dispatched):
+                if removed or phase != "perturb":
+                    return
+                victim = next(d for d in dispatched if d["node_id"] != head_id)
+                node = next(n for n in cluster.worker_nodes if n.node_id == victim["node_id"])
+                cluster.remove_node(node, allow_graceful=False)
+                removed.append(phase)
+
+            pool._after_dispatch = remove_node
+            result = solve(problem, rc.solver, pool)
+            out["shrink"] = {
+                **compare(result, ref),
+                "removed_during": removed[0] if removed else None,
+                "failures": pool.failures,
+                "reruns": pool.reruns,
+                "alive_at_end": pool.workers_alive(),
+            }
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
+    print(json.dumps(out), flush=True)
+
+
+if __name__ == "__main__":
+    _main()

@@ -1,0 +1,64 @@
+"""The Ray actor that runs rollouts of one problem on one CPU.
+
+A worker is built from plain data (``RunConfig.to_dict()``), so the pool can
+create one on any node of a cluster.  Its surface is narrow and typed; each
+call is one chunk of a phase and returns reduced data only (the snapshot
+RecordBatch, or costs and controls of the line search), never the full state
+trajectories of the perturbation rollouts.
+
+The nominal trajectory is published once per iteration by the pool with
+``ray.put`` and passed to every call as a top-level ``ObjectRef`` argument:
+Ray resolves it before the call runs (the worker's node fetches it once and
+keeps it in its object store), so the methods below receive a plain
+:class:`~roilqr_dist.rollouts.Nominal`.  Its arrays are read-only views into
+the object store; the rollout functions only read them.
+
+There is no fault handling here: a worker that dies is the pool's business,
+and a simulator error (``SimulationError``) propagates to the caller as is.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import pyarrow as pa
+import ray
+
+from roilqr_dist import config
+from roilqr_dist.rollouts import Gains, Nominal, PerturbSpec, closed_loop_candidates, forward, perturbation_rollouts
+
+
+class RolloutWorkerImpl:
+    """The plain class behind :data:`RolloutWorker` (usable in-process, e.g. for debugging)."""
+
+    def __init__(self, run_config: Mapping[str, Any]) -> None:
+        self.problem = config.from_dict(run_config).build_problem()
+
+    def ping(self) -> dict:
+        """Where this worker runs: ``{"pid": int, "node_id": str}`` (node_id is None outside Ray)."""
+        node_id = None
+        if ray.is_initialized():
+            node_id = ray.get_runtime_context().get_node_id()
+        return {"pid": os.getpid(), "node_id": node_id}
+
+    def forward(self, controls: np.ndarray) -> np.ndarray:
+        """States [T+1, n_x] under open-loop ``controls`` [T, n_u]."""
+        return forward(self.problem, np.asarray(controls, dtype=float))
+
+    def perturb(self, nominal: Nominal, spec: PerturbSpec, steps: Sequence[int]) -> pa.RecordBatch:
+        """Reduced snapshots of the antithetic rollouts at the time steps ``steps``."""
+        return perturbation_rollouts(self.problem, nominal, spec, list(steps))
+
+    def candidates(self, nominal: Nominal, gains: Gains, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closed-loop costs [E] and applied controls [E, T, n_u] for the step sizes ``steps``."""
+        return closed_loop_candidates(self.problem, nominal, gains, np.asarray(steps, dtype=float))
+
+
+# One CPU each; Ray neither restarts the actor nor retries its calls: the pool
+# decides what to do with a dead worker.  The pool may override num_cpus with
+# ``.options(num_cpus=...)``.
+RolloutWorker = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(RolloutWorkerImpl)
+
+__all__ = ["RolloutWorker", "RolloutWorkerImpl"]

@@ -1,0 +1,70 @@
+"""Connecting the driver to Ray: an embedded local cluster, or an existing one.
+
+``connect(None, n)`` starts a private single-node cluster in this process with
+n CPUs (no dashboard, no usage stats, a short temp dir so that Ray's unix
+socket paths stay under the 107-character limit).  ``connect("auto")`` or
+``connect("HOST:PORT")`` joins a running cluster.  Authentication is left as
+Ray configures it: ``RAY_AUTH_MODE`` and the token (``RAY_AUTH_TOKEN``,
+``RAY_AUTH_TOKEN_PATH``, ``~/.ray/auth_token``) pass through untouched, so a
+cluster with token authentication stays protected.
+
+Either way :func:`connect` returns a function that shuts down only what it
+started: nothing when Ray was already connected.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+from typing import Callable
+
+import ray
+
+logger = logging.getLogger(__name__)
+
+
+def _noop() -> None:
+    pass
+
+
+def connect(address: str | None = None, num_cpus: int | None = None, *, log_to_driver: bool = False) -> Callable[[], None]:
+    """Connect this process to Ray and return the matching shutdown function.
+
+    Args:
+        address: None for an embedded local cluster; ``"auto"`` or ``"HOST:PORT"``
+            to join an existing one.
+        num_cpus: CPUs of the embedded cluster (default ``os.cpu_count()``); an
+            existing cluster's size is its own, so it is ignored there.
+        log_to_driver: forward the workers' stdout/stderr to this process.
+    """
+    if ray.is_initialized():
+        return _noop
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    quiet = dict(include_dashboard=False, log_to_driver=log_to_driver, logging_level=logging.WARNING, configure_logging=True)
+    if address is None:
+        if num_cpus is not None and (isinstance(num_cpus, bool) or not isinstance(num_cpus, int) or num_cpus < 1):
+            raise ValueError(f"num_cpus must be an integer >= 1, got {num_cpus!r}")
+        previous = os.environ.get("RAY_TMPDIR")
+        temp_dir = previous or f"/tmp/roilqr-ray-{os.getpid()}"
+        created = not os.path.exists(temp_dir)
+        os.makedirs(temp_dir, exist_ok=True)
+        os.environ["RAY_TMPDIR"] = temp_dir  # the workers and raylet see the same short path
+        ray.init(num_cpus=num_cpus or os.cpu_count() or 1, _temp_dir=temp_dir, **quiet)
+
+        def shutdown() -> None:
+            ray.shutdown()
+            if previous is None:
+                os.environ.pop("RAY_TMPDIR", None)
+            if created:
+                shutil.rmtree(temp_dir, ignore_errors=True)
+
+        return shutdown
+    if num_cpus is not None:
+        logger.warning("num_cpus = %s is ignored when joining an existing cluster (%s)", num_cpus, address)
+    quiet.pop("include_dashboard")  # the cluster's own setting
+    ray.init(address=address, **quiet)
+    return ray.shutdown
+
+
+__all__ = ["connect"]
