@@ -24,9 +24,14 @@ TERMINAL = {"SUCCEEDED", "FAILED", "STOPPED"}
 
 
 def _address(args: argparse.Namespace) -> str:
-    address = args.address or os.environ.get("RAY_ADDRESS")
+    """--address, else RAY_API_SERVER_ADDRESS, else RAY_ADDRESS if it is a dashboard URL.
+
+    (RAY_ADDRESS usually holds the GCS address HOST:6379, which is not the Jobs API.)
+    """
+    ray_address = os.environ.get("RAY_ADDRESS", "")
+    address = args.address or os.environ.get("RAY_API_SERVER_ADDRESS") or (ray_address if ray_address.startswith("http") else "")
     if not address:
-        raise ConfigError("--address is required (the dashboard, e.g. http://127.0.0.1:8265), or set RAY_ADDRESS")
+        raise ConfigError("--address is required (the dashboard, e.g. http://127.0.0.1:8265), or set RAY_API_SERVER_ADDRESS")
     if "://" not in address:
         address = f"http://{address}"
     parsed = urlparse(address)
@@ -45,6 +50,12 @@ def client(args: argparse.Namespace):
     from ray.job_submission import JobSubmissionClient
 
     address = _address(args)
+    # JobSubmissionClient would silently prefer RAY_API_SERVER_ADDRESS over the
+    # address it is given; make the one we checked the one it uses.
+    os.environ.pop("RAY_API_SERVER_ADDRESS", None)
+    # Only the Jobs API is used: keep the client off the GCS (RAY_ADDRESS), so
+    # a bad token is one HTTP error here, not C++ log lines from a GCS client.
+    os.environ.pop("RAY_ADDRESS", None)
     try:
         return JobSubmissionClient(address)
     except AuthenticationError as exc:

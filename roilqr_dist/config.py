@@ -181,12 +181,30 @@ def load_toml(path: str | Path) -> dict[str, Any]:
 
 
 def resolve(problem: str, overrides: Mapping[str, Any] = ()) -> RunConfig:
-    """Build a validated RunConfig from a problem name and flat key/value overrides."""
-    if problem not in PROBLEM_CONFIGS:
-        raise ConfigError(f"unknown problem {problem!r}; choose one of {', '.join(PROBLEM_CONFIGS)}")
+    """Build a validated RunConfig from a problem name and flat key/value overrides.
+
+    ``problem`` is a built-in name or the import path ``pkg.module:ClassName``
+    of a user's model (see :mod:`roilqr_dist.custom`), whose ``Config``
+    dataclass fields are then the problem keys.
+    """
+    custom = None
+    if ":" in problem:
+        from . import custom
+
+        problem_cls = custom.config_class(problem)
+    elif problem not in PROBLEM_CONFIGS:
+        raise ConfigError(f"unknown problem {problem!r}; choose one of {', '.join(PROBLEM_CONFIGS)}, or give pkg.module:ClassName of your own model")
+    else:
+        problem_cls = PROBLEM_CONFIGS[problem]
     overrides = dict(overrides)
-    problem_cls = PROBLEM_CONFIGS[problem]
-    problem_hints, solver_hints = _field_hints(problem_cls), _field_hints(SolverConfig)
+    try:
+        problem_hints = _field_hints(problem_cls)
+    except Exception as exc:  # a user's Config with unresolvable annotations
+        raise ConfigError(f"{problem}: cannot read the field types of {problem_cls.__name__} ({type(exc).__name__}: {exc})") from None
+    solver_hints = _field_hints(SolverConfig)
+    if custom is not None and set(problem_hints) & set(solver_hints):
+        clash = ", ".join(sorted(set(problem_hints) & set(solver_hints)))
+        raise ConfigError(f"{problem}: Config field(s) {clash} clash with solver fields of the same name; rename them")
     preset = overrides.get("preset", "default")
     if preset not in PRESET_VALUES:
         raise ConfigError(f"preset must be one of {', '.join(PRESETS)}; got {preset!r}")
@@ -200,10 +218,20 @@ def resolve(problem: str, overrides: Mapping[str, Any] = ()) -> RunConfig:
         else:
             allowed = ", ".join(list(problem_hints) + list(solver_hints))
             raise ConfigError(f"unknown key {key!r} for problem {problem}; allowed keys: {allowed}")
+    if custom is None:
+        try:
+            return RunConfig(problem, problem_cls(**problem_kw), SolverConfig(**solver_kw))
+        except TypeError as exc:  # pragma: no cover - guarded by the key check above
+            raise ConfigError(str(exc)) from None
+    solver = SolverConfig(**solver_kw)
     try:
-        return RunConfig(problem, problem_cls(**problem_kw), SolverConfig(**solver_kw))
-    except TypeError as exc:  # pragma: no cover - guarded by the key check above
-        raise ConfigError(str(exc)) from None
+        problem_config = problem_cls(**problem_kw)
+    except ConfigError:
+        raise
+    except Exception as exc:  # the user's Config rejected a value (or lacks a default)
+        raise ConfigError(f"{problem}: {problem_cls.__name__}({', '.join(f'{k}={v!r}' for k, v in problem_kw.items())}) raised {type(exc).__name__}: {exc}") from None
+    custom.build(problem, problem_config)  # build once and check it against the protocol
+    return RunConfig(problem, problem_config, solver)
 
 
 def from_dict(data: Mapping[str, Any]) -> RunConfig:

@@ -71,6 +71,7 @@ class SolveResult:
     records: list[IterationRecord]
     stop_reason: str
     seconds: float
+    gain_modes: np.ndarray | None = None  # the basis K_t acts in (that of the last accepted iteration)
 
     @property
     def iterations(self) -> int:
@@ -148,6 +149,7 @@ def solve(
     steps = np.asarray(cfg.steps, dtype=float)
     gains: Gains | None = None
     modes: np.ndarray | None = None
+    gain_modes: np.ndarray | None = None
     stop_reason = "max_iter"
     for m in range(state.iteration, cfg.max_iter):
         sec = dict.fromkeys(PHASES, 0.0)
@@ -200,7 +202,7 @@ def solve(
             stop_reason = "no admissible step"
             break
         pick, bp, used_mu, new_controls = accepted
-        gains = bp.gains
+        gains, gain_modes = bp.gains, modes
         new_states = backend.forward(new_controls)
         new_cost = float(trajectory_cost(problem.cost, problem.goal, new_states, new_controls))
         lap("forward")
@@ -225,4 +227,5 @@ def solve(
         records=state.records,
         stop_reason=stop_reason,
         seconds=elapsed_before + time.perf_counter() - started,
+        gain_modes=gain_modes,
     )

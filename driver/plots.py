@@ -1,0 +1,268 @@
+"""Plots of a results directory, drawn from its files (see driver.artifacts.load).
+
+No pyplot and no global backend: every figure is a ``matplotlib.figure.Figure``
+rendered by Agg, so drawing is safe in any process (workers, notebooks, CI).
+
+* ``convergence.png``  cost vs iteration (log scale) and POD modes vs iteration
+* ``state.png``        1-D: profiles at several t against the goal;
+                       2-D: the field at t = 0, two intermediate steps and T beside the goal
+* ``modes.png``        the first four POD modes of the final basis (skipped for the identity basis)
+* ``controls.png``     each control against t
+* ``evaluation.png``   closed- vs open-loop costs under noise (``roilqr evaluate``)
+"""
+
+from __future__ import annotations
+
+import logging
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+import matplotlib
+import numpy as np
+from matplotlib.colors import Normalize
+from matplotlib.figure import Figure
+
+log = logging.getLogger(__name__)
+
+DPI = 130
+STYLE = {
+    "font.size": 11,
+    "axes.titlesize": 12,
+    "axes.labelsize": 11,
+    "legend.fontsize": 9.5,
+    "xtick.labelsize": 10,
+    "ytick.labelsize": 10,
+    "figure.titlesize": 13,
+    "axes.grid": False,
+    "savefig.facecolor": "white",
+}
+CLOSED, OPEN = "#1f77b4", "#d62728"
+LINESTYLES = ("-", "--", "-.", ":")
+
+
+@contextmanager
+def _style() -> Iterator[None]:
+    with matplotlib.rc_context(STYLE):
+        yield
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fig.savefig(tmp, dpi=DPI)
+    tmp.replace(path)
+    return path
+
+
+def _title(files) -> str:
+    return files.problem or "run"
+
+
+# ---- convergence ---------------------------------------------------------------
+
+
+def convergence(files, path: Path) -> Path:
+    it = files.iterations
+    n = len(it.get("cost", []))
+    x = np.arange(n + 1)
+    costs = np.concatenate([[files.initial_cost], it["cost"]]) if n else np.array([files.initial_cost])
+    with _style():
+        fig = Figure(figsize=(10, 4), layout="constrained")
+        ax_cost, ax_modes = fig.subplots(1, 2)
+        ax_cost.semilogy(x, costs, "o-", color=CLOSED, ms=4, lw=1.5)
+        if n:
+            rejected = np.flatnonzero(it["step"] == 0) + 1
+            if rejected.size:
+                ax_cost.semilogy(rejected, costs[rejected], "x", color=OPEN, ms=8, mew=2, label="no admissible step")
+                ax_cost.legend()
+        ax_cost.set_xlabel("iteration (0: initial guess)")
+        ax_cost.set_ylabel("cost J")
+        ax_cost.set_title("Cost")
+        ax_cost.grid(True, which="both", alpha=0.3)
+        if n:
+            ax_modes.plot(x[1:], it["modes"], "s-", color="#2ca02c", ms=4, lw=1.5, drawstyle="default")
+            lo, hi = int(it["modes"].min()), int(it["modes"].max())
+            ax_modes.set_ylim(max(lo - 1 - 0.1 * (hi - lo), 0), hi + 1 + 0.1 * (hi - lo))
+            ax_modes.yaxis.get_major_locator().set_params(integer=True)
+        else:
+            ax_modes.text(0.5, 0.5, "no iterations", ha="center", va="center", transform=ax_modes.transAxes)
+        ax_modes.set_xlabel("iteration")
+        ax_modes.set_ylabel("modes p")
+        ax_modes.set_title("Full-order basis (identity)" if files.basis == "identity" else "POD modes")
+        ax_modes.grid(True, alpha=0.3)
+        for ax in (ax_cost, ax_modes):
+            ax.set_xlim(-0.3, max(n, 1) + 0.3)
+            ax.xaxis.get_major_locator().set_params(integer=True)
+        fig.suptitle(f"{_title(files)}: convergence")
+        return _save(fig, path)
+
+
+# ---- states --------------------------------------------------------------------
+
+
+def _times(horizon: int, count: int) -> list[int]:
+    return sorted(set(int(round(v)) for v in np.linspace(0, horizon, count)))
+
+
+def _field_norm(arrays: list[np.ndarray]) -> tuple[Normalize, str]:
+    lo = min(float(np.min(a)) for a in arrays)
+    hi = max(float(np.max(a)) for a in arrays)
+    if lo < 0 < hi:  # signed fields (phase-field phi in [-1, 1]): symmetric diverging scale
+        m = max(-lo, hi)
+        return Normalize(-m, m), "RdBu_r"
+    if hi <= lo:
+        hi = lo + 1.0
+    return Normalize(lo, hi), "inferno"
+
+
+def _image_row(fig: Figure, panels: list[tuple[str, np.ndarray]], norm: Normalize, cmap: str, label: str) -> None:
+    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    image = None
+    for ax, (title, data) in zip(axes, panels):
+        image = ax.imshow(data, norm=norm, cmap=cmap, interpolation="nearest", origin="lower")
+        ax.set_title(title)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    axes[0].set_ylabel("i (row) \u2192")
+    for ax in axes:
+        ax.set_xlabel("j (column) \u2192")
+    fig.colorbar(image, ax=list(axes), shrink=0.85, label=label)
+
+
+def state(files, path: Path) -> Path:
+    states, horizon = files.states, files.states.shape[0] - 1
+    with _style():
+        if files.grid_shape is not None and len(files.grid_shape) == 2:
+            times = _times(horizon, 4)
+            panels = [(f"t = {t}", states[t].reshape(files.grid_shape)) for t in times]
+            if files.goal is not None:
+                panels.append(("goal", files.goal.reshape(files.grid_shape)))
+            norm, cmap = _field_norm([p[1] for p in panels])
+            fig = Figure(figsize=(2.6 * len(panels) + 1.2, 3.2), layout="constrained")
+            _image_row(fig, panels, norm, cmap, "state")
+        else:
+            fig = Figure(figsize=(8, 4.5), layout="constrained")
+            ax = fig.subplots()
+            coords = files.grid if files.grid is not None else np.arange(states.shape[1])
+            times = _times(horizon, 5)
+            colours = matplotlib.colormaps["viridis"](np.linspace(0.0, 0.9, len(times)))
+            for t, colour in zip(times, colours):
+                ax.plot(coords, states[t], color=colour, lw=1.8, label=f"t = {t}")
+            if files.goal is not None:
+                ax.plot(coords, files.goal, "k--", lw=1.8, label="goal")
+            ax.set_xlabel("x" if files.grid is not None else "state index")
+            ax.set_ylabel("state")
+            ax.grid(True, alpha=0.3)
+            ax.legend(loc="best", ncols=2)
+        fig.suptitle(f"{_title(files)}: final nominal trajectory (cost {files.stage_cost.sum():.4g})")
+        return _save(fig, path)
+
+
+def modes(files, path: Path) -> Path | None:
+    if files.modes is None:
+        log.info("modes.png: identity basis (full-order ILQR), no POD modes to plot")
+        return None
+    if files.modes.shape[1] == 0:
+        log.info("modes.png: the run built no basis (no iterations), no POD modes to plot")
+        return None
+    shown = files.modes[:, : min(4, files.modes.shape[1])]
+    with _style():
+        if files.grid_shape is not None and len(files.grid_shape) == 2:
+            panels = [(f"mode {j + 1}", shown[:, j].reshape(files.grid_shape)) for j in range(shown.shape[1])]
+            m = float(np.max(np.abs(shown))) or 1.0
+            fig = Figure(figsize=(2.6 * len(panels) + 1.2, 3.2), layout="constrained")
+            _image_row(fig, panels, Normalize(-m, m), "RdBu_r", "mode value")
+        else:
+            fig = Figure(figsize=(8, 4.5), layout="constrained")
+            ax = fig.subplots()
+            coords = files.grid if files.grid is not None else np.arange(shown.shape[0])
+            for j in range(shown.shape[1]):
+                ax.plot(coords, shown[:, j], lw=1.8, label=f"mode {j + 1}")
+            ax.axhline(0.0, color="0.5", lw=0.8)
+            ax.set_xlabel("x" if files.grid is not None else "state index")
+            ax.set_ylabel("mode value")
+            ax.grid(True, alpha=0.3)
+            ax.legend(loc="best")
+        fig.suptitle(f"{_title(files)}: first {shown.shape[1]} of {files.modes.shape[1]} POD modes of the policy's basis")
+        return _save(fig, path)
+
+
+def controls(files, path: Path) -> Path:
+    u = files.controls
+    horizon = u.shape[0]
+    t = np.arange(horizon + 1)
+    with _style():
+        fig = Figure(figsize=(8, 4.2), layout="constrained")
+        ax = fig.subplots()
+        for j, name in enumerate(files.control_names):
+            # Dashes cycle too, so controls that coincide (e.g. symmetric T_A = T_B) stay visible.
+            style = LINESTYLES[j % len(LINESTYLES)]
+            ax.step(t, np.append(u[:, j], u[-1, j]), where="post", lw=2.0, ls=style, label=name)
+        ax.axhline(0.0, color="0.5", lw=0.8)
+        ax.set_xlim(0, horizon)
+        ax.xaxis.get_major_locator().set_params(integer=True)
+        ax.set_xlabel("t (control step; u_t is held on [t, t+1))")
+        ax.set_ylabel("control")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", ncols=min(4, len(files.control_names)))
+        fig.suptitle(f"{_title(files)}: nominal controls")
+        return _save(fig, path)
+
+
+def draw_all(files, out_dir) -> list[Path]:
+    out_dir = Path(out_dir)
+    paths = [convergence(files, out_dir / "convergence.png"), state(files, out_dir / "state.png")]
+    mode_path = modes(files, out_dir / "modes.png")
+    if mode_path is not None:
+        paths.append(mode_path)
+    paths.append(controls(files, out_dir / "controls.png"))
+    return paths
+
+
+# ---- evaluation ----------------------------------------------------------------
+
+
+def evaluation(data: dict[str, Any], path: Path, problem: str = "") -> Path:
+    """Box plot of closed- vs open-loop episode costs, and the per-episode ratio (same noise draws)."""
+    closed = np.asarray(data["cost_closed_loop"], dtype=float)
+    opened = np.asarray(data["cost_open_loop"], dtype=float)
+    meta = data.get("meta", {})
+    finite_c, finite_o = closed[np.isfinite(closed)], opened[np.isfinite(opened)]
+    paired = np.isfinite(closed) & np.isfinite(opened)
+    ratio = closed[paired] / opened[paired]
+    labels = [f"closed loop (feedback)\n{len(finite_c)} finite of {len(closed)}", f"open loop (u_bar)\n{len(finite_o)} finite of {len(opened)}"]
+    with _style():
+        fig = Figure(figsize=(10, 4.2), layout="constrained")
+        ax_box, ax_ratio = fig.subplots(1, 2)
+        groups = [g if g.size else np.array([np.nan]) for g in (finite_c, finite_o)]
+        box = ax_box.boxplot(groups, patch_artist=True, showmeans=True, widths=0.5,
+                             meanprops={"marker": "D", "markerfacecolor": "black", "markeredgecolor": "black", "markersize": 5})
+        ax_box.set_xticks([1, 2], labels)
+        for patch, colour in zip(box["boxes"], (CLOSED, OPEN)):
+            patch.set_facecolor(colour)
+            patch.set_alpha(0.5)
+        for median in box["medians"]:
+            median.set_color("black")
+        ax_box.set_ylabel("episode cost J")
+        ax_box.set_title("Episode costs (diamond: mean)")
+        ax_box.grid(True, axis="y", alpha=0.3)
+        if ratio.size:
+            ax_ratio.hist(ratio, bins=min(30, max(5, ratio.size // 2)), color=CLOSED, alpha=0.7, edgecolor="white")
+            ax_ratio.axvline(1.0, color=OPEN, lw=1.8, label="1 (no benefit)")
+            median = float(np.median(ratio))
+            digits = max(4, int(np.ceil(-np.log10(abs(1.0 - median)))) + 2) if median != 1.0 else 4
+            ax_ratio.axvline(median, color="black", ls="--", lw=1.5, label=f"median {median:.{min(digits, 12)}f}")
+            ax_ratio.legend(loc="best")
+            ax_ratio.ticklabel_format(axis="x", useOffset=False)
+        else:
+            ax_ratio.text(0.5, 0.5, "no episode finite in both", ha="center", va="center", transform=ax_ratio.transAxes)
+        ax_ratio.set_xlabel("cost ratio closed / open, per episode")
+        ax_ratio.set_ylabel("episodes")
+        ax_ratio.set_title(f"Same noise, paired: closed loop cheaper in {np.mean(ratio < 1):.0%}" if ratio.size else "Paired ratio")
+        ax_ratio.grid(True, axis="y", alpha=0.3)
+        sigma = meta.get("noise", "?")
+        nominal = meta.get("nominal_cost")
+        extra = f", nominal cost (no noise) {nominal:.4g}" if isinstance(nominal, (int, float)) and np.isfinite(nominal) else ""
+        fig.suptitle(f"{problem or meta.get('problem', '')}: {len(closed)} episodes, process noise sigma = {sigma:g}{extra}" if isinstance(sigma, (int, float))
+                     else f"{problem or meta.get('problem', '')}: {len(closed)} episodes{extra}")
+        return _save(fig, path)

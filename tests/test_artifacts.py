@@ -1,0 +1,181 @@
+"""Results files: iterations.parquet, trajectory.parquet, policy.npz and the plots, against the solver's result."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import sys
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from driver import artifacts
+from driver.cli import main
+from roilqr_dist.backend import SerialBackend
+from roilqr_dist.config import resolve
+from roilqr_dist.policy import FeedbackPolicy
+from roilqr_dist.solver import PHASES, solve
+
+
+def _solve(problem_name: str, **overrides):
+    run_config = resolve(problem_name, overrides)
+    problem = run_config.build_problem()
+    result = solve(problem, run_config.solver, SerialBackend(problem))
+    return run_config, problem, result
+
+
+@pytest.fixture(scope="module")
+def burgers_run(tmp_path_factory):
+    run_config, problem, result = _solve("burgers", max_iter=3)
+    out = tmp_path_factory.mktemp("burgers")
+    written = artifacts.write_all(out, run_config, problem, result)
+    return out, run_config, problem, result, written
+
+
+def test_iterations_parquet_matches_records(burgers_run):
+    out, run_config, _, result, _ = burgers_run
+    table = pq.read_table(out / "iterations.parquet")
+    meta = {k.decode(): v.decode() for k, v in table.schema.metadata.items()}
+    assert meta["format"] == "roilqr-iterations/1"
+    assert meta["problem"] == "burgers"
+    assert json.loads(meta["initial_cost"]) == result.initial_cost
+    expected = ["iteration", "cost", "relative_decrease", "modes", "energy_captured", "pairs", "step", "mu", "workers"]
+    expected += [f"seconds_{p}" for p in PHASES]
+    assert table.column_names == expected
+    assert table.schema.field("iteration").type == pa.int32()
+    assert table.schema.field("cost").type == pa.float64()
+    assert table.num_rows == len(result.records) == 3
+    for name in expected[:9]:
+        assert table.column(name).to_pylist() == [getattr(r, name) for r in result.records], name
+    for phase in PHASES:
+        assert table.column(f"seconds_{phase}").to_pylist() == [r.seconds[phase] for r in result.records]
+
+
+def test_trajectory_parquet_matches_states(burgers_run):
+    out, _, problem, result, _ = burgers_run
+    table = pq.read_table(out / "trajectory.parquet")
+    meta = {k.decode(): v.decode() for k, v in table.schema.metadata.items()}
+    assert meta["format"] == "roilqr-trajectory/1"
+    assert json.loads(meta["control_names"]) == ["U1", "U2"]
+    assert json.loads(meta["grid"]) == pytest.approx(problem.grid.tolist())
+    horizon, n_x = problem.horizon, problem.n_x
+    assert table.schema.field("x").type == pa.list_(pa.float64(), n_x)
+    assert table.schema.field("u").type == pa.list_(pa.float64(), 2)
+    assert table.column("t").to_pylist() == list(range(horizon + 1))
+    x = np.array(table.column("x").to_pylist())
+    np.testing.assert_array_equal(x, result.states)
+    u = table.column("u").to_pylist()
+    assert u[-1] is None
+    np.testing.assert_array_equal(np.array(u[:-1]), result.controls)
+    assert table.column("cost_t").to_numpy().sum() == pytest.approx(result.final_cost, rel=1e-12)
+
+
+def test_policy_npz_loads_without_pickle_and_reproduces_the_nominal(burgers_run):
+    out, _, problem, result, _ = burgers_run
+    with np.load(out / "policy.npz", allow_pickle=False) as data:
+        arrays = {key: data[key] for key in data.files}
+    assert all(a.dtype != object for a in arrays.values())
+    assert str(arrays["format"]) == "roilqr-policy/1" and str(arrays["problem"]) == "burgers"
+    assert not bool(arrays["identity"]) and bool(arrays["feedback"])
+    np.testing.assert_array_equal(arrays["K"], result.gains.K)
+    np.testing.assert_array_equal(arrays["k"], result.gains.k)
+    np.testing.assert_array_equal(arrays["Phi"], result.modes)
+    np.testing.assert_array_equal(arrays["u_bar"], result.controls)
+    np.testing.assert_array_equal(arrays["x_bar"], result.states)
+    assert arrays["K"].shape == (problem.horizon, 2, result.modes.shape[1])
+
+    policy = FeedbackPolicy.load(out / "policy.npz")
+    for t in (0, 7, problem.horizon - 1):
+        np.testing.assert_array_equal(policy.control(t, result.states[t]), result.controls[t])
+    run = policy.rollout(problem, 0.0, 3, seed=0)
+    for e in range(3):
+        np.testing.assert_array_equal(run.states[e], result.states)
+        np.testing.assert_array_equal(run.controls[e], result.controls)
+    assert run.costs == pytest.approx([result.final_cost] * 3, rel=1e-12)
+
+
+def test_policy_control_is_ubar_plus_K_Phi_T_dx(burgers_run):
+    out, _, _, result, _ = burgers_run
+    policy = FeedbackPolicy.load(out / "policy.npz")
+    rng = np.random.default_rng(1)
+    t = 5
+    x = result.states[t] + 0.01 * rng.standard_normal((4, result.states.shape[1]))
+    expected = result.controls[t] + (x - result.states[t]) @ result.modes @ result.gains.K[t].T
+    np.testing.assert_allclose(policy.control(t, x), expected, rtol=1e-12, atol=1e-12)
+    # a row's control does not depend on the batch it is in
+    np.testing.assert_array_equal(policy.control(t, x)[2], policy.control(t, x[2:3])[0])
+
+
+def test_plots_and_replot_from_files_alone(burgers_run, capsys):
+    out, *_, written = burgers_run
+    names = {"convergence.png", "state.png", "modes.png", "controls.png"}
+    assert names <= {p.name for p in written.values()}
+    for name in names:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        (out / name).unlink()
+    assert main(["plot", str(out)]) == 0
+    assert all((out / name).stat().st_size > 10_000 for name in names)
+    assert "4 plots" in capsys.readouterr().out
+
+
+def test_cli_run_2d_problem_writes_everything(tmp_path):
+    out = tmp_path / "ac"
+    code = main(["run", "allen_cahn", "--set", "N=16", "--set", "max_iter=3", "--backend", "serial", "--quiet", "--output", str(out)])
+    assert code == 0
+    for name in ("summary.json", "iterations.parquet", "trajectory.parquet", "policy.npz", "convergence.png", "state.png", "modes.png", "controls.png"):
+        assert (out / name).exists(), name
+    meta = pq.read_schema(out / "trajectory.parquet").metadata
+    assert json.loads(meta[b"grid_shape"]) == [16, 16]
+    assert json.loads(meta[b"control_names"]) == ["T_A", "h_A", "T_B", "h_B"]
+    files = artifacts.load(out)
+    summary = json.loads((out / "summary.json").read_text())
+    assert files.iterations["cost"].tolist() == [r["cost"] for r in summary["records"]]
+    assert summary["n_x"] == 256 and summary["n_u"] == 4 and summary["horizon"] == 10
+
+
+def test_identity_basis_stores_a_flag_not_an_eye_matrix(tmp_path, caplog):
+    run_config, problem, result = _solve("burgers", basis="identity", max_iter=2, n_nodes=20)
+    with caplog.at_level(logging.INFO, logger="driver.plots"):
+        written = artifacts.write_all(tmp_path, run_config, problem, result)
+    with np.load(tmp_path / "policy.npz", allow_pickle=False) as data:
+        assert bool(data["identity"]) and "Phi" not in data.files
+        assert data["K"].shape == (problem.horizon, 2, problem.n_x)
+    assert "modes" not in written and not (tmp_path / "modes.png").exists()
+    assert "identity basis" in caplog.text
+    policy = FeedbackPolicy.load(tmp_path / "policy.npz")
+    np.testing.assert_array_equal(policy.rollout(problem, 0.0, 1).states[0], result.states)
+
+
+def test_gains_are_paired_with_their_own_basis(tmp_path):
+    """A run ending on 'no admissible step' built one more basis after its last accepted gains: the policy must use the gains' basis."""
+    run_config, problem, result = _solve("burgers", max_iter=60, n_nodes=20, tol=0.0)
+    assert result.stop_reason == "no admissible step"
+    assert result.gain_modes is not None and result.gains.K.shape[2] == result.gain_modes.shape[1]
+    artifacts.write_all(tmp_path, run_config, problem, result)
+    with np.load(tmp_path / "policy.npz", allow_pickle=False) as data:
+        assert bool(data["feedback"])
+        np.testing.assert_array_equal(data["K"], result.gains.K)
+        np.testing.assert_array_equal(data["Phi"], result.gain_modes)
+
+
+def test_no_matplotlib_is_one_note(tmp_path, monkeypatch, caplog):
+    run_config, problem, result = _solve("burgers", max_iter=1, n_nodes=20)
+    import driver
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # `import matplotlib` now raises ImportError
+    monkeypatch.delitem(sys.modules, "driver.plots", raising=False)
+    monkeypatch.delattr(driver, "plots", raising=False)
+    with caplog.at_level(logging.WARNING):
+        written = artifacts.write_all(tmp_path, run_config, problem, result)
+    assert set(written) == {"iterations", "trajectory", "policy"}
+    notes = [r for r in caplog.records if "matplotlib" in r.getMessage()]
+    assert len(notes) == 1 and "\n" not in notes[0].getMessage()
+
+
+def test_plot_of_a_non_results_dir_is_one_line(tmp_path, capsys):
+    assert main(["plot", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "iterations.parquet" in err

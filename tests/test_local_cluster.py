@@ -1,0 +1,333 @@
+"""deploy/local-cluster.sh against a real Ray head node on this machine.
+
+One head (1 CPU, non-default ports, a private state dir) serves the whole
+module; the fixture stops it however the tests end.  Everything that talks to
+the cluster runs in a subprocess with a clean environment, as a user would,
+so nothing here touches this process's Ray state (or conftest's cluster).
+The tests run in file order: the last one stops the head and checks that
+every process it recorded is gone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "deploy" / "local-cluster.sh"
+BIN = Path(sys.executable).parent  # the environment's `ray`, `python`, `roilqr`
+
+
+def _free_ports(n: int) -> list[int]:
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket()
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def _clean_env(home: Path) -> dict[str, str]:
+    """This process's environment without any Ray settings, HOME in a temp dir (no ~/.ray/auth_token)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("RAY_", "ROILQR_"))}
+    env["HOME"] = str(home)
+    env["PATH"] = f"{BIN}{os.pathsep}{env.get('PATH', '')}"
+    env["RAY_USAGE_STATS_ENABLED"] = "0"
+    return env
+
+
+def _proc_start(pid: int) -> str | None:
+    """Start time of a live (non-zombie) process, None if it is gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat.rsplit(")", 1)[1].split()
+    return None if fields[0] in ("Z", "X") else fields[19]
+
+
+class Head:
+    def __init__(self, base: Path):
+        self.base = base
+        self.state = base / "state"
+        self.home = base / "home"
+        self.home.mkdir()
+        self.port, self.dashboard_port, self.client_port, self.agent_port = _free_ports(4)
+        self.dashboard = f"http://127.0.0.1:{self.dashboard_port}"
+        self.env = _clean_env(self.home)
+        self.env.update(
+            ROILQR_CLUSTER_DIR=str(self.state),
+            ROILQR_RAY=str(BIN / "ray"),
+            ROILQR_RAY_PORT=str(self.port),
+            ROILQR_DASHBOARD_PORT=str(self.dashboard_port),
+            ROILQR_CLIENT_SERVER_PORT=str(self.client_port),
+            ROILQR_AGENT_PORT=str(self.agent_port),
+            ROILQR_STOP_GRACE="10",
+            ROILQR_START_TIMEOUT="60",
+        )
+
+    def script(self, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            ["bash", str(SCRIPT), *args], env=self.env, cwd=self.base, capture_output=True, text=True, timeout=timeout
+        )
+
+    def client_env(self) -> dict[str, str]:
+        """The client environment exactly as `local-cluster.sh env` prints it."""
+        out = self.script("env")
+        assert out.returncode == 0, out.stderr
+        env = _clean_env(self.home)
+        for line in out.stdout.splitlines():
+            if line.startswith("export "):
+                key, _, value = line[len("export "):].partition("=")
+                env[key] = value
+        return env
+
+    def recorded_pids(self) -> list[tuple[int, str]]:
+        rows = (self.state / "head.pids").read_text().split("\n")
+        return [(int(r.split()[0]), r.split()[1]) for r in rows if r.strip()]
+
+
+@pytest.fixture(scope="module")
+def head():
+    base = Path(tempfile.mkdtemp(prefix="rqlc-", dir="/tmp"))  # short: Ray's unix socket paths < 107 chars
+    h = Head(base)
+    try:
+        started = h.script("start", "--num-cpus", "1", "--object-store-memory", str(100 * 1024 * 1024), timeout=90)
+        assert started.returncode == 0, f"start failed:\n{started.stdout}\n{started.stderr}"
+        h.start_output = started.stdout + started.stderr
+        h.pids = h.recorded_pids()
+        yield h
+    finally:
+        stopped = h.script("stop", timeout=60)
+        # Belt and braces: whatever the script left, by recorded PID (checked against its start time).
+        for pid, start in getattr(h, "pids", []):
+            if _proc_start(pid) == start:
+                os.kill(pid, signal.SIGKILL)
+        shutil.rmtree(base, ignore_errors=True)
+        assert stopped.returncode == 0, stopped.stderr
+
+
+def test_status_says_up(head):
+    out = head.script("status")
+    assert out.returncode == 0, out.stdout + out.stderr
+    text = out.stdout
+    assert "up" in text.splitlines()[0]
+    assert f"127.0.0.1:{head.port}" in text
+    assert head.dashboard in text
+    token_file = head.state / "auth_token"
+    assert str(token_file) in text
+    assert "HTTP 200" in text  # the Jobs API answered with the token
+    # The token is private to its owner and never printed.
+    assert token_file.stat().st_mode & 0o077 == 0
+    token = token_file.read_text().strip()
+    assert len(token) == 64
+    assert token not in text and token not in head.start_output
+    # start prints the exports a client needs.
+    for name in ("RAY_ADDRESS=127.0.0.1:", "RAY_AUTH_MODE=token", f"RAY_AUTH_TOKEN_PATH={token_file}"):
+        assert name in head.start_output
+    # The recorded processes are the head's: ray start itself, the GCS and the raylet among them.
+    assert len(head.pids) >= 3
+    comms = {Path(f"/proc/{pid}/comm").read_text().strip() for pid, _ in head.pids if _proc_start(pid)}
+    assert {"gcs_server", "raylet"} <= comms
+
+
+CLIENT = textwrap.dedent(
+    """
+    import json, sys, time
+    from ray.job_submission import JobSubmissionClient, JobStatus
+    t0 = time.monotonic()
+    try:
+        client = JobSubmissionClient(sys.argv[1])
+        jobs = client.list_jobs()
+    except Exception as exc:
+        print(json.dumps({"error": type(exc).__name__, "message": str(exc)[:500], "seconds": time.monotonic() - t0}))
+        sys.exit(0)
+    result = {"jobs": len(jobs), "seconds": time.monotonic() - t0}
+    if len(sys.argv) > 2:  # and run a driver on the cluster
+        job = client.submit_job(entrypoint=sys.argv[2])
+        deadline = time.monotonic() + 40
+        while client.get_job_status(job) not in {JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.STOPPED}:
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        result.update(status=str(client.get_job_status(job).value), logs=client.get_job_logs(job))
+    print(json.dumps(result))
+    """
+)
+
+
+def _client(env: dict[str, str], *args: str, timeout: float = 60) -> dict:
+    out = subprocess.run(
+        [sys.executable, "-c", CLIENT, *args], env=env, capture_output=True, text=True, timeout=timeout
+    )
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_jobs_api_with_the_token_and_a_job_runs(head):
+    env = head.client_env()
+    assert env["RAY_AUTH_MODE"] == "token"
+    assert Path(env["RAY_AUTH_TOKEN_PATH"]) == head.state / "auth_token"
+    # A driver submitted as a job joins the head (over loopback, with the token) and sees its CPU.
+    probe = "python -c \"import ray; ray.init(); print('CPUS', ray.cluster_resources().get('CPU'))\""
+    result = _client(env, head.dashboard, probe)
+    assert "error" not in result, result
+    assert result["jobs"] >= 0
+    assert result["status"] == "SUCCEEDED", result
+    assert "CPUS 1.0" in result["logs"]
+
+
+def _roilqr(env: dict[str, str], *args: str, timeout: float = 180) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / "roilqr"), *args], env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def test_submit_burgers_job_end_to_end(head, tmp_path):
+    """`roilqr submit --wait` runs burgers on the head (token auth on), then status/logs; summary.json comes back."""
+    env = head.client_env()
+    out_dir = tmp_path / "job-run"
+    done = _roilqr(env, "submit", "burgers", "--address", head.dashboard, "--wait", "--output", str(out_dir))
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    job_id = done.stdout.splitlines()[0].strip()
+    assert job_id and " " not in job_id
+    assert "SUCCEEDED" in done.stderr
+    summary = json.loads((out_dir / "summary.json").read_text())
+    assert summary["problem"] == "burgers"
+    assert summary["run"]["backend"] == "ray" and summary["run"]["address"] == "auto"
+    assert summary["final_cost"] < summary["initial_cost"]
+    assert summary["stop_reason"] == "converged"
+    status = _roilqr(env, "status", job_id, "--address", head.dashboard, timeout=60)
+    assert status.returncode == 0 and "SUCCEEDED" in status.stdout, status.stdout + status.stderr
+    logs = _roilqr(env, "logs", job_id, "--address", head.dashboard, timeout=60)
+    assert logs.returncode == 0 and "converged" in logs.stdout, logs.stdout[-2000:] + logs.stderr
+
+
+def test_submit_with_a_wrong_token_is_one_clear_line(head):
+    env = dict(head.client_env(), RAY_AUTH_TOKEN="0" * 64)
+    t0 = time.monotonic()
+    out = _roilqr(env, "submit", "burgers", "--address", head.dashboard, timeout=60)
+    assert out.returncode == 1
+    assert time.monotonic() - t0 < 30
+    err = out.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("roilqr: error: authentication") and "token" in err[0].lower(), out.stderr
+
+
+def test_submit_to_a_closed_port_is_one_clear_line(head):
+    env = head.client_env()
+    (port,) = _free_ports(1)
+    out = _roilqr(env, "status", "raysubmit_x", "--address", f"http://127.0.0.1:{port}", timeout=60)
+    assert out.returncode == 1
+    assert out.stderr.strip().startswith("roilqr: error: cannot reach the Ray dashboard"), out.stderr
+
+
+def _session(sid: int) -> list[int]:
+    """Live processes of session sid: the head and everything it started since (workers included)."""
+    members = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if fields[3] == str(sid) and fields[0] not in ("Z", "X"):
+                members.append(int(entry.name))
+    return members
+
+
+def test_servers_listen_on_loopback_only(head):
+    """After a job ran, so the workers' servers are checked too."""
+    leader = int((head.state / "head.pid").read_text().split()[0])
+    inodes = set()
+    for pid in _session(leader):
+        try:
+            fds = os.listdir(f"/proc/{pid}/fd")
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                target = os.readlink(f"/proc/{pid}/fd/{fd}")
+            except OSError:
+                continue
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
+    listening = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for row in Path(table).read_text().splitlines()[1:]:
+            cols = row.split()
+            if cols[3] == "0A" and cols[9] in inodes:  # LISTEN, one of ours
+                listening.append(cols[1].split(":")[0])
+    assert listening, "the head listens on no TCP port?"
+    loopback_v6 = {"00000000000000000000000001000000"}  # ::1
+
+    def is_loopback(hex_addr: str) -> bool:
+        if len(hex_addr) == 8:  # IPv4, little-endian: 127.x.x.x ends in 7F
+            return hex_addr.endswith("7F")
+        return hex_addr in loopback_v6 or (hex_addr.startswith("0000000000000000FFFF0000") and hex_addr.endswith("7F"))
+
+    assert all(is_loopback(a) for a in listening), f"non-loopback listeners: {listening}"
+
+
+def test_wrong_or_missing_token_is_refused_quickly(head):
+    # RAY_AUTH_TOKEN wins over RAY_AUTH_TOKEN_PATH, so the right file stays in place.
+    env = head.client_env()
+    wrong = dict(env, RAY_AUTH_TOKEN="0" * 64)
+    t0 = time.monotonic()
+    result = _client(wrong, head.dashboard, timeout=30)
+    assert result.get("error") == "AuthenticationError", result
+    assert "invalid" in result["message"].lower()
+    assert time.monotonic() - t0 < 20
+
+    # The raw HTTP API: 401 without a token, 403 with a wrong one, 200 with the right one.
+    def get(headers: dict[str, str]) -> int:
+        request = urllib.request.Request(f"{head.dashboard}/api/jobs/", headers=headers)
+        try:
+            return urllib.request.urlopen(request, timeout=10).status
+        except urllib.error.HTTPError as exc:
+            return exc.code
+
+    token = (head.state / "auth_token").read_text().strip()
+    assert get({}) == 401
+    assert get({"Authorization": "Bearer " + "0" * 64}) == 403
+    assert get({"Authorization": f"Bearer {token}"}) == 200
+
+
+def test_start_again_is_a_no_op(head):
+    out = head.script("start")
+    assert out.returncode == 0, out.stderr
+    assert "already up" in out.stdout
+    leader = int((head.state / "head.pid").read_text().split()[0])
+    assert leader in {pid for pid, _ in head.pids}
+
+
+def test_stop_terminates_every_recorded_process(head):
+    pids = head.recorded_pids()
+    leader, leader_start = (head.state / "head.pid").read_text().split()
+    assert _proc_start(int(leader)) == leader_start, "the head died before stop"
+    out = head.script("stop", timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "stopped" in out.stdout
+    deadline = time.monotonic() + 10  # zombies get reaped by init; they are dead already
+    while time.monotonic() < deadline and any(_proc_start(pid) == start for pid, start in pids):
+        time.sleep(0.2)
+    left = [pid for pid, start in pids if _proc_start(pid) == start]
+    assert not left, f"still running after stop: {left}"
+    status = head.script("status")
+    assert status.returncode == 3, status.stdout
+    assert "down" in status.stdout
+    assert head.script("stop").returncode == 0  # idempotent
