@@ -142,6 +142,12 @@ def make_backend(args: argparse.Namespace, run_config: RunConfig, problem):
     from workers.pool import WorkerPool
 
     shutdown = connect(args.address, args.num_cpus)
+    if args.address and args.max_workers:
+        # Ask the cluster autoscaler for the CPUs the pool may grow into; the
+        # pool picks up new nodes at the start of each iteration.
+        from ray.autoscaler.sdk import request_resources
+
+        request_resources(num_cpus=args.max_workers)
     try:
         pool = WorkerPool(run_config.to_dict(), num_workers=args.workers, max_workers=args.max_workers)
     except BaseException:
