@@ -32,6 +32,16 @@ def atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def read_json(path: Path, missing: str, prefix: str = "") -> dict[str, Any]:
+    """Parse a JSON file, turning a missing or corrupt file into a one-line ConfigError."""
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{prefix}{missing}") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{prefix}{path} is not valid JSON ({exc})") from None
+
+
 def save(out_dir: Path, run_config: RunConfig, state: LoopState, meta: dict[str, Any] | None = None) -> Path:
     payload = {
         "format": FORMAT,
@@ -52,12 +62,7 @@ def save(out_dir: Path, run_config: RunConfig, state: LoopState, meta: dict[str,
 
 def load(out_dir: Path) -> tuple[RunConfig, LoopState, dict[str, Any]]:
     path = Path(out_dir) / CHECKPOINT
-    try:
-        payload = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"--resume: no {CHECKPOINT} in {str(out_dir)!r}") from None
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"--resume: {path} is not valid JSON ({exc})") from None
+    payload = read_json(path, f"no {CHECKPOINT} in {str(out_dir)!r}", "--resume: ")
     if payload.get("format") != FORMAT:
         raise ConfigError(f"--resume: {path} has format {payload.get('format')!r}, expected {FORMAT}")
     run_config = from_dict(payload["config"])

@@ -15,7 +15,6 @@ of both and the median per-episode ratio closed / open.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from roilqr_dist.errors import ConfigError, RoilqrError
 from roilqr_dist.policy import FeedbackPolicy, evaluate_chunk, evaluate_episodes
 
 from .artifacts import POLICY_FILE, _metadata, write_parquet
+from .checkpoint import read_json
 
 EVALUATION_FORMAT = "roilqr-evaluation/1"
 EVALUATION_FILE = "evaluation.parquet"
@@ -38,12 +38,7 @@ def load_run(directory: Path) -> tuple[RunConfig, dict[str, Any], FeedbackPolicy
     if not directory.is_dir():
         raise ConfigError(f"no results directory {str(directory)!r}")
     summary_path = directory / "summary.json"
-    try:
-        summary = json.loads(summary_path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{directory} has no summary.json (is it a results directory of `roilqr run`?)") from None
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{summary_path} is not valid JSON ({exc})") from None
+    summary = read_json(summary_path, f"{directory} has no summary.json (is it a results directory of `roilqr run`?)")
     if "config" not in summary:
         raise ConfigError(f"{summary_path} has no 'config'")
     run_config = from_dict(summary["config"])
