@@ -14,6 +14,9 @@ import numpy as np
 from .. import validation as v
 from .base import Problem, QuadraticCost
 
+# Entries of one block of rows (see Burgers.step): 16 Ki doubles, ~0.5 MB of buffers.
+BLOCK_ENTRIES = 1 << 14
+
 
 @dataclass(frozen=True)
 class BurgersConfig:
@@ -62,25 +65,57 @@ class Burgers(Problem):
         return self.dx * self.dx / (2.0 * self.config.nu)
 
     def step(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
-        b, n = states.shape
-        padded = np.empty((b, n + 2))
-        padded[:, 0] = controls[:, 0]
-        padded[:, -1] = controls[:, 1]
-        u = padded[:, 1:-1]
-        u[:] = states
-        square = np.empty_like(padded)
-        update = np.empty((b, n))
-        scratch = np.empty((b, n))
+        """K explicit-Euler substeps of each row, in blocks of rows that stay in cache.
+
+        Layout: a block of m rows is one contiguous [m, n + 2] array with the
+        boundary values in columns 0 and n + 1.  Flattened, the stencil terms
+        of entry k are k - 1 and k + 1 for every k in 1 .. m (n + 2) - 2, so each
+        operation is one contiguous numpy call over the whole block (numpy pays
+        ~0.3-0.5 us per row of a 2-D strided view).  The entries computed at
+        boundary columns mix neighbouring rows and are junk; the boundary
+        values are written back after every substep, before anything reads
+        them.  Per interior cell the arithmetic is the original, in its order.
+        """
+        states = np.asarray(states, dtype=float)
+        controls = np.asarray(controls, dtype=float)
+        rows, n = states.shape
+        width = n + 2
+        out = np.empty((rows, n))
+        block = max(1, min(rows, BLOCK_ENTRIES // width))
+        buffers = [np.empty(block * width) for _ in range(2)] + [np.empty(block * width - 2) for _ in range(2)]
+        for start in range(0, rows, block):
+            stop = min(start + block, rows)
+            m = stop - start
+            padded, square, update, scratch = (buf[: buf.shape[0] - (block - m) * width] for buf in buffers)
+            grid = padded.reshape(m, width)
+            grid[:, 1:-1] = states[start:stop]
+            self._substeps(padded, grid[:, :: n + 1], controls[start:stop], square, update, scratch)
+            out[start:stop] = grid[:, 1:-1]
+        return out
+
+    def _substeps(self, padded, boundary, controls, square, update, scratch) -> None:
+        """K substeps on the flat block ``padded``; ``boundary`` is its view of columns 0 and n + 1.
+
+        Numpy calls take their output positionally and constants as 0-d
+        arrays: with ~100 cells per row the call overhead is most of the cost.
+        """
+        add, sub, mul = np.add, np.subtract, np.multiply
+        prev, here, nxt = padded[:-2], padded[1:-1], padded[2:]
+        sq_prev, sq_next = square[:-2], square[2:]
+        adv, dif = np.array(self._adv), np.array(self._dif)
+        boundary[...] = controls  # U1, U2
+        joins = boundary.shape[0] > 1  # a single row has no row joins, so no junk lands on its boundary
         for _ in range(self.config.K):
-            np.multiply(padded, padded, out=square)
+            mul(padded, padded, square)
             # -dt (u_{i+1}^2 - u_{i-1}^2) / (4 dx)
-            np.subtract(square[:, :-2], square[:, 2:], out=update)
-            update *= self._adv
+            sub(sq_prev, sq_next, update)
+            mul(update, adv, update)
             # + dt nu (u_{i+1} - 2 u_i + u_{i-1}) / dx^2
-            np.add(padded[:, 2:], padded[:, :-2], out=scratch)
-            scratch -= u
-            scratch -= u
-            scratch *= self._dif
-            update += scratch
-            u += update
-        return u.copy()
+            add(nxt, prev, scratch)
+            sub(scratch, here, scratch)
+            sub(scratch, here, scratch)
+            mul(scratch, dif, scratch)
+            add(update, scratch, update)
+            add(here, update, here)
+            if joins:
+                boundary[...] = controls  # the junk of the row joins landed on U1, U2: write them back

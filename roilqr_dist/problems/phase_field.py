@@ -39,26 +39,36 @@ def goal_width(kind: str, n: int, bands_divisor: int) -> int:
     return n // divisor
 
 
-def periodic_laplacian(field_: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """5-point Laplacian of ``field_`` [B, N, N] with periodic wrap, written into ``out``.
-
-    The sum order (-4 phi, i-1, i+1, j-1, j+1) is the same for every cell, so a
-    batch row gives bit-identical results whatever batch it travels in.
-    """
-    np.multiply(field_, -4.0, out=out)
-    out[:, 1:, :] += field_[:, :-1, :]
-    out[:, :1, :] += field_[:, -1:, :]
-    out[:, :-1, :] += field_[:, 1:, :]
-    out[:, -1:, :] += field_[:, :1, :]
-    out[:, :, 1:] += field_[:, :, :-1]
-    out[:, :, :1] += field_[:, :, -1:]
-    out[:, :, :-1] += field_[:, :, 1:]
-    out[:, :, -1:] += field_[:, :, :1]
-    return out
+# Entries of one block of batch rows.  The kernels run all K substeps of a
+# block before moving to the next, so that its buffers (about six padded grids
+# per row, ~0.8 MB) stay in the L2 cache instead of streaming the whole batch
+# from memory K times.  Rows never interact, so blocking changes no result.
+BLOCK_ENTRIES = 1 << 14
 
 
 class PhaseField(Problem):
-    """Shared grid, regions, controls and chemical potential of both models."""
+    """Shared grid, regions, controls and chemical potential of both models.
+
+    Kernel layout (see :class:`_Block`): each row of a block lives in a padded
+    grid [N + 2, N + 2] whose ghost rows, columns and corners hold periodic
+    copies; the block's grids lie one after the other in one flat array, and
+    every operation of a substep is one numpy call over one contiguous run of
+    it, each stencil term (i-1, i+1, j-1, j+1) a slice at offset -W, +W, -1,
+    +1 (W = N + 2).  (Numpy pays ~0.3-0.5 us per row of a 2-D strided view, so
+    flat runs are several times faster for small grids.)  Values computed at
+    ghost cells are junk, may mix neighbouring grids of the block, and are
+    overwritten by the next ghost fill: an interior cell reads only interior
+    cells and freshly filled ghosts of its own grid.
+
+    Arithmetic: every interior cell sees exactly the floating-point operations
+    of mu = ((4 phi^2 + 2T) phi + h) - gamma lap(phi), lap summed as
+    (-4 phi + phi_{i-1}) + phi_{i+1} + phi_{j-1} + phi_{j+1}, in that order.
+    The kernels carry -mu instead of mu: -4 phi (the Laplacian's first term)
+    times phi is -(4 phi^2) exactly, and negation commutes with rounding, so
+    the results are bit-identical to the plain formula while saving the
+    multiplication by 4.  All operations are elementwise (no reductions, no
+    BLAS), so a row's result does not depend on its batch.
+    """
 
     def __init__(self, config: "AllenCahnConfig | CahnHilliardConfig", goal_width: int, x0_value: float) -> None:
         self.config = config
@@ -71,25 +81,107 @@ class PhaseField(Problem):
         self.n_x, self.n_u, self.horizon = n * n, 4, config.T
         self.x0 = np.full(n * n, x0_value)
         self.cost = QuadraticCost(config.q, config.qT, config.r, 1.0)
+        padded_a = np.zeros((n + 2, n + 2), dtype=bool)  # region A in a padded grid; ghosts count as B
+        padded_a[1:-1, 1:-1] = goal > 0
+        self._padded_a = padded_a.reshape(-1)
+        self._block_rows = max(1, BLOCK_ENTRIES // ((n + 2) * (n + 2)))
+        self._gamma = np.array(config.gamma)
 
-    def _fields(self, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-cell 2T and h [B, N, N], constant over one control step."""
-        a, b = self.region_a, self.region_b
-        two_t = 2.0 * (controls[:, 0:1] * a + controls[:, 2:3] * b)
-        h = controls[:, 1:2] * a + controls[:, 3:4] * b
-        return two_t.reshape(-1, *self.grid_shape), h.reshape(-1, *self.grid_shape)
-
-    def _potential(self, phi, two_t, h, lap, out):
-        """mu = 4 phi^3 + 2 T phi + h - gamma lap(phi), written into ``out``."""
-        np.multiply(phi, phi, out=out)
-        out *= 4.0
-        out += two_t
-        out *= phi
-        out += h
-        periodic_laplacian(phi, lap)
-        lap *= self.config.gamma
-        out -= lap
+    def step(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        states = np.asarray(states, dtype=float)
+        controls = np.asarray(controls, dtype=float)
+        rows = states.shape[0]
+        n = self.config.N
+        out = np.empty((rows, n * n))
+        block = _Block(n, max(1, min(rows, self._block_rows)))
+        for start in range(0, rows, block.rows):
+            stop = min(start + block.rows, rows)
+            if stop - start < block.rows:  # the last, shorter block: views on the same buffers
+                block = block.prefix(stop - start)
+            block.load(states[start:stop])
+            self._neg_fields(controls[start:stop], block)
+            self._substeps(block)
+            block.store(out[start:stop])
         return out
+
+    def _neg_fields(self, controls: np.ndarray, block: "_Block") -> None:
+        """-2T and -h per cell of the block's span (T_A, h_A in region A, T_B, h_B elsewhere).
+
+        Bit-identical to 2 (T_A a + T_B b) and h_A a + h_B b with 0/1 masks
+        (x * 1 + y * 0 = x exactly), negated.
+        """
+        for out, col_a, col_b, scale in ((block.neg_two_t, 0, 2, -2.0), (block.neg_h, 1, 3, -1.0)):
+            full = np.where(self._padded_a, scale * controls[:, col_a : col_a + 1], scale * controls[:, col_b : col_b + 1])
+            out[...] = full.reshape(-1)[block.span]
+
+    def _neg_potential(self, block: "_Block", out: np.ndarray) -> None:
+        """-mu = -(4 phi^3 + 2 T phi + h) + gamma lap(phi) on the span, into ``out``.
+
+        Fills phi's ghost cells first.  Numpy calls take their output
+        positionally and constants as 0-d arrays: on grids of a few hundred
+        cells the call overhead is most of the cost, and this halves it.
+        """
+        add, mul = np.add, np.multiply
+        phi, lap = block.phi, block.lap
+        for dst, src in block.ghosts[0]:
+            dst[...] = src
+        mul(phi, _MINUS_FOUR, lap)
+        mul(lap, phi, out)  # -(4 phi^2), exactly
+        add(out, block.neg_two_t, out)
+        mul(out, phi, out)
+        add(out, block.neg_h, out)
+        for term in block.neighbours[0]:
+            add(lap, term, lap)
+        mul(lap, self._gamma, lap)
+        add(out, lap, out)
+
+
+_MINUS_FOUR = np.array(-4.0)
+
+
+class _Block:
+    """Buffers and views of one block of ``rows`` batch rows (see :class:`PhaseField`).
+
+    ``grids`` are phi and -mu, each a flat array of ``rows`` padded grids of
+    W^2 entries; the span is their entries W .. rows W^2 - W (all interior
+    cells of all grids, and the ghosts between them), and the work arrays
+    (Laplacian, -2T, -h) have the span's length.  ``neighbours[g]`` are the
+    four stencil terms of grid g over the span and ``ghosts[g]`` the
+    (destination, source) views of its periodic ghost fill.
+    """
+
+    def __init__(self, n: int, rows: int, _buffers: tuple | None = None) -> None:
+        width = n + 2
+        length, span = rows * width * width, rows * width * width - 2 * width
+        self.n, self.rows = n, rows
+        self.span = slice(width, width + span)
+        if _buffers is None:  # every entry is written (loaded, computed or ghost-filled) before it is read
+            _buffers = tuple(np.empty(length) for _ in range(2)), tuple(np.empty(span) for _ in range(3))
+        self._buffers = _buffers
+        self.grids = tuple(buf[:length] for buf in _buffers[0])
+        self.lap, self.neg_two_t, self.neg_h = (buf[:span] for buf in _buffers[1])
+        self.phi, self.neg_mu = (g[self.span] for g in self.grids)
+        self.cells = self.grids[0].reshape(rows, width, width)
+        self.neighbours = [tuple(g[o : o + span] for o in (0, 2 * width, width - 1, width + 1)) for g in self.grids]
+        self.ghosts = []
+        for g in self.grids:
+            grid = g.reshape(rows, width, width)
+            self.ghosts.append(
+                (  # columns first (interior rows), then whole rows, so the corners get their periodic copies too
+                    (grid[:, 1:-1, 0], grid[:, 1:-1, n]),
+                    (grid[:, 1:-1, n + 1], grid[:, 1:-1, 1]),
+                    (grid[:, :: n + 1, :], grid[:, n : 0 : -(n - 1), :]),  # rows 0, N+1 <- N, 1
+                )
+            )
+
+    def prefix(self, rows: int) -> "_Block":
+        return _Block(self.n, rows, self._buffers)
+
+    def load(self, states: np.ndarray) -> None:
+        self.cells[:, 1:-1, 1:-1] = states.reshape(self.rows, self.n, self.n)
+
+    def store(self, out: np.ndarray) -> None:
+        out.reshape(self.rows, self.n, self.n)[...] = self.cells[:, 1:-1, 1:-1]
 
 
 @dataclass(frozen=True)
@@ -135,16 +227,15 @@ class AllenCahn(PhaseField):
     def stability_limit(self) -> float:
         return 1.0 / (4.0 * self.config.M * self.config.gamma)
 
-    def step(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
-        two_t, h = self._fields(controls)
-        phi = states.reshape(-1, *self.grid_shape).copy()
-        mu, lap = np.empty_like(phi), np.empty_like(phi)
-        rate = -self.config.M * self.config.dt
+    def _substeps(self, block: _Block) -> None:
+        """K substeps phi += -M dt mu, written as phi += (M dt) (-mu)."""
+        add, mul = np.add, np.multiply
+        phi, neg_mu = block.phi, block.neg_mu
+        rate = np.array(self.config.M * self.config.dt)
         for _ in range(self.config.K):
-            self._potential(phi, two_t, h, lap, mu)
-            mu *= rate
-            phi += mu
-        return phi.reshape(states.shape)
+            self._neg_potential(block, neg_mu)
+            mul(neg_mu, rate, neg_mu)
+            add(phi, neg_mu, phi)
 
 
 @dataclass(frozen=True)
@@ -190,14 +281,17 @@ class CahnHilliard(PhaseField):
     def stability_limit(self) -> float:
         return 1.0 / (32.0 * self.config.M * self.config.gamma)
 
-    def step(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
-        two_t, h = self._fields(controls)
-        phi = states.reshape(-1, *self.grid_shape).copy()
-        mu, lap, lap_mu = np.empty_like(phi), np.empty_like(phi), np.empty_like(phi)
-        rate = self.config.M * self.config.dt
+    def _substeps(self, block: _Block) -> None:
+        """K substeps phi += M dt lap(mu), written as phi += (-M dt) lap(-mu)."""
+        add, mul = np.add, np.multiply
+        phi, lap, neg_mu = block.phi, block.lap, block.neg_mu
+        rate = np.array(-(self.config.M * self.config.dt))
         for _ in range(self.config.K):
-            self._potential(phi, two_t, h, lap, mu)
-            periodic_laplacian(mu, lap_mu)
-            lap_mu *= rate
-            phi += lap_mu
-        return phi.reshape(states.shape)
+            self._neg_potential(block, neg_mu)
+            for dst, src in block.ghosts[1]:
+                dst[...] = src
+            mul(neg_mu, _MINUS_FOUR, lap)  # lap(-mu) = -lap(mu), exactly
+            for term in block.neighbours[1]:
+                add(lap, term, lap)
+            mul(lap, rate, lap)
+            add(phi, lap, phi)
