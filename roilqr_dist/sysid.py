@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pyarrow as pa
+from scipy.linalg import lstsq
 
 from .errors import RoilqrError
 
@@ -53,6 +54,8 @@ def identify(batch: pa.RecordBatch | pa.Table, horizon: int) -> tuple[np.ndarray
         y = data["d_alpha_next"][rows]  # [N, p]
         # lstsq solves min |x W - y| with W = [A | B]^T; it equals Y X^T (X X^T)^{-1}
         # without forming the normal equations (their conditioning is squared).
-        w, *_ = np.linalg.lstsq(x, y, rcond=None)
+        # gelsy (pivoted QR) is ~10x faster than the SVD driver at full order
+        # (2504 x 2504 for Allen-Cahn 50 x 50) and as accurate for full-rank X.
+        w = lstsq(x, y, lapack_driver="gelsy", check_finite=False)[0]
         a[t], b[t] = w[:p].T, w[p:].T
     return a, b

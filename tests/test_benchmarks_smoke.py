@@ -1,0 +1,127 @@
+"""The benchmark scripts still run (each at a tiny size, --smoke), and the kernels still match their originals.
+
+Each script runs in a subprocess of this interpreter with --out in a temporary
+directory; the tests check the exit status and the shape of the JSON it wrote,
+not timings.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from roilqr_dist.config import resolve
+
+ROOT = Path(__file__).resolve().parent.parent
+BENCH = ROOT / "benchmarks"
+sys.path.insert(0, str(BENCH))
+
+from reference_kernels import REFERENCE  # noqa: E402
+
+
+def run_script(name: str, out: Path, *extra: str, env: dict | None = None, timeout: float = 120) -> dict:
+    proc = subprocess.run(
+        [sys.executable, str(BENCH / name), "--smoke", "--out", str(out), *extra],
+        capture_output=True, text=True, timeout=timeout, cwd=ROOT, env={**os.environ, **(env or {})},
+    )
+    assert proc.returncode == 0, f"{name} exited {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
+    stem = name.removesuffix(".py")
+    assert (out / f"{stem}.md").read_text().startswith("# ")
+    return json.loads((out / f"{stem}.json").read_text())
+
+
+def test_simulator_smoke(tmp_path):
+    data = run_script("simulator.py", tmp_path)
+    assert data["all_checks_ok"]
+    assert {r["name"] for r in data["results"]} == {"burgers", "allen_cahn", "cahn_hilliard"}
+    for r in data["results"]:
+        assert r["check"]["bit_identical_to_reference"] and r["check"]["batch_invariant"]
+        assert r["cell_updates_per_s"] > 0 and r["ratio_to_limit"] > 0 and r["speedup"] > 0
+
+
+def test_paper_table_smoke(tmp_path):
+    data = run_script("paper_table.py", tmp_path)
+    assert [r["problem"] for r in data["results"]] == ["burgers", "allen_cahn", "cahn_hilliard"]
+    for r in data["results"]:
+        ro, fo = r["roilqr"], r["ilqr"]
+        n_x, n_u = fo["problem"]["n_x"], fo["problem"]["n_u"]
+        assert fo["identification_dim_max"] == n_x + n_u
+        assert ro["identification_dim_max"] < n_x + n_u
+        assert ro["iterations"] == fo["iterations"] == 2
+        assert np.isfinite(ro["final_cost"]) and np.isfinite(fo["final_cost"])
+        assert ro["final_cost"] < ro["initial_cost"] and fo["initial_cost"] == ro["initial_cost"]  # same initial guess
+        assert r["time_ratio_fo_over_ro"] > 0 and r["cost_ratio_ro_over_fo"] > 0
+
+
+def test_paper_table_caps_full_order_and_extrapolates(tmp_path):
+    data = run_script("paper_table.py", tmp_path, "--problems", "allen_cahn", "--max-iter", "3", "--fo-max-iter", "1")
+    fo = data["results"][0]["ilqr"]
+    assert fo["truncated"] and fo["iterations"] == 1
+    assert fo["extrapolated_seconds"] >= fo["seconds"]
+    assert data["results"][0]["time_ratio_is_extrapolated"]
+    assert "extrapolated" in (tmp_path / "paper_table.md").read_text()
+
+
+def test_peer_lbfgs_smoke(tmp_path):
+    data = run_script("peer_lbfgs.py", tmp_path)
+    for r in data["results"]:
+        ro, peer = r["roilqr"], r["lbfgs"]
+        horizon, n_u = ro["problem"]["T"], ro["problem"]["n_u"]
+        # every L-BFGS-B evaluation is one batched rollout of 2 T n_u + 1 sequences of T steps
+        assert peer["one_step_simulations"] == peer["function_evaluations"] * (2 * horizon * n_u + 1) * horizon
+        assert peer["trajectories"] * horizon == peer["one_step_simulations"]
+        assert ro["perturbation_simulations"] == sum(2 * p * horizon for p in ro["pairs"])
+        assert ro["forward_and_line_search_simulations"] > 0
+
+
+def test_large_problem_smoke(tmp_path):
+    data = run_script("large_problem.py", tmp_path)
+    result = data["result"]
+    assert result["problem"]["n_x"] == 32 * 32
+    assert result["iterations"] == 2 and result["final_cost"] < result["initial_cost"]
+    assert all(m < 32 * 32 for m in result["modes"])
+
+
+def test_scaling_smoke(tmp_path):
+    pytest.importorskip("ray")
+    env = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "disabled"}  # a throwaway embedded cluster, as in conftest.py
+    data = run_script("scaling.py", tmp_path, "--max-workers", "2", env=env, timeout=180)
+    backends = [(r["backend"], r["workers"]) for r in data["results"]]
+    assert backends == [("serial", 0), ("ray", 1), ("ray", 2)]
+    assert data["all_bit_identical"]
+    for r in data["results"]:
+        assert r["seconds_per_iteration"] > 0 and r["iterations"] == 1
+
+
+@pytest.mark.parametrize(
+    "name, overrides, rows",
+    [
+        ("burgers", {"n_nodes": 30, "K": 7}, 1200),  # 1200 rows of 32 entries: two full blocks and a partial one
+        ("allen_cahn", {"N": 12, "K": 5}, 300),  # 196-entry grids: 83 rows per block
+        ("allen_cahn", {"N": 13, "K": 3, "goal": "checkerboard"}, 150),
+        ("cahn_hilliard", {"N": 10, "K": 6}, 300),
+        ("cahn_hilliard", {"N": 7, "K": 4}, 400),
+    ],
+)
+def test_kernels_bit_identical_to_original_across_blocks(name, overrides, rows):
+    """Batches spanning several cache blocks (and a partial last one) give the original kernels' numbers exactly.
+
+    Under errstate(all="raise"): the junk the kernels compute at ghost cells never
+    comes from unwritten memory nor overflows.
+    """
+    problem = resolve(name, overrides).build_problem()
+    rng = np.random.default_rng(7)
+    states = problem.x0 + 0.3 * rng.standard_normal((rows, problem.n_x))
+    controls = rng.normal(0.0, 0.7, (rows, problem.n_u))
+    with np.errstate(all="raise"):
+        got = problem.step(states, controls)
+    want = REFERENCE[name](problem, states, controls)
+    assert np.array_equal(got, want)
+    for i in (0, rows // 2, rows - 1):  # first block, a middle one, the partial last one
+        assert np.array_equal(problem.step(states[i : i + 1], controls[i : i + 1])[0], got[i])
