@@ -35,6 +35,7 @@ class RolloutWorkerImpl:
 
     def __init__(self, run_config: Mapping[str, Any]) -> None:
         self.problem = config.from_dict(run_config).build_problem()
+        self._last_candidates: tuple[np.ndarray, np.ndarray] | None = None  # applied controls, states
 
     def ping(self) -> dict:
         """Where this worker runs: ``{"pid": int, "node_id": str}`` (node_id is None outside Ray)."""
@@ -44,8 +45,19 @@ class RolloutWorkerImpl:
         return {"pid": os.getpid(), "node_id": node_id}
 
     def forward(self, controls: np.ndarray) -> np.ndarray:
-        """States [T+1, n_x] under open-loop ``controls`` [T, n_u]."""
-        return forward(self.problem, np.asarray(controls, dtype=float))
+        """States [T+1, n_x] under open-loop ``controls`` [T, n_u].
+
+        The accepted line-search candidate is usually one this worker just
+        simulated under exactly these controls; the simulators are
+        batch-invariant, so its cached states are bit-identical to a new pass.
+        """
+        controls = np.asarray(controls, dtype=float)
+        if self._last_candidates is not None:
+            applied, states = self._last_candidates
+            for i in range(applied.shape[0]):
+                if np.array_equal(applied[i], controls) and np.all(np.isfinite(states[i])):
+                    return states[i].copy()
+        return forward(self.problem, controls)
 
     def perturb(self, nominal: Nominal, spec: PerturbSpec, steps: Sequence[int]) -> pa.RecordBatch:
         """Reduced snapshots of the antithetic rollouts at the time steps ``steps``."""
@@ -53,7 +65,9 @@ class RolloutWorkerImpl:
 
     def candidates(self, nominal: Nominal, gains: Gains, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closed-loop costs [E] and applied controls [E, T, n_u] for the step sizes ``steps``."""
-        return closed_loop_candidates(self.problem, nominal, gains, np.asarray(steps, dtype=float))
+        costs, controls, states = closed_loop_candidates(self.problem, nominal, gains, np.asarray(steps, dtype=float), return_states=True)
+        self._last_candidates = (controls, states)
+        return costs, controls
 
 
 # One CPU each; Ray neither restarts the actor nor retries its calls: the pool

@@ -190,6 +190,7 @@ class WorkerPool(RolloutBackend):
         self._next_wid = 0
         self._nominal: Nominal | None = None
         self._nominal_ref: ray.ObjectRef | None = None
+        self._candidate_owners: list[tuple[np.ndarray, int]] = []  # (applied controls, worker id) of the last line search
         self._closed = False
         self.failures = 0  # worker faults seen (chunks re-run or replacements that failed)
         self.dropped = 0  # slots dropped after too many failures
@@ -219,8 +220,12 @@ class WorkerPool(RolloutBackend):
     # ------------------------------------------------------------------ RolloutBackend
 
     def forward(self, controls: np.ndarray) -> np.ndarray:
+        controls = np.asarray(controls, dtype=float)
+        # Send it to the worker that simulated these controls as a line-search
+        # candidate: it answers from its cache instead of simulating again.
+        owner = next((wid for applied, wid in self._candidate_owners if np.array_equal(applied, controls)), None)
         # ray.get hands back read-only views: give the caller its own array.
-        return np.array(self._run("forward", [(np.asarray(controls, dtype=float),)])[0])
+        return np.array(self._run("forward", [(controls,)], prefer=[owner])[0])
 
     def set_nominal(self, nominal: Nominal) -> None:
         self._reconcile()
@@ -243,9 +248,11 @@ class WorkerPool(RolloutBackend):
         ref = self._require()
         steps = np.asarray(steps, dtype=float)
         chunks = _split(steps.shape[0], len(self._workers))
-        parts = self._run("candidates", [(ref, gains, steps[c.start : c.stop]) for c in chunks])
+        ran_on: list[int] = []
+        parts = self._run("candidates", [(ref, gains, steps[c.start : c.stop]) for c in chunks], ran_on=ran_on)
         costs = np.concatenate([np.asarray(c) for c, _ in parts])
         controls = np.concatenate([np.asarray(u) for _, u in parts])
+        self._candidate_owners = [(u, wid) for (_, chunk), wid in zip(parts, ran_on) for u in np.asarray(chunk)]
         return costs, controls
 
     def workers_alive(self) -> int:
@@ -275,18 +282,26 @@ class WorkerPool(RolloutBackend):
             raise RuntimeError("set_nominal must be called before perturb or candidates")
         return self._nominal_ref
 
-    def _run(self, method: str, args: list[tuple]) -> list[Any]:
-        """Run chunk c as ``method(*args[c])`` on some worker; the results in chunk order."""
+    def _run(self, method: str, args: list[tuple], prefer: list[int | None] | None = None, ran_on: list[int] | None = None) -> list[Any]:
+        """Run chunk c as ``method(*args[c])`` on some worker; the results in chunk order.
+
+        ``prefer[c]`` names the worker id to try first for chunk c (a hint only);
+        ``ran_on``, if given, is filled with the worker id that produced each result.
+        """
         if self._closed:
             raise RuntimeError("the worker pool is closed")
         results: list[Any] = [None] * len(args)
+        owners: list[int] = [-1] * len(args)
         queue = deque(range(len(args)))
         idle = list(self._workers)
         tasks: dict[ray.ObjectRef, tuple[int, _Worker]] = {}
 
         def dispatch() -> None:
             while queue and idle:
-                w, c = idle.pop(0), queue.popleft()
+                c = queue.popleft()
+                wanted = prefer[c] if prefer and c < len(prefer) else None
+                w = next((x for x in idle if x.wid == wanted), idle[0])
+                idle.remove(w)
                 tasks[getattr(w.actor, method).remote(*args[c])] = (c, w)
 
         dispatch()
@@ -313,7 +328,7 @@ class WorkerPool(RolloutBackend):
                 c, w = tasks.pop(ref)
                 out = fetch(ref)
                 if out.ok:
-                    results[c] = out.value
+                    results[c], owners[c] = out.value, w.wid
                     idle.append(w)
                 elif isinstance(out.error, ObjectLostError) and not isinstance(out.error, RayActorError) and republish > 0:
                     # The nominal (our object) was lost, not the worker: publish it again and re-run.
@@ -334,6 +349,8 @@ class WorkerPool(RolloutBackend):
                 if w is not None:
                     idle.append(w)
             dispatch()
+        if ran_on is not None:
+            ran_on[:] = owners
         return results
 
     # ------------------------------------------------------------------ workers
