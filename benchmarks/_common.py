@@ -62,8 +62,9 @@ def noise_note(info: dict[str, Any]) -> str:
     cores = info.get("cores") or 1
     if worst > 0.5 * cores:
         return (
-            f"**Noisy:** the 1-minute load average reached {worst:.2f} on {cores} cores during this run; "
-            "other work shared the CPUs, so times are pessimistic and ratios uncertain."
+            f"**Load:** the 1-minute load average reached {worst:.2f} on {cores} cores during this run. "
+            "It counts this benchmark's own threads (multi-threaded BLAS, Ray workers) and lags by a minute, "
+            "so it is high after any busy stretch; it also counts other work, if any shared the CPUs."
         )
     return ""
 
