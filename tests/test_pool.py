@@ -84,10 +84,26 @@ def test_perturb_is_arrow_in_the_snapshot_schema_and_equals_serial():
         assert len(info) == pool.workers_alive() == 2
         assert all(isinstance(w["pid"], int) and w["node_id"] for w in info)
         actors = [w.actor for w in pool._workers]
+    import time
+
     import ray
 
-    with pytest.raises(ray.exceptions.RayActorError):  # close() killed them
-        ray.get([a.ping.remote() for a in actors], timeout=30)
+    # close() killed them.  ray.kill is asynchronous: a ping sent at once may still
+    # be answered, so poll until every actor is reported dead.
+    deadline = time.monotonic() + 30
+    alive = list(actors)
+    while alive and time.monotonic() < deadline:
+        still = []
+        for actor in alive:
+            try:
+                ray.get(actor.ping.remote(), timeout=10)
+                still.append(actor)
+            except ray.exceptions.RayActorError:
+                pass
+        alive = still
+        if alive:
+            time.sleep(0.2)
+    assert not alive, f"{len(alive)} actor(s) still answer 30 s after close()"
 
 
 @pytest.mark.parametrize("num_workers, worker_cpus", [(1, 1.0), (2, 1.0), (4, 0.5)])
