@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow as pa
 
 from .problems.base import Problem
-from .rollouts import Gains, Nominal, PerturbSpec, closed_loop_candidates, forward, perturbation_rollouts
+from .rollouts import Gains, Nominal, PerturbSpec, closed_loop_candidates, forward, perturbation_rollouts, reuse_candidate
 
 
 class RolloutBackend(ABC):
@@ -59,15 +59,8 @@ class SerialBackend(RolloutBackend):
         self._last_candidates: tuple[np.ndarray, np.ndarray] | None = None
 
     def forward(self, controls: np.ndarray) -> np.ndarray:
-        # The accepted line-search candidate was already simulated under exactly
-        # these controls; the simulators are batch-invariant, so its states are
-        # bit-identical to a fresh forward pass.
-        if self._last_candidates is not None:
-            applied, states = self._last_candidates
-            for i in range(applied.shape[0]):
-                if np.array_equal(applied[i], controls) and np.all(np.isfinite(states[i])):
-                    return states[i].copy()
-        return forward(self.problem, controls)
+        cached = reuse_candidate(self._last_candidates, controls)
+        return forward(self.problem, controls) if cached is None else cached
 
     def set_nominal(self, nominal: Nominal) -> None:
         self._nominal = nominal

@@ -204,6 +204,23 @@ def closed_loop_candidates(problem: Problem, nominal: Nominal, gains: Gains, ste
     return (costs, controls, states) if return_states else (costs, controls)
 
 
+def reuse_candidate(last: tuple[np.ndarray, np.ndarray] | None, controls: np.ndarray) -> np.ndarray | None:
+    """States [T+1, n_x] of a line-search candidate simulated under exactly ``controls``, else None.
+
+    ``last`` is (applied controls [E, T, n_u], states [E, T+1, n_x]) of the last
+    closed_loop_candidates call.  The simulators are batch-invariant, so those
+    states are bit-identical to a fresh forward pass: the accepted candidate
+    need not be simulated twice.
+    """
+    if last is None:
+        return None
+    applied, states = last
+    for i in range(applied.shape[0]):
+        if np.array_equal(applied[i], controls) and np.all(np.isfinite(states[i])):
+            return states[i].copy()
+    return None
+
+
 def open_loop_many(problem: Problem, controls: np.ndarray) -> np.ndarray:
     """Open-loop trajectories [B, T+1, n_x] for control sequences [B, T, n_u], as one batched rollout."""
     b, horizon, _ = controls.shape

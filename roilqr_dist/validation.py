@@ -37,3 +37,12 @@ def stable_dt(dt: float, limit: float, why: str) -> None:
         raise ConfigError(
             f"dt = {dt:g} exceeds the explicit-Euler stability limit {limit:.6g} ({why}); use dt <= {limit:.6g}"
         )
+
+
+def step_and_cost(cfg) -> None:
+    """The fields every built-in problem has: substeps K, horizon T, weights q, qT >= 0 and r > 0."""
+    positive_int("K", cfg.K)
+    positive_int("T", cfg.T)
+    non_negative("q", cfg.q)
+    non_negative("qT", cfg.qT)
+    positive("r", cfg.r)

@@ -27,7 +27,7 @@ import pyarrow as pa
 import ray
 
 from roilqr_dist import config
-from roilqr_dist.rollouts import Gains, Nominal, PerturbSpec, closed_loop_candidates, forward, perturbation_rollouts
+from roilqr_dist.rollouts import Gains, Nominal, PerturbSpec, closed_loop_candidates, forward, perturbation_rollouts, reuse_candidate
 
 
 class RolloutWorkerImpl:
@@ -47,17 +47,12 @@ class RolloutWorkerImpl:
     def forward(self, controls: np.ndarray) -> np.ndarray:
         """States [T+1, n_x] under open-loop ``controls`` [T, n_u].
 
-        The accepted line-search candidate is usually one this worker just
-        simulated under exactly these controls; the simulators are
-        batch-invariant, so its cached states are bit-identical to a new pass.
+        The pool sends the accepted line-search candidate's controls to the
+        worker that simulated it, which answers from its cache.
         """
         controls = np.asarray(controls, dtype=float)
-        if self._last_candidates is not None:
-            applied, states = self._last_candidates
-            for i in range(applied.shape[0]):
-                if np.array_equal(applied[i], controls) and np.all(np.isfinite(states[i])):
-                    return states[i].copy()
-        return forward(self.problem, controls)
+        cached = reuse_candidate(self._last_candidates, controls)
+        return forward(self.problem, controls) if cached is None else cached
 
     def perturb(self, nominal: Nominal, spec: PerturbSpec, steps: Sequence[int]) -> pa.RecordBatch:
         """Reduced snapshots of the antithetic rollouts at the time steps ``steps``."""

@@ -34,13 +34,13 @@ class BurgersConfig:
         v.positive_int("n_nodes", self.n_nodes, 3)
         v.positive("nu", self.nu)
         v.positive("dt", self.dt)
-        v.positive_int("K", self.K)
-        v.positive_int("T", self.T)
-        v.non_negative("q", self.q)
-        v.non_negative("qT", self.qT)
-        v.positive("r", self.r)
+        v.step_and_cost(self)
+        v.stable_dt(self.dt, *self.dt_limit())
+
+    def dt_limit(self) -> tuple[float, str]:
+        """Linear stability of explicit Euler for the 3-point diffusion: dt <= dx^2 / (2 nu)."""
         dx = 2.0 / (self.n_nodes + 1)
-        v.stable_dt(self.dt, dx * dx / (2.0 * self.nu), f"diffusion: dx^2 / (2 nu) with dx = {dx:.6g}, nu = {self.nu:g}")
+        return dx * dx / (2.0 * self.nu), f"diffusion: dx^2 / (2 nu) with dx = {dx:.6g}, nu = {self.nu:g}"
 
     def build(self) -> "Burgers":
         return Burgers(self)
@@ -62,7 +62,7 @@ class Burgers(Problem):
         self._dif = config.dt * config.nu / (self.dx * self.dx)
 
     def stability_limit(self) -> float:
-        return self.dx * self.dx / (2.0 * self.config.nu)
+        return self.config.dt_limit()[0]
 
     def step(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
         """K explicit-Euler substeps of each row, in blocks of rows that stay in cache.

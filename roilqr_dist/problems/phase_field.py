@@ -184,6 +184,19 @@ class _Block:
         out.reshape(self.rows, self.n, self.n)[...] = self.cells[:, 1:-1, 1:-1]
 
 
+def _validate(cfg: "AllenCahnConfig | CahnHilliardConfig", r_default: float, bands_divisor: int) -> None:
+    """Checks shared by both phase-field configs; resolves the N-dependent default of r."""
+    v.positive_int("N", cfg.N, 2)
+    for name in ("M", "gamma", "dt"):
+        v.positive(name, getattr(cfg, name))
+    v.one_of("goal", cfg.goal, GOALS)
+    goal_width(cfg.goal, cfg.N, bands_divisor)
+    if cfg.r is None:
+        object.__setattr__(cfg, "r", r_default)
+    v.step_and_cost(cfg)
+    v.stable_dt(cfg.dt, *cfg.dt_limit())
+
+
 @dataclass(frozen=True)
 class AllenCahnConfig:
     N: int = 50
@@ -198,19 +211,11 @@ class AllenCahnConfig:
     goal: str = "bands"
 
     def __post_init__(self) -> None:
-        v.positive_int("N", self.N, 2)
-        for name in ("M", "gamma", "dt"):
-            v.positive(name, getattr(self, name))
-        v.positive_int("K", self.K)
-        v.positive_int("T", self.T)
-        v.non_negative("q", self.q)
-        v.non_negative("qT", self.qT)
-        v.one_of("goal", self.goal, GOALS)
-        if self.r is None:
-            object.__setattr__(self, "r", 10.0 * (self.N / 50) ** 2)
-        v.positive("r", self.r)
-        v.stable_dt(self.dt, 1.0 / (4.0 * self.M * self.gamma), f"Laplacian: 1 / (4 M gamma) with M = {self.M:g}, gamma = {self.gamma:g}")
-        goal_width(self.goal, self.N, 10)
+        _validate(self, r_default=10.0 * (self.N / 50) ** 2, bands_divisor=10)
+
+    def dt_limit(self) -> tuple[float, str]:
+        """Linear stability of explicit Euler for M gamma lap: dt <= 2 / (8 M gamma)."""
+        return 1.0 / (4.0 * self.M * self.gamma), f"Laplacian: 1 / (4 M gamma) with M = {self.M:g}, gamma = {self.gamma:g}"
 
     def build(self) -> "AllenCahn":
         return AllenCahn(self)
@@ -225,7 +230,7 @@ class AllenCahn(PhaseField):
         super().__init__(config, goal_width(config.goal, config.N, 10), -1.0)
 
     def stability_limit(self) -> float:
-        return 1.0 / (4.0 * self.config.M * self.config.gamma)
+        return self.config.dt_limit()[0]
 
     def _substeps(self, block: _Block) -> None:
         """K substeps phi += -M dt mu, written as phi += (M dt) (-mu)."""
@@ -252,19 +257,11 @@ class CahnHilliardConfig:
     goal: str = "bands"
 
     def __post_init__(self) -> None:
-        v.positive_int("N", self.N, 2)
-        for name in ("M", "gamma", "dt"):
-            v.positive(name, getattr(self, name))
-        v.positive_int("K", self.K)
-        v.positive_int("T", self.T)
-        v.non_negative("q", self.q)
-        v.non_negative("qT", self.qT)
-        v.one_of("goal", self.goal, GOALS)
-        goal_width(self.goal, self.N, 4)
-        if self.r is None:
-            object.__setattr__(self, "r", 3.0 * (self.N / 20) ** 2)
-        v.positive("r", self.r)
-        v.stable_dt(self.dt, 1.0 / (32.0 * self.M * self.gamma), f"biharmonic: 1 / (32 M gamma) with M = {self.M:g}, gamma = {self.gamma:g}")
+        _validate(self, r_default=3.0 * (self.N / 20) ** 2, bands_divisor=4)
+
+    def dt_limit(self) -> tuple[float, str]:
+        """Linear stability of explicit Euler for M gamma lap^2: dt <= 2 / (64 M gamma)."""
+        return 1.0 / (32.0 * self.M * self.gamma), f"biharmonic: 1 / (32 M gamma) with M = {self.M:g}, gamma = {self.gamma:g}"
 
     def build(self) -> "CahnHilliard":
         return CahnHilliard(self)
@@ -279,7 +276,7 @@ class CahnHilliard(PhaseField):
         super().__init__(config, goal_width(config.goal, config.N, 4), 0.0)
 
     def stability_limit(self) -> float:
-        return 1.0 / (32.0 * self.config.M * self.config.gamma)
+        return self.config.dt_limit()[0]
 
     def _substeps(self, block: _Block) -> None:
         """K substeps phi += M dt lap(mu), written as phi += (-M dt) lap(-mu)."""

@@ -1,0 +1,25 @@
+"""SerialBackend: the accepted candidate's trajectory is reused, and it is exactly a fresh forward pass."""
+
+import numpy as np
+
+from roilqr_dist import SerialBackend, resolve
+from roilqr_dist.rollouts import Gains, Nominal, forward, reuse_candidate
+from roilqr_dist.solver import initial_controls
+
+
+def test_forward_after_candidates_equals_a_fresh_forward_pass():
+    rc = resolve("burgers", {"n_nodes": 30, "T": 6})
+    problem = rc.build_problem()
+    backend = SerialBackend(problem)
+    controls = initial_controls(problem, rc.solver)
+    states = backend.forward(controls)
+    modes = np.linalg.qr(states.T)[0][:, :3]
+    backend.set_nominal(Nominal(states, controls, modes))
+    rng = np.random.default_rng(0)
+    gains = Gains(rng.standard_normal((6, 2)) * 0.05, rng.standard_normal((6, 2, 3)) * 0.05)
+    costs, applied = backend.candidates(gains, np.array([1.0, 0.5, 0.25]))
+    for i in range(3):
+        np.testing.assert_array_equal(backend.forward(applied[i]), forward(problem, applied[i]))
+    other = applied[0] + 1e-3  # not a candidate: simulated afresh
+    assert reuse_candidate(backend._last_candidates, other) is None
+    np.testing.assert_array_equal(backend.forward(other), forward(problem, other))
