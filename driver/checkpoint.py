@@ -65,13 +65,16 @@ def load(out_dir: Path) -> tuple[RunConfig, LoopState, dict[str, Any]]:
     payload = read_json(path, f"no {CHECKPOINT} in {str(out_dir)!r}", "--resume: ")
     if payload.get("format") != FORMAT:
         raise ConfigError(f"--resume: {path} has format {payload.get('format')!r}, expected {FORMAT}")
-    run_config = from_dict(payload["config"])
-    state = LoopState(
-        iteration=int(payload["iteration"]),
-        controls=np.asarray(payload["controls"], dtype=float),
-        mu=float(payload["mu"]),
-        initial_cost=float(payload["initial_cost"]),
-        records=[IterationRecord(**r) for r in payload["records"]],
-        seconds=float(payload["seconds"]),
-    )
+    try:
+        run_config = from_dict(payload["config"])
+        state = LoopState(
+            iteration=int(payload["iteration"]),
+            controls=np.asarray(payload["controls"], dtype=float),
+            mu=float(payload["mu"]),
+            initial_cost=float(payload["initial_cost"]),
+            records=[IterationRecord(**r) for r in payload["records"]],
+            seconds=float(payload["seconds"]),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"--resume: {path} is incomplete or damaged ({type(exc).__name__}: {exc})") from None
     return run_config, state, payload.get("meta", {})

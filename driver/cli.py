@@ -18,7 +18,7 @@ from typing import Any, Sequence
 
 from roilqr_dist.config import RunConfig, load_toml, parse_set, resolve
 from roilqr_dist.errors import ConfigError, RoilqrError
-from roilqr_dist.solver import solve
+from roilqr_dist.solver import initial_controls, solve
 
 from . import checkpoint
 from .progress import Progress
@@ -86,11 +86,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     status = sub.add_parser("status", help="status of a submitted job")
     status.add_argument("job_id")
-    status.add_argument("--address", help="dashboard address, http://HEAD:8265 (default: $RAY_ADDRESS)")
+    status.add_argument("--address", help="dashboard address, http://HEAD:8265 (default: $RAY_API_SERVER_ADDRESS, or $RAY_ADDRESS if it is an http URL)")
 
     logs = sub.add_parser("logs", help="logs of a submitted job")
     logs.add_argument("job_id")
-    logs.add_argument("--address", help="dashboard address, http://HEAD:8265 (default: $RAY_ADDRESS)")
+    logs.add_argument("--address", help="dashboard address, http://HEAD:8265 (default: $RAY_API_SERVER_ADDRESS, or $RAY_ADDRESS if it is an http URL)")
     logs.add_argument("--follow", action="store_true", help="stream until the job ends")
 
     plot = sub.add_parser("plot", help="(re)draw the plots of a results directory")
@@ -139,13 +139,22 @@ def make_backend(args: argparse.Namespace, run_config: RunConfig, problem):
     from workers.cluster import connect
     from workers.pool import WorkerPool
 
-    shutdown = connect(args.address, args.num_cpus)
+    disconnect = connect(args.address, args.num_cpus)
     if args.address and args.max_workers:
-        # Ask the cluster autoscaler for the CPUs the pool may grow into; the
-        # pool picks up new nodes at the start of each iteration.
+        # Ask the cluster autoscaler for the CPUs the pool may grow into (the
+        # pool picks up new nodes at the start of each iteration), and withdraw
+        # the request when the run ends so the cluster can scale back down.
         from ray.autoscaler.sdk import request_resources
 
         request_resources(num_cpus=args.max_workers)
+
+        def shutdown() -> None:
+            try:
+                request_resources(num_cpus=0)
+            finally:
+                disconnect()
+    else:
+        shutdown = disconnect
     try:
         pool = WorkerPool(run_config.to_dict(), num_workers=args.workers, max_workers=args.max_workers)
     except BaseException:
@@ -166,11 +175,22 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise ConfigError("run needs a PROBLEM (burgers, allen_cahn, cahn_hilliard, or module:Class) or --resume DIR")
         run_config = resolve(args.problem, overrides_from_args(args))
         out_dir = Path(args.output) if args.output else default_output(run_config.problem)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    created = not out_dir.exists()
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--output {str(out_dir)!r} cannot be used as a results directory ({exc.strerror or exc})") from None
     problem = run_config.build_problem()
+    if resume_state is None:
+        initial_controls(problem, run_config.solver)  # a bad init file fails here, before any cluster starts
     progress = Progress(run_config.problem, run_config.solver.max_iter, quiet=args.quiet)
     wall = time.perf_counter()
-    backend, shutdown, info = make_backend(args, run_config, problem)
+    try:
+        backend, shutdown, info = make_backend(args, run_config, problem)
+    except BaseException:
+        if created and out_dir.is_dir() and not any(out_dir.iterdir()):
+            out_dir.rmdir()  # leave no empty results directory behind a run that never started
+        raise
     try:
         progress.start(None if resume_state is None else resume_state.initial_cost, info["backend"], backend.workers_alive())
         info["workers"] = backend.workers_alive()

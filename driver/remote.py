@@ -9,6 +9,7 @@ token, or an unreachable dashboard, becomes one clear line instead of a hang.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shlex
 import socket
@@ -16,6 +17,7 @@ import sys
 import time
 from urllib.parse import urlparse
 
+from roilqr_dist.config import load_toml
 from roilqr_dist.errors import ConfigError, RoilqrError
 
 # Seconds to wait for the dashboard's TCP port before declaring it unreachable.
@@ -74,9 +76,19 @@ def entrypoint(args: argparse.Namespace) -> str:
     if not args.problem:
         raise ConfigError("submit needs a PROBLEM (burgers, allen_cahn, cahn_hilliard, or module:Class)")
     words = ["roilqr", "run", args.problem, "--address", "auto"]
+    # A local TOML file does not exist on the cluster: send its values as --set
+    # pairs (before the explicit ones, so those still win).
+    if args.config:
+        for key, value in load_toml(args.config).items():
+            words += ["--set", f"{key}={json.dumps(list(value) if isinstance(value, tuple) else value)}"]
     for pair in args.sets:
         words += ["--set", pair]
-    for flag in ("config", "preset", "basis", "seed", "workers", "max_workers", "output"):
+    ignored = [flag for flag, default in (("backend", "ray"), ("num_cpus", None)) if getattr(args, flag) != default]
+    if ignored:
+        print(f"roilqr: warning: {', '.join('--' + f.replace('_', '-') for f in ignored)} ignored by submit: the job runs on the cluster's Ray pool", file=sys.stderr)
+    if args.output and not args.output.startswith("/"):
+        print(f"roilqr: warning: --output {args.output} is relative to the job's working directory on the cluster", file=sys.stderr)
+    for flag in ("preset", "basis", "seed", "workers", "max_workers", "output"):
         value = getattr(args, flag)
         if value is not None:
             words += [f"--{flag.replace('_', '-')}", str(value)]

@@ -38,6 +38,8 @@ def run_cli(*argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
         (["run", "burgers", "--workers", "0"], "--workers"),
         (["run", "burgers", "--config", "/nonexistent.toml"], "no such file"),
         (["run", "--resume", "/nonexistent-dir"], "no checkpoint.json"),
+        (["run", "burgers", "--output", str(ROOT / "pyproject.toml")], "cannot be used as a results directory"),
+        (["run", "burgers", "--set", "init=/nonexistent/u.npy"], "cannot read control sequence"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(argv, needle, capsys):
@@ -112,3 +114,34 @@ def test_resume_after_killing_the_driver(tmp_path):
     assert [r["cost"] for r in a["records"]] == [r["cost"] for r in b["records"]]
     assert a["final_cost"] == b["final_cost"] and a["initial_cost"] == b["initial_cost"]
     np.testing.assert_array_equal(np.array(json.loads((tmp_path / "full" / "checkpoint.json").read_text())["controls"]), np.array(json.loads(ckpt.read_text())["controls"]))
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_default_backend_is_an_embedded_ray_cluster(tmp_path):
+    """`roilqr run burgers` with no backend options: starts a local Ray cluster, solves on the pool, shuts it down."""
+    out = tmp_path / "ray-run"
+    done = run_cli("run", "burgers", "--set", "max_iter=3", "--num-cpus", "2", "--quiet", "--output", str(out), timeout=180)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["run"]["backend"] == "ray" and summary["run"]["address"] == "embedded"
+    assert summary["run"]["workers"] == 2
+    serial = run_cli("run", "burgers", "--set", "max_iter=3", "--backend", "serial", "--quiet", "--output", str(tmp_path / "serial"))
+    assert serial.returncode == 0, serial.stderr
+    reference = json.loads((tmp_path / "serial" / "summary.json").read_text())
+    assert [r["cost"] for r in summary["records"]] == [r["cost"] for r in reference["records"]]
+
+
+def test_unreachable_cluster_is_one_line_and_leaves_no_directory(tmp_path):
+    out = tmp_path / "never"
+    done = run_cli("run", "burgers", "--address", f"127.0.0.1:{_free_port()}", "--quiet", "--output", str(out), timeout=60)
+    assert done.returncode == 1
+    err = done.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("roilqr: error: cannot reach the Ray cluster"), done.stderr
+    assert not out.exists()

@@ -17,11 +17,49 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import socket
 from typing import Callable
 
 import ray
 
+from roilqr_dist.errors import RoilqrError
+
 logger = logging.getLogger(__name__)
+
+
+def _init(where: str, **kwargs) -> None:
+    """ray.init, with a failure to start or reach the cluster as one RoilqrError line."""
+    from ray.exceptions import AuthenticationError
+
+    try:
+        ray.init(**kwargs)
+    except AuthenticationError as exc:
+        raise RoilqrError(f"Ray at {where} refused the authentication token: {_first_line(exc)}") from None
+    except (ConnectionError, TimeoutError, RuntimeError, ValueError) as exc:
+        raise RoilqrError(f"cannot {'start' if where == 'embedded' else 'connect to'} Ray ({where}): {_first_line(exc)}") from None
+
+
+# Seconds to wait for a cluster's GCS port before calling it unreachable
+# (ray.init itself retries an unreachable address for minutes).
+CONNECT_TIMEOUT = 10.0
+
+
+def _reachable(address: str) -> None:
+    """Fail fast, in one line, when HOST:PORT does not accept connections."""
+    if address == "auto" or "://" in address:
+        return
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit():
+        raise RoilqrError(f"--address must be auto or HOST:PORT, got {address!r}")
+    try:
+        socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT).close()
+    except OSError as exc:
+        raise RoilqrError(f"cannot reach the Ray cluster at {address} ({exc.strerror or exc}); is it up and the port right?") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def _noop() -> None:
@@ -50,7 +88,12 @@ def connect(address: str | None = None, num_cpus: int | None = None, *, log_to_d
         created = not os.path.exists(temp_dir)
         os.makedirs(temp_dir, exist_ok=True)
         os.environ["RAY_TMPDIR"] = temp_dir  # the workers and raylet see the same short path
-        ray.init(num_cpus=num_cpus or os.cpu_count() or 1, _temp_dir=temp_dir, **quiet)
+        try:
+            _init("embedded", num_cpus=num_cpus or os.cpu_count() or 1, _temp_dir=temp_dir, **quiet)
+        except RoilqrError:
+            if created:
+                shutil.rmtree(temp_dir, ignore_errors=True)
+            raise
 
         def shutdown() -> None:
             ray.shutdown()
@@ -63,7 +106,8 @@ def connect(address: str | None = None, num_cpus: int | None = None, *, log_to_d
     if num_cpus is not None:
         logger.warning("num_cpus = %s is ignored when joining an existing cluster (%s)", num_cpus, address)
     quiet.pop("include_dashboard")  # the cluster's own setting
-    ray.init(address=address, **quiet)
+    _reachable(address)
+    _init(address, address=address, **quiet)
     return ray.shutdown
 
 
