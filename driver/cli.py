@@ -20,7 +20,7 @@ from roilqr_dist.config import RunConfig, load_toml, parse_set, resolve
 from roilqr_dist.errors import ConfigError, RoilqrError
 from roilqr_dist.solver import initial_controls, solve
 
-from . import checkpoint
+from . import artifacts, checkpoint
 from .progress import Progress
 from .results import write_results
 
@@ -207,18 +207,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     info["resumed"] = bool(args.resume)
     info["wall_seconds"] = time.perf_counter() - wall
     write_results(out_dir, run_config, result, info)
-    _write_extras(out_dir, run_config, problem, result)
+    artifacts.write_all(out_dir, run_config, problem, result)  # Parquet, npz, plots (skipped with a note without matplotlib)
     progress.finish(result.final_cost, result.initial_cost, result.iterations, result.stop_reason, result.seconds, out_dir)
     return 0
-
-
-def _write_extras(out_dir: Path, run_config: RunConfig, problem, result) -> None:
-    """Parquet/npz results and plots, where those modules are present."""
-    try:
-        from . import artifacts
-    except ImportError:
-        return
-    artifacts.write_all(out_dir, run_config, problem, result)
 
 
 def cmd_remote(args: argparse.Namespace) -> int:
@@ -228,8 +219,6 @@ def cmd_remote(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from . import artifacts
-
     artifacts.replot(Path(args.dir))
     return 0
 

@@ -23,7 +23,7 @@ import numpy as np
 import pyarrow as pa
 
 from roilqr_dist.config import RunConfig, from_dict
-from roilqr_dist.errors import ConfigError, RoilqrError
+from roilqr_dist.errors import ConfigError, RoilqrError, first_line
 from roilqr_dist.policy import FeedbackPolicy, evaluate_chunk, evaluate_episodes
 
 from .artifacts import POLICY_FILE, _metadata, write_parquet
@@ -79,19 +79,15 @@ def run_ray(args: argparse.Namespace, run_config: RunConfig, policy: FeedbackPol
             cause = getattr(exc, "cause", None)
             if isinstance(cause, RoilqrError):
                 raise type(cause)(str(cause)) from None
-            raise RoilqrError(f"an evaluation task failed: {type(cause or exc).__name__}: {_first_line(cause or exc)}") from None
+            raise RoilqrError(f"an evaluation task failed: {type(cause or exc).__name__}: {first_line(cause or exc)}") from None
         except RayError as exc:
-            raise RoilqrError(f"evaluation on Ray failed: {_first_line(exc)}") from None
+            raise RoilqrError(f"evaluation on Ray failed: {first_line(exc)}") from None
     finally:
         shutdown()
     closed = np.concatenate([r[0] for r in results])
     opened = np.concatenate([r[1] for r in results])
     return closed, opened, len(chunks)
 
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def evaluation_table(problem_name: str, closed: np.ndarray, opened: np.ndarray, noise: float, seed: int, nominal_cost: float, feedback: bool) -> pa.Table:

@@ -18,7 +18,7 @@ import time
 from urllib.parse import urlparse
 
 from roilqr_dist.config import load_toml
-from roilqr_dist.errors import ConfigError, RoilqrError
+from roilqr_dist.errors import ConfigError, RoilqrError, first_line
 
 # Seconds to wait for the dashboard's TCP port before declaring it unreachable.
 CONNECT_TIMEOUT = 10.0
@@ -61,14 +61,10 @@ def client(args: argparse.Namespace):
     try:
         return JobSubmissionClient(address)
     except AuthenticationError as exc:
-        raise RoilqrError(f"authentication with {address} failed: {_first_line(exc)} (set RAY_AUTH_TOKEN or RAY_AUTH_TOKEN_PATH to the cluster's token)") from None
+        raise RoilqrError(f"authentication with {address} failed: {first_line(exc)} (set RAY_AUTH_TOKEN or RAY_AUTH_TOKEN_PATH to the cluster's token)") from None
     except (ConnectionError, RuntimeError) as exc:
-        raise RoilqrError(f"cannot use the Ray Jobs API at {address}: {_first_line(exc)}") from None
+        raise RoilqrError(f"cannot use the Ray Jobs API at {address}: {first_line(exc)}") from None
 
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def entrypoint(args: argparse.Namespace) -> str:
@@ -103,9 +99,9 @@ def _guarded(call, *a, **kw):
     try:
         return call(*a, **kw)
     except AuthenticationError as exc:
-        raise RoilqrError(f"authentication failed: {_first_line(exc)}") from None
+        raise RoilqrError(f"authentication failed: {first_line(exc)}") from None
     except (ConnectionError, RuntimeError) as exc:
-        raise RoilqrError(f"Ray Jobs API request failed: {_first_line(exc)}") from None
+        raise RoilqrError(f"Ray Jobs API request failed: {first_line(exc)}") from None
 
 
 def follow(jobs, job_id: str, poll: float = 1.0) -> str:

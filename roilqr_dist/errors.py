@@ -19,3 +19,9 @@ class SimulationError(RoilqrError, FloatingPointError):
 
 class EmptyBasisError(RoilqrError):
     """The POD snapshots carry no energy, so no basis can be built."""
+
+
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (or its type name): Ray's errors run to pages."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__

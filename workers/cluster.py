@@ -22,7 +22,7 @@ from typing import Callable
 
 import ray
 
-from roilqr_dist.errors import RoilqrError
+from roilqr_dist.errors import RoilqrError, first_line
 
 logger = logging.getLogger(__name__)
 
@@ -34,9 +34,9 @@ def _init(where: str, **kwargs) -> None:
     try:
         ray.init(**kwargs)
     except AuthenticationError as exc:
-        raise RoilqrError(f"Ray at {where} refused the authentication token: {_first_line(exc)}") from None
+        raise RoilqrError(f"Ray at {where} refused the authentication token: {first_line(exc)}") from None
     except (ConnectionError, TimeoutError, RuntimeError, ValueError) as exc:
-        raise RoilqrError(f"cannot {'start' if where == 'embedded' else 'connect to'} Ray ({where}): {_first_line(exc)}") from None
+        raise RoilqrError(f"cannot {'start' if where == 'embedded' else 'connect to'} Ray ({where}): {first_line(exc)}") from None
 
 
 # Seconds to wait for a cluster's GCS port before calling it unreachable
@@ -56,10 +56,6 @@ def _reachable(address: str) -> None:
     except OSError as exc:
         raise RoilqrError(f"cannot reach the Ray cluster at {address} ({exc.strerror or exc}); is it up and the port right?") from None
 
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def _noop() -> None:
