@@ -8,48 +8,36 @@ After a run, :func:`write_all` writes (schemas in docs/results.md):
 * ``*.png``               plots, when matplotlib is installed
 
 :func:`replot` (``roilqr plot DIR``) redraws the plots from those files alone.
-Every file is written to a temporary name and renamed, so a reader never sees
-half a file.
+File names, schemas and the atomic writer live in :mod:`driver.formats`.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
-from roilqr_dist.cost import state_weights
+from roilqr_dist.cost import stage_costs
 from roilqr_dist.errors import ConfigError, RoilqrError
-from roilqr_dist.policy import POLICY_FORMAT, FeedbackPolicy
+from roilqr_dist.policy import FeedbackPolicy
 from roilqr_dist.solver import PHASES
 
+from . import formats as f
+
 log = logging.getLogger(__name__)
-
-ITERATIONS_FORMAT = "roilqr-iterations/1"
-TRAJECTORY_FORMAT = "roilqr-trajectory/1"
-ITERATIONS_FILE, TRAJECTORY_FILE, POLICY_FILE = "iterations.parquet", "trajectory.parquet", "policy.npz"
-EVALUATION_FILE = "evaluation.parquet"
-
-# Names of the built-in problems' controls (a custom model may set `control_names`).
-CONTROL_NAMES = {
-    "burgers": ("U1", "U2"),
-    "allen_cahn": ("T_A", "h_A", "T_B", "h_B"),
-    "cahn_hilliard": ("T_A", "h_A", "T_B", "h_B"),
-}
 
 
 # ---- layout of a problem's state, for plots and readers ---------------------
 
 
 def control_names(problem: Any) -> list[str]:
-    names = getattr(problem, "control_names", None) or CONTROL_NAMES.get(getattr(problem, "name", ""))
+    """The problem's own ``control_names`` (every built-in problem has them), else u1, u2, ..."""
+    names = getattr(problem, "control_names", None)
     if names is None or len(names) != problem.n_u:
         names = [f"u{j + 1}" for j in range(problem.n_u)]
     return [str(n) for n in names]
@@ -70,40 +58,18 @@ def layout(problem: Any) -> dict[str, Any]:
 # ---- tables ------------------------------------------------------------------
 
 
-def _metadata(fmt: str, **items: Any) -> dict[bytes, bytes]:
-    meta = {"format": fmt}
-    for key, value in items.items():
-        meta[key] = value if isinstance(value, str) else json.dumps(value)
-    return {k.encode(): v.encode() for k, v in meta.items()}
-
-
-def iterations_schema() -> pa.Schema:
-    fields = [
-        pa.field("iteration", pa.int32(), nullable=False),
-        pa.field("cost", pa.float64(), nullable=False),
-        pa.field("relative_decrease", pa.float64(), nullable=False),
-        pa.field("modes", pa.int32(), nullable=False),
-        pa.field("energy_captured", pa.float64(), nullable=False),
-        pa.field("pairs", pa.int32(), nullable=False),
-        pa.field("step", pa.float64(), nullable=False),
-        pa.field("mu", pa.float64(), nullable=False),
-        pa.field("workers", pa.int32(), nullable=False),
-    ]
-    fields += [pa.field(f"seconds_{phase}", pa.float64(), nullable=False) for phase in PHASES]
-    return pa.schema(fields)
-
-
 def iterations_table(run_config, result) -> pa.Table:
     records = result.records
-    columns: dict[str, list] = {name: [] for name in iterations_schema().names}
+    schema = f.iterations_schema(PHASES)
+    columns: dict[str, list] = {name: [] for name in schema.names}
     for r in records:
         for name in ("iteration", "cost", "relative_decrease", "modes", "energy_captured", "pairs", "step", "mu", "workers"):
             columns[name].append(getattr(r, name))
         for phase in PHASES:
             columns[f"seconds_{phase}"].append(float(r.seconds.get(phase, 0.0)))
-    schema = iterations_schema().with_metadata(
-        _metadata(
-            ITERATIONS_FORMAT,
+    schema = schema.with_metadata(
+        f.metadata(
+            f.ITERATIONS_FORMAT,
             problem=run_config.problem,
             basis=run_config.solver.basis,
             initial_cost=float(result.initial_cost),
@@ -115,25 +81,6 @@ def iterations_table(run_config, result) -> pa.Table:
     return pa.Table.from_pydict(columns, schema=schema)
 
 
-def stage_costs(problem: Any, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
-    """Cost of each step [T+1]: q w |x_t - g|^2 + r |u_t|^2 for t < T, qT w |x_T - g|^2 at T (they sum to J)."""
-    err = states - problem.goal
-    out = state_weights(problem.cost, problem.horizon) * np.einsum("ti,ti->t", err, err)
-    out[:-1] += problem.cost.r * np.einsum("ti,ti->t", controls, controls)
-    return out
-
-
-def trajectory_schema(n_x: int, n_u: int) -> pa.Schema:
-    return pa.schema(
-        [
-            pa.field("t", pa.int32(), nullable=False),
-            pa.field("x", pa.list_(pa.float64(), n_x), nullable=False),
-            pa.field("u", pa.list_(pa.float64(), n_u), nullable=True),
-            pa.field("cost_t", pa.float64(), nullable=False),
-        ]
-    )
-
-
 def trajectory_table(run_config, problem, result) -> pa.Table:
     states, controls = np.asarray(result.states, dtype=float), np.asarray(result.controls, dtype=float)
     horizon, n_u = controls.shape
@@ -143,9 +90,9 @@ def trajectory_table(run_config, problem, result) -> pa.Table:
     mask = pa.array([False] * horizon + [True])
     u = pa.FixedSizeListArray.from_arrays(pa.array(u_values, pa.float64()), n_u, mask=mask)
     cost = problem.cost
-    schema = trajectory_schema(n_x, n_u).with_metadata(
-        _metadata(
-            TRAJECTORY_FORMAT,
+    schema = f.trajectory_schema(n_x, n_u).with_metadata(
+        f.metadata(
+            f.TRAJECTORY_FORMAT,
             problem=run_config.problem,
             n_x=n_x,
             n_u=n_u,
@@ -187,60 +134,37 @@ def policy_from_result(run_config, problem, result) -> tuple[FeedbackPolicy, str
         if not identity:
             basis = np.zeros((n_x, 0))
     p = n_x if basis is None else basis.shape[1]
-    K = np.zeros((horizon, n_u, p)) if gains is None else np.asarray(gains.K, dtype=float)
-    k = np.zeros((horizon, n_u)) if gains is None else np.asarray(gains.k, dtype=float)
+    K = np.zeros((horizon, n_u, p)) if gains is None else np.asarray(gains.feedback, dtype=float)
+    k = np.zeros((horizon, n_u)) if gains is None else np.asarray(gains.feedforward, dtype=float)
     policy = FeedbackPolicy(
-        K=K,
-        k=k,
+        feedback=K,
+        feedforward=k,
         u_bar=np.asarray(result.controls, dtype=float),
         x_bar=np.asarray(result.states, dtype=float),
         Phi=None if basis is None else np.asarray(basis, dtype=float),
         problem=run_config.problem,
         goal=np.asarray(problem.goal, dtype=float),
+        has_feedback=gains is not None,
     )
     return policy, note
-
-
-def policy_arrays(policy: FeedbackPolicy, feedback: bool) -> dict[str, np.ndarray]:
-    arrays = policy.to_arrays()
-    arrays["feedback"] = np.array(feedback)
-    return arrays
 
 
 # ---- writing -----------------------------------------------------------------
 
 
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
-def write_parquet(table: pa.Table, path: Path) -> Path:
-    tmp = _tmp(path)
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
-    return path
-
-
-def write_npz(arrays: dict[str, np.ndarray], path: Path) -> Path:
-    tmp = _tmp(path)
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
-    os.replace(tmp, path)
-    return path
-
-
-def write_all(out_dir, run_config, problem, result) -> dict[str, Path]:
+def write_all(out_dir, run_config, problem, result, policy: FeedbackPolicy | None = None, note: str | None = None) -> dict[str, Path]:
     """Write iterations.parquet, trajectory.parquet, policy.npz and the plots into ``out_dir``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     written = {
-        "iterations": write_parquet(iterations_table(run_config, result), out_dir / ITERATIONS_FILE),
-        "trajectory": write_parquet(trajectory_table(run_config, problem, result), out_dir / TRAJECTORY_FILE),
+        "iterations": f.write_parquet(iterations_table(run_config, result), out_dir / f.ITERATIONS_FILE),
+        "trajectory": f.write_parquet(trajectory_table(run_config, problem, result), out_dir / f.TRAJECTORY_FILE),
     }
-    policy, note = policy_from_result(run_config, problem, result)
+    if policy is None:
+        policy, note = policy_from_result(run_config, problem, result)
     if note:
         log.warning("policy.npz: %s", note)
-    written["policy"] = write_npz(policy_arrays(policy, note is None), out_dir / POLICY_FILE)
+    written["policy"] = f.write_policy(policy, out_dir / f.POLICY_FILE)
     try:
         from . import plots
     except ImportError:
@@ -277,48 +201,13 @@ class RunFiles:
     evaluation: dict[str, Any] | None = None
 
 
-def _meta(schema: pa.Schema) -> dict[str, str]:
-    return {k.decode(): v.decode() for k, v in (schema.metadata or {}).items()}
-
-
-def decode_metadata(value: str) -> Any:
-    """A metadata value: JSON for numbers, lists, objects, booleans and null; anything else is a plain string."""
-    try:
-        return json.loads(value)
-    except json.JSONDecodeError:
-        return value
-
-
-def _read_table(path: Path, fmt: str) -> tuple[pa.Table, dict[str, str]]:
-    if not path.exists():
-        raise ConfigError(f"{path.parent} has no {path.name} (is it a results directory of `roilqr run`?)")
-    try:
-        table = pq.read_table(path)
-    except (OSError, pa.ArrowInvalid) as exc:
-        raise ConfigError(f"cannot read {path} ({exc})") from None
-    meta = _meta(table.schema)
-    if meta.get("format") != fmt:
-        raise ConfigError(f"{path} has format {meta.get('format')!r}, expected {fmt}")
-    return table, meta
-
-
-def fixed_list_to_numpy(column: pa.ChunkedArray | pa.Array, width: int) -> np.ndarray:
-    """A fixed_size_list<double>[width] column as a [rows, width] array (null rows become NaN)."""
-    arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
-    out = np.full((len(arr), width), np.nan)
-    valid = ~np.asarray(arr.is_null().to_numpy(zero_copy_only=False), dtype=bool)
-    values = arr.flatten().to_numpy(zero_copy_only=False).reshape(-1, width)
-    out[valid] = values if len(values) == valid.sum() else values[valid]
-    return out
-
-
 def load(directory) -> RunFiles:
     directory = Path(directory)
-    it_table, it_meta = _read_table(directory / ITERATIONS_FILE, ITERATIONS_FORMAT)
-    tr_table, tr_meta = _read_table(directory / TRAJECTORY_FILE, TRAJECTORY_FORMAT)
+    it_table, it_meta = f.read_table(directory / f.ITERATIONS_FILE, f.ITERATIONS_FORMAT)
+    tr_table, tr_meta = f.read_table(directory / f.TRAJECTORY_FILE, f.TRAJECTORY_FORMAT)
     n_x, n_u = int(tr_meta["n_x"]), int(tr_meta["n_u"])
-    states = fixed_list_to_numpy(tr_table.column("x"), n_x)
-    controls = fixed_list_to_numpy(tr_table.column("u"), n_u)[:-1]
+    states = f.fixed_list_to_numpy(tr_table.column("x"), n_x)
+    controls = f.fixed_list_to_numpy(tr_table.column("u"), n_u)[:-1]
     grid_shape = json.loads(tr_meta.get("grid_shape", "null"))
     grid = json.loads(tr_meta.get("grid", "null"))
     files = RunFiles(
@@ -334,26 +223,14 @@ def load(directory) -> RunFiles:
         grid_shape=tuple(grid_shape) if grid_shape else None,
         grid=np.asarray(grid) if grid else None,
     )
-    policy_path = directory / POLICY_FILE
+    policy_path = directory / f.POLICY_FILE
     if policy_path.exists():
-        with np.load(policy_path, allow_pickle=False) as data:
-            if str(data["format"]) != POLICY_FORMAT:
-                raise ConfigError(f"{policy_path} has format {str(data['format'])!r}, expected {POLICY_FORMAT}")
-            files.goal = data["goal"] if "goal" in data.files else None
-            files.modes = None if bool(data["identity"]) else data["Phi"]
-    eval_path = directory / EVALUATION_FILE
+        policy = f.read_policy(policy_path)
+        files.goal, files.modes = policy.goal, policy.Phi
+    eval_path = directory / f.EVALUATION_FILE
     if eval_path.exists():
-        files.evaluation = read_evaluation(eval_path)
+        files.evaluation = f.read_evaluation(eval_path)
     return files
-
-
-def read_evaluation(path: Path) -> dict[str, Any]:
-    from .evaluate import EVALUATION_FORMAT
-
-    table, meta = _read_table(path, EVALUATION_FORMAT)
-    out: dict[str, Any] = {name: table.column(name).to_numpy() for name in table.column_names}
-    out["meta"] = {k: decode_metadata(v) for k, v in meta.items()}
-    return out
 
 
 def replot(directory) -> list[Path]:
@@ -368,6 +245,6 @@ def replot(directory) -> list[Path]:
         raise RoilqrError("matplotlib is not installed; pip install 'roilqr-dist[plot]'") from None
     paths = plots.draw_all(files, directory)
     if files.evaluation is not None:
-        paths.append(plots.evaluation(files.evaluation, directory / "evaluation.png", files.problem))
+        paths.append(plots.evaluation(files.evaluation, directory / f.EVALUATION_PLOT, files.problem))
     print(f"{len(paths)} plots in {directory}: {', '.join(p.name for p in paths)}")
     return paths

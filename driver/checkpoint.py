@@ -1,17 +1,16 @@
 """Atomic per-iteration checkpoints: enough to continue a run bit-exactly.
 
 One JSON file holds the resolved config, the nominal controls, the
-regularisation, the iteration count (which is also the position of the keyed
-random streams) and the records.  JSON floats round-trip exactly (repr), and
-write-then-rename means a killed driver never leaves a half-written file.
+regularisation, the iteration count and the records.  The iteration count is
+also the position of every keyed random stream (perturbations are drawn from
+(seed, iteration, t)), so nothing else about the random state needs saving.
+JSON floats round-trip exactly (repr), and the atomic writer of
+:mod:`driver.formats` means a killed driver never leaves a half-written file.
 """
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -19,52 +18,30 @@ from roilqr_dist.config import RunConfig, from_dict
 from roilqr_dist.errors import ConfigError
 from roilqr_dist.solver import IterationRecord, LoopState
 
-CHECKPOINT = "checkpoint.json"
-FORMAT = "roilqr-checkpoint/1"
+from .formats import CHECKPOINT_FILE, CHECKPOINT_FORMAT, read_json, write_json
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def read_json(path: Path, missing: str, prefix: str = "") -> dict[str, Any]:
-    """Parse a JSON file, turning a missing or corrupt file into a one-line ConfigError."""
-    try:
-        return json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{prefix}{missing}") from None
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{prefix}{path} is not valid JSON ({exc})") from None
-
-
-def save(out_dir: Path, run_config: RunConfig, state: LoopState, meta: dict[str, Any] | None = None) -> Path:
+def save(out_dir: Path, run_config: RunConfig, state: LoopState) -> Path:
     payload = {
-        "format": FORMAT,
+        "format": CHECKPOINT_FORMAT,
         "config": run_config.to_dict(),
         "iteration": state.iteration,
-        "rng": {"seed": run_config.solver.seed, "next_iteration": state.iteration},
         "controls": state.controls.tolist(),
         "mu": state.mu,
         "initial_cost": state.initial_cost,
         "seconds": state.seconds,
         "records": [r.to_dict() for r in state.records],
-        "meta": meta or {},
+        "simulations": state.simulations,
+        "rollout_calls": state.rollout_calls,
     }
-    path = Path(out_dir) / CHECKPOINT
-    atomic_write_text(path, json.dumps(payload, indent=1))
-    return path
+    return write_json(Path(out_dir) / CHECKPOINT_FILE, payload, indent=1)
 
 
-def load(out_dir: Path) -> tuple[RunConfig, LoopState, dict[str, Any]]:
-    path = Path(out_dir) / CHECKPOINT
-    payload = read_json(path, f"no {CHECKPOINT} in {str(out_dir)!r}", "--resume: ")
-    if payload.get("format") != FORMAT:
-        raise ConfigError(f"--resume: {path} has format {payload.get('format')!r}, expected {FORMAT}")
+def load(out_dir: Path) -> tuple[RunConfig, LoopState]:
+    path = Path(out_dir) / CHECKPOINT_FILE
+    payload = read_json(path, f"no {CHECKPOINT_FILE} in {str(out_dir)!r}", "--resume: ")
+    if payload.get("format") != CHECKPOINT_FORMAT:
+        raise ConfigError(f"--resume: {path} has format {payload.get('format')!r}, expected {CHECKPOINT_FORMAT}")
     try:
         run_config = from_dict(payload["config"])
         state = LoopState(
@@ -75,6 +52,8 @@ def load(out_dir: Path) -> tuple[RunConfig, LoopState, dict[str, Any]]:
             records=[IterationRecord(**r) for r in payload["records"]],
             seconds=float(payload["seconds"]),
         )
+        state.simulations.update({k: int(v) for k, v in payload.get("simulations", {}).items()})
+        state.rollout_calls = int(payload.get("rollout_calls", 0))
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"--resume: {path} is incomplete or damaged ({type(exc).__name__}: {exc})") from None
-    return run_config, state, payload.get("meta", {})
+    return run_config, state

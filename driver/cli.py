@@ -12,17 +12,16 @@ import datetime as _dt
 import logging
 import os
 import sys
-import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from roilqr_dist.config import RunConfig, load_toml, parse_set, resolve
+from roilqr_dist.config import load_toml, parse_set
 from roilqr_dist.errors import ConfigError, RoilqrError
-from roilqr_dist.solver import initial_controls, solve
+from roilqr_dist.problems import PROBLEMS
 
-from . import artifacts, checkpoint
-from .progress import Progress
-from .results import write_results
+from . import api, artifacts
+
+PROBLEM_HELP = f"{', '.join(PROBLEMS)}, or module:Class of your own model"
 
 EXIT_FAILED, EXIT_USAGE = 1, 2
 
@@ -54,7 +53,7 @@ _positive_int, _non_negative_int = _int_at_least(1), _int_at_least(0)
 
 def add_run_options(p: argparse.ArgumentParser) -> None:
     """Options shared by `run` and `submit` (a submitted job runs `roilqr run` with them)."""
-    p.add_argument("problem", nargs="?", help="burgers, allen_cahn, cahn_hilliard, or module:Class of your own model")
+    p.add_argument("problem", nargs="?", help=PROBLEM_HELP)
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE", help="any problem or solver field, e.g. N=32, goal=checkerboard, max_iter=50")
     p.add_argument("--config", metavar="FILE.toml", help="TOML file of fields (flat, or under [problem] and [solver])")
     p.add_argument("--preset", choices=("default", "paper"), help="'paper' reproduces the paper's settings exactly")
@@ -130,85 +129,22 @@ def default_output(problem: str) -> Path:
     return out
 
 
-def make_backend(args: argparse.Namespace, run_config: RunConfig, problem):
-    """The serial backend, or a Ray pool on an embedded or existing cluster; returns (backend, shutdown, info)."""
-    if args.backend == "serial":
-        from roilqr_dist.backend import SerialBackend
-
-        return SerialBackend(problem), (lambda: None), {"backend": "serial", "address": None}
-    from workers.cluster import connect
-    from workers.pool import WorkerPool
-
-    disconnect = connect(args.address, args.num_cpus)
-    if args.address and args.max_workers:
-        # Ask the cluster autoscaler for the CPUs the pool may grow into (the
-        # pool picks up new nodes at the start of each iteration), and withdraw
-        # the request when the run ends so the cluster can scale back down.
-        from ray.autoscaler.sdk import request_resources
-
-        request_resources(num_cpus=args.max_workers)
-
-        def shutdown() -> None:
-            try:
-                request_resources(num_cpus=0)
-            finally:
-                disconnect()
-    else:
-        shutdown = disconnect
-    try:
-        pool = WorkerPool(run_config.to_dict(), num_workers=args.workers, max_workers=args.max_workers)
-    except BaseException:
-        shutdown()
-        raise
-    return pool, shutdown, {"backend": "ray", "address": args.address or "embedded"}
-
-
 def cmd_run(args: argparse.Namespace) -> int:
-    resume_state = None
     if args.resume:
-        out_dir = Path(args.resume)
-        run_config, resume_state, _ = checkpoint.load(out_dir)
-        if args.problem and args.problem != run_config.problem:
-            raise ConfigError(f"--resume: {out_dir} holds a {run_config.problem} run, not {args.problem}")
-    else:
-        if not args.problem:
-            raise ConfigError("run needs a PROBLEM (burgers, allen_cahn, cahn_hilliard, or module:Class) or --resume DIR")
-        run_config = resolve(args.problem, overrides_from_args(args))
-        out_dir = Path(args.output) if args.output else default_output(run_config.problem)
-    created = not out_dir.exists()
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--output {str(out_dir)!r} cannot be used as a results directory ({exc.strerror or exc})") from None
-    problem = run_config.build_problem()
-    if resume_state is None:
-        initial_controls(problem, run_config.solver)  # a bad init file fails here, before any cluster starts
-    progress = Progress(run_config.problem, run_config.solver.max_iter, quiet=args.quiet)
-    wall = time.perf_counter()
-    try:
-        backend, shutdown, info = make_backend(args, run_config, problem)
-    except BaseException:
-        if created and out_dir.is_dir() and not any(out_dir.iterdir()):
-            out_dir.rmdir()  # leave no empty results directory behind a run that never started
-        raise
-    try:
-        progress.start(None if resume_state is None else resume_state.initial_cost, info["backend"], backend.workers_alive())
-        info["workers"] = backend.workers_alive()
-
-        def on_iteration(record, state) -> None:
-            checkpoint.save(out_dir, run_config, state, {"backend": info["backend"]})
-            progress.iteration(record)
-
-        result = solve(problem, run_config.solver, backend, on_iteration=on_iteration, resume=resume_state)
-        info["workers_final"] = backend.workers_alive()
-    finally:
-        backend.close()
-        shutdown()
-    info["resumed"] = bool(args.resume)
-    info["wall_seconds"] = time.perf_counter() - wall
-    write_results(out_dir, run_config, result, info)
-    artifacts.write_all(out_dir, run_config, problem, result)  # Parquet, npz, plots (skipped with a note without matplotlib)
-    progress.finish(result.final_cost, result.initial_cost, result.iterations, result.stop_reason, result.seconds, out_dir)
+        api.run(
+            args.problem, resume=args.resume, backend=args.backend, address=args.address, workers=args.workers,
+            max_workers=args.max_workers, num_cpus=args.num_cpus, output=args.output, progress=not args.quiet,
+        )
+        return 0
+    if not args.problem:
+        raise ConfigError(f"run needs a PROBLEM ({PROBLEM_HELP}) or --resume DIR")
+    overrides = overrides_from_args(args)
+    run_config = api.resolve_run(args.problem, set=overrides, backend=args.backend)
+    api.run(
+        args.problem, set=overrides, backend=args.backend, address=args.address, workers=args.workers,
+        max_workers=args.max_workers, num_cpus=args.num_cpus,
+        output=args.output or default_output(run_config.problem), progress=not args.quiet,
+    )
     return 0
 
 
@@ -224,9 +160,16 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from . import evaluate
-
-    return evaluate.main(args)
+    result = api.evaluate(
+        args.dir, noise=args.noise, episodes=args.episodes, seed=args.seed, backend=args.backend,
+        address=args.address, workers=args.workers, num_cpus=args.num_cpus,
+    )
+    print(result.report())
+    try:
+        from . import plots  # noqa: F401
+    except ImportError:
+        print("  (matplotlib is not installed: no evaluation.png)")
+    return 0
 
 
 COMMANDS = {"run": cmd_run, "submit": cmd_remote, "status": cmd_remote, "logs": cmd_remote, "plot": cmd_plot, "evaluate": cmd_evaluate}

@@ -14,8 +14,9 @@ of both and the median per-episode ratio closed / open.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -26,27 +27,18 @@ from roilqr_dist.config import RunConfig, from_dict
 from roilqr_dist.errors import ConfigError, RoilqrError, first_line
 from roilqr_dist.policy import FeedbackPolicy, evaluate_chunk, evaluate_episodes
 
-from .artifacts import POLICY_FILE, _metadata, write_parquet
-from .checkpoint import read_json
-
-EVALUATION_FORMAT = "roilqr-evaluation/1"
-EVALUATION_FILE = "evaluation.parquet"
+from . import formats as f
 
 
-def load_run(directory: Path) -> tuple[RunConfig, dict[str, Any], FeedbackPolicy, bool]:
-    """The run config (from summary.json), the summary, the policy and whether it has feedback gains."""
+def load_run(directory: Path) -> tuple[RunConfig, dict[str, Any], FeedbackPolicy]:
+    """The run config (from summary.json), the summary and the policy of a results directory."""
     if not directory.is_dir():
         raise ConfigError(f"no results directory {str(directory)!r}")
-    summary_path = directory / "summary.json"
-    summary = read_json(summary_path, f"{directory} has no summary.json (is it a results directory of `roilqr run`?)")
+    summary_path = directory / f.SUMMARY_FILE
+    summary = f.read_json(summary_path, f"{directory} has no {f.SUMMARY_FILE} (is it a results directory of `roilqr run`?)")
     if "config" not in summary:
         raise ConfigError(f"{summary_path} has no 'config'")
-    run_config = from_dict(summary["config"])
-    policy_path = directory / POLICY_FILE
-    policy = FeedbackPolicy.load(policy_path)
-    with np.load(policy_path, allow_pickle=False) as data:
-        feedback = bool(data["feedback"]) if "feedback" in data.files else True
-    return run_config, summary, policy, feedback
+    return from_dict(summary["config"]), summary, f.read_policy(directory / f.POLICY_FILE)
 
 
 def _chunks(episodes: int, parts: int) -> list[list[int]]:
@@ -58,21 +50,23 @@ def run_serial(problem, policy: FeedbackPolicy, noise: float, seed: int, episode
     return evaluate_episodes(problem, policy, noise, seed, range(episodes))
 
 
-def run_ray(args: argparse.Namespace, run_config: RunConfig, policy: FeedbackPolicy, episodes: int) -> tuple[np.ndarray, np.ndarray, int]:
+def run_ray(
+    run_config: RunConfig, policy: FeedbackPolicy, noise: float, seed: int, episodes: int, address: str | None, num_cpus: int | None, workers: int | None
+) -> tuple[np.ndarray, np.ndarray, int]:
     """Episodes in chunks, one Ray task per worker, each rebuilding the problem from the run-config dict."""
     import ray
     from ray.exceptions import RayError, RayTaskError
 
     from workers.cluster import connect
 
-    shutdown = connect(args.address, args.num_cpus)
+    shutdown = connect(address, num_cpus)
     try:
-        workers = args.workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         task = ray.remote(num_cpus=1, max_retries=2)(evaluate_chunk)
         arrays = ray.put(policy.to_arrays())
         config = run_config.to_dict()
         chunks = _chunks(episodes, workers)
-        refs = [task.remote(config, arrays, args.noise, args.seed, chunk) for chunk in chunks]
+        refs = [task.remote(config, arrays, noise, seed, chunk) for chunk in chunks]
         try:
             results = ray.get(refs)
         except RayTaskError as exc:
@@ -91,21 +85,16 @@ def run_ray(args: argparse.Namespace, run_config: RunConfig, policy: FeedbackPol
 
 
 def evaluation_table(problem_name: str, closed: np.ndarray, opened: np.ndarray, noise: float, seed: int, nominal_cost: float, feedback: bool) -> pa.Table:
-    schema = pa.schema(
-        [
-            pa.field("episode", pa.int32(), nullable=False),
-            pa.field("cost_closed_loop", pa.float64(), nullable=False),
-            pa.field("cost_open_loop", pa.float64(), nullable=False),
-        ],
-        metadata=_metadata(
-            EVALUATION_FORMAT,
+    schema = f.evaluation_schema().with_metadata(
+        f.metadata(
+            f.EVALUATION_FORMAT,
             problem=problem_name,
             noise=noise,
             seed=seed,
             episodes=len(closed),
             nominal_cost=nominal_cost,
             feedback=feedback,
-        ),
+        )
     )
     arrays = [pa.array(np.arange(len(closed), dtype=np.int32)), pa.array(closed, pa.float64()), pa.array(opened, pa.float64())]
     return pa.Table.from_arrays(arrays, schema=schema)
@@ -131,45 +120,93 @@ def summarize(closed: np.ndarray, opened: np.ndarray) -> dict[str, float]:
     }
 
 
-def main(args: argparse.Namespace) -> int:
-    directory = Path(args.dir)
-    if not (math.isfinite(args.noise) and args.noise >= 0):
-        raise ConfigError(f"--noise must be a finite number >= 0, got {args.noise!r}")
-    run_config, summary, policy, feedback = load_run(directory)
+@dataclass(frozen=True)
+class Evaluation:
+    """What ``evaluate`` measured: per-episode costs, closed and open loop, and where they were written."""
+
+    problem: str
+    noise: float
+    seed: int
+    closed_loop: np.ndarray  # [E] costs under the feedback law
+    open_loop: np.ndarray  # [E] costs under u_bar, same noise draws
+    nominal_cost: float
+    feedback: bool  # False: the policy has no gains, so closed loop = open loop
+    where: str  # "serial" or "ray, N tasks"
+    path: Path | None = None
+    stats: dict[str, float] = field(default_factory=dict)
+
+    def report(self) -> str:
+        """The lines `roilqr evaluate` prints."""
+        s = self.stats
+        lines = [
+            f"{self.problem}: {len(self.closed_loop)} episodes, process noise sigma = {self.noise:g}, seed {self.seed} ({self.where})",
+            f"  nominal cost (no noise): {self.nominal_cost:.6e}",
+            f"  closed loop (feedback):  {_stats(self.closed_loop)}",
+            f"  open loop (u_bar):       {_stats(self.open_loop)}",
+            f"  median ratio closed/open: {s['median_ratio']:.6f}; closed loop cheaper in {s['closed_better']:.0%} of episodes",
+        ]
+        excess_closed, excess_open = s["closed_mean"] - self.nominal_cost, s["open_mean"] - self.nominal_cost
+        if math.isfinite(excess_open) and excess_open > 0 and math.isfinite(excess_closed):
+            lines.append(
+                f"  cost added by the noise: closed loop {excess_closed:+.4e}, open loop {excess_open:+.4e} "
+                f"(feedback removes {100.0 * (1.0 - excess_closed / excess_open):.3g}% of it)"
+            )
+        if not self.feedback:
+            lines.append("  note: this policy has no feedback gains (see the run's log), so closed loop = open loop")
+        if self.path is not None:
+            lines.append(f"  results in {self.path}")
+        return "\n".join(lines)
+
+
+def _check(noise: Any, episodes: Any, backend: str) -> None:
+    if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not (math.isfinite(noise) and noise >= 0):
+        raise ConfigError(f"noise must be a finite number >= 0, got {noise!r}")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ConfigError(f"episodes must be an integer >= 1, got {episodes!r}")
+    if backend not in ("ray", "serial"):
+        raise ConfigError(f"backend must be ray or serial, got {backend!r}")
+
+
+def evaluate_policy(
+    run_config: RunConfig,
+    policy: FeedbackPolicy,
+    nominal_cost: float,
+    *,
+    noise: float = 0.01,
+    episodes: int = 32,
+    seed: int = 0,
+    backend: str = "ray",
+    address: str | None = None,
+    workers: int | None = None,
+    num_cpus: int | None = None,
+) -> Evaluation:
+    """Closed and open loop of ``policy`` under the same noise draws, in memory (no files)."""
+    _check(noise, episodes, backend)
     problem = run_config.build_problem()
     policy.check_problem(problem)
-    episodes = args.episodes
-    if getattr(args, "backend", "ray") == "serial":
-        closed, opened = run_serial(problem, policy, args.noise, args.seed, episodes)
+    if backend == "serial":
+        closed, opened = run_serial(problem, policy, noise, seed, episodes)
         where = "serial"
     else:
-        closed, opened, chunks = run_ray(args, run_config, policy, episodes)
+        closed, opened, chunks = run_ray(run_config, policy, noise, seed, episodes, address, num_cpus, workers)
         where = f"ray, {chunks} task{'s' if chunks != 1 else ''}"
+    return Evaluation(run_config.problem, noise, seed, closed, opened, nominal_cost, policy.has_feedback, where, None, summarize(closed, opened))
+
+
+def evaluate_dir(directory: Path, **options: Any) -> Evaluation:
+    """Evaluate the policy saved in ``directory``; writes evaluation.parquet (and .png with matplotlib) there."""
+    directory = Path(directory)
+    _check(options.get("noise", 0.01), options.get("episodes", 32), options.get("backend", "ray"))
+    run_config, summary, policy = load_run(directory)
     nominal = float(summary.get("final_cost", math.nan))
-    write_parquet(evaluation_table(run_config.problem, closed, opened, args.noise, args.seed, nominal, feedback), directory / EVALUATION_FILE)
-    stats = summarize(closed, opened)
-    lines = [
-        f"{run_config.problem}: {episodes} episodes, process noise sigma = {args.noise:g}, seed {args.seed} ({where})",
-        f"  nominal cost (no noise): {nominal:.6e}",
-        f"  closed loop (feedback):  {_stats(closed)}",
-        f"  open loop (u_bar):       {_stats(opened)}",
-        f"  median ratio closed/open: {stats['median_ratio']:.6f}; closed loop cheaper in {stats['closed_better']:.0%} of episodes",
-    ]
-    excess_closed, excess_open = stats["closed_mean"] - nominal, stats["open_mean"] - nominal
-    if math.isfinite(excess_open) and excess_open > 0 and math.isfinite(excess_closed):
-        lines.append(
-            f"  cost added by the noise: closed loop {excess_closed:+.4e}, open loop {excess_open:+.4e} "
-            f"(feedback removes {100.0 * (1.0 - excess_closed / excess_open):.3g}% of it)"
-        )
-    if not feedback:
-        lines.append("  note: this policy has no feedback gains (see the run's log), so closed loop = open loop")
+    result = evaluate_policy(run_config, policy, nominal, **options)
+    table = evaluation_table(run_config.problem, result.closed_loop, result.open_loop, result.noise, result.seed, nominal, policy.has_feedback)
+    result = dataclasses.replace(result, path=f.write_parquet(table, directory / f.EVALUATION_FILE))
     try:
         from . import plots
     except ImportError:
-        lines.append("  (matplotlib is not installed: no evaluation.png)")
+        pass  # the CLI says so; the numbers are written
     else:
-        data = {"cost_closed_loop": closed, "cost_open_loop": opened, "meta": {"noise": args.noise, "problem": run_config.problem, "nominal_cost": nominal}}
-        plots.evaluation(data, directory / "evaluation.png", run_config.problem)
-    lines.append(f"  results in {directory / EVALUATION_FILE}")
-    print("\n".join(lines))
-    return 0
+        data = {"cost_closed_loop": result.closed_loop, "cost_open_loop": result.open_loop, "meta": {"noise": result.noise, "problem": run_config.problem, "nominal_cost": nominal}}
+        plots.evaluation(data, directory / f.EVALUATION_PLOT, run_config.problem)
+    return result

@@ -13,6 +13,7 @@ rendered by Agg, so drawing is safe in any process (workers, notebooks, CI).
 
 from __future__ import annotations
 
+import io
 import logging
 from contextlib import contextmanager
 from pathlib import Path
@@ -22,6 +23,8 @@ import matplotlib
 import numpy as np
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
+
+from .formats import write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -48,10 +51,10 @@ def _style() -> Iterator[None]:
 
 
 def _save(fig: Figure, path: Path) -> Path:
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=DPI)
-    tmp.replace(path)
-    return path
+    """Render to PNG bytes and hand them to the one atomic writer."""
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=DPI)
+    return write_bytes(path, buffer.getvalue())
 
 
 def _title(files) -> str:

@@ -48,5 +48,6 @@ class Progress:
     def finish(self, final_cost: float, initial_cost: float, iterations: int, reason: str, seconds: float, out_dir) -> None:
         self._emit(
             f"{self.problem}: {reason} after {iterations} iterations, cost {initial_cost:.6e} -> {final_cost:.6e} "
-            f"({final_cost / initial_cost:.3%} of initial), solver {seconds:.2f} s; results in {out_dir}"
+            f"({final_cost / initial_cost:.3%} of initial), solver {seconds:.2f} s"
+            + (f"; results in {out_dir}" if out_dir is not None else "")
         )

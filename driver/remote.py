@@ -19,6 +19,7 @@ from urllib.parse import urlparse
 
 from roilqr_dist.config import load_toml
 from roilqr_dist.errors import ConfigError, RoilqrError, first_line
+from roilqr_dist.problems import PROBLEMS
 
 # Seconds to wait for the dashboard's TCP port before declaring it unreachable.
 CONNECT_TIMEOUT = 10.0
@@ -70,7 +71,7 @@ def client(args: argparse.Namespace):
 def entrypoint(args: argparse.Namespace) -> str:
     """The `roilqr run ...` command the job runs on the cluster."""
     if not args.problem:
-        raise ConfigError("submit needs a PROBLEM (burgers, allen_cahn, cahn_hilliard, or module:Class)")
+        raise ConfigError(f"submit needs a PROBLEM ({', '.join(PROBLEMS)}, or module:Class)")
     words = ["roilqr", "run", args.problem, "--address", "auto"]
     # A local TOML file does not exist on the cluster: send its values as --set
     # pairs (before the explicit ones, so those still win).

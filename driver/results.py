@@ -2,20 +2,15 @@
 
 from __future__ import annotations
 
-import json
 import platform
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from roilqr_dist.config import RunConfig
 from roilqr_dist.solver import PHASES, SolveResult
 
-from .checkpoint import atomic_write_text
-
-SUMMARY_FORMAT = "roilqr-summary/1"
+from .formats import SUMMARY_FILE, SUMMARY_FORMAT, write_json
 
 
 def versions() -> dict[str, str]:
@@ -47,6 +42,10 @@ def summary(run_config: RunConfig, result: SolveResult, run_info: dict[str, Any]
         "final_cost": result.final_cost,
         "iterations": result.iterations,
         "stop_reason": result.stop_reason,
+        "success": result.success,
+        "message": result.message,
+        "simulations": result.simulations,
+        "rollout_calls": result.rollout_calls,
         "final_modes": result.records[-1].modes if result.records else None,
         "n_x": int(result.states.shape[1]),
         "n_u": int(result.controls.shape[1]),
@@ -62,13 +61,5 @@ def write_results(out_dir: Path, run_config: RunConfig, result: SolveResult, run
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     data = summary(run_config, result, run_info)
-    atomic_write_text(out_dir / "summary.json", json.dumps(data, indent=2, default=_json_default))
+    write_json(out_dir / SUMMARY_FILE, data)
     return data
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

@@ -34,8 +34,8 @@ class RolloutBackend(ABC):
         """Antithetic one-step rollouts at every t, as reduced snapshots (see ``snapshot_schema``)."""
 
     @abstractmethod
-    def candidates(self, gains: Gains, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Closed-loop costs [E] and applied controls [E, T, n_u] for each step size."""
+    def candidates(self, gains: Gains, step_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closed-loop costs [E] and applied controls [E, T, n_u] for each line-search step size."""
 
     def workers_alive(self) -> int:
         return 1
@@ -68,8 +68,8 @@ class SerialBackend(RolloutBackend):
     def perturb(self, spec: PerturbSpec) -> pa.RecordBatch:
         return perturbation_rollouts(self.problem, self._require(), spec, range(self.problem.horizon))
 
-    def candidates(self, gains: Gains, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        costs, controls, states = closed_loop_candidates(self.problem, self._require(), gains, steps, return_states=True)
+    def candidates(self, gains: Gains, step_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        costs, controls, states = closed_loop_candidates(self.problem, self._require(), gains, step_sizes, return_states=True)
         self._last_candidates = (controls, states)
         return costs, controls
 

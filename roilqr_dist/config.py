@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from . import custom as _custom
 from . import validation as v
 from .errors import ConfigError
 from .problems import PROBLEM_CONFIGS
@@ -188,9 +189,8 @@ def resolve(problem: str, overrides: Mapping[str, Any] = ()) -> RunConfig:
     dataclass fields are then the problem keys.
     """
     custom = None
-    if ":" in problem:
-        from . import custom
-
+    if _custom.is_import_path(problem):
+        custom = _custom
         problem_cls = custom.config_class(problem)
     elif problem not in PROBLEM_CONFIGS:
         raise ConfigError(f"unknown problem {problem!r}; choose one of {', '.join(PROBLEM_CONFIGS)}, or give pkg.module:ClassName of your own model")

@@ -27,3 +27,11 @@ def state_weights(cost: QuadraticCost, horizon: int) -> np.ndarray:
     weights = np.full(horizon + 1, cost.q * cost.cell_volume)
     weights[-1] = cost.q_terminal * cost.cell_volume
     return weights
+
+
+def stage_costs(problem, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+    """Cost of each step [T+1]: q w |x_t - g|^2 + r |u_t|^2 for t < T, qT w |x_T - g|^2 at T (they sum to J)."""
+    err = states - problem.goal
+    out = state_weights(problem.cost, problem.horizon) * np.einsum("ti,ti->t", err, err)
+    out[:-1] += problem.cost.r * np.einsum("ti,ti->t", controls, controls)
+    return out

@@ -1,15 +1,17 @@
 """The feedback law a run leaves behind, and its evaluation under process noise.
 
-``policy.npz`` (written by ``driver.artifacts``) holds the last accepted
-backward pass's gains around the final nominal trajectory::
+``policy.npz`` holds the last accepted backward pass's gains around the final
+nominal trajectory::
 
     u_t = u_bar_t + K_t Phi^T (x_t - x_bar_t)
 
-the solver's sign convention (``rollouts.closed_loop_candidates`` with the
+the solver's sign convention (the line search's closed loop with the
 feed-forward step eps = 0: the nominal already includes it).  With
 ``identity = True`` the basis is the identity (full-order ILQR) and no Phi is
-stored.  This module is pure numpy: the Ray fan-out of episodes lives in
-``driver/evaluate.py`` and calls :func:`evaluate_chunk` on each worker.
+stored.  This module owns the npz encoding (:meth:`FeedbackPolicy.to_bytes`,
+:meth:`FeedbackPolicy.from_bytes`); ``driver.formats`` owns where the bytes go.
+It is pure numpy: the Ray fan-out of episodes lives in ``driver/evaluate.py``
+and calls :func:`evaluate_chunk` on each worker.
 
 Noise: episode ``e`` adds ``noise * w_t`` to the state after every step, with
 ``w = stream(seed, NOISE_STREAM, e).standard_normal((T, n_x))``.  The draws of
@@ -20,15 +22,14 @@ closed and open loop see the same draws.
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .cost import trajectory_cost
-from .errors import ConfigError, SimulationError
-from .rollouts import NOISE_STREAM, _step, stream
+from .errors import ConfigError
+from .rollouts import NOISE_STREAM, Nominal, closed_loop, project_rows, stream
 
 POLICY_FORMAT = "roilqr-policy/1"
 
@@ -47,13 +48,14 @@ class Rollouts:
 class FeedbackPolicy:
     """u_t(x) = u_bar_t + K_t Phi^T (x - x_bar_t), from a run's final nominal and gains."""
 
-    K: np.ndarray  # [T, n_u, p]
-    k: np.ndarray  # [T, n_u] feed-forward of the last backward pass (kept for reference; not applied)
+    feedback: np.ndarray  # [T, n_u, p] K_t
+    feedforward: np.ndarray  # [T, n_u] k_t of the last backward pass (kept for reference; not applied)
     u_bar: np.ndarray  # [T, n_u]
     x_bar: np.ndarray  # [T+1, n_x]
     Phi: np.ndarray | None  # [n_x, p], None for the identity basis
     problem: str = ""
     goal: np.ndarray | None = None  # [n_x], when the file has it
+    has_feedback: bool = True  # False when the run accepted no iteration (K = 0)
 
     def __post_init__(self) -> None:
         horizon, n_u = self.u_bar.shape
@@ -63,10 +65,10 @@ class FeedbackPolicy:
             raise ConfigError(f"policy: x_bar has shape {self.x_bar.shape}, expected (T+1, n_x) = {(horizon + 1, n_x)}")
         if self.Phi is not None and self.Phi.shape[0] != n_x:
             raise ConfigError(f"policy: Phi has shape {self.Phi.shape}, expected (n_x, p) with n_x = {n_x}")
-        if self.K.shape != (horizon, n_u, p):
-            raise ConfigError(f"policy: K has shape {self.K.shape}, expected (T, n_u, p) = {(horizon, n_u, p)}")
-        if self.k.shape != (horizon, n_u):
-            raise ConfigError(f"policy: k has shape {self.k.shape}, expected (T, n_u) = {(horizon, n_u)}")
+        if self.feedback.shape != (horizon, n_u, p):
+            raise ConfigError(f"policy: K has shape {self.feedback.shape}, expected (T, n_u, p) = {(horizon, n_u, p)}")
+        if self.feedforward.shape != (horizon, n_u):
+            raise ConfigError(f"policy: k has shape {self.feedforward.shape}, expected (T, n_u) = {(horizon, n_u)}")
 
     @property
     def horizon(self) -> int:
@@ -88,19 +90,11 @@ class FeedbackPolicy:
     def p(self) -> int:
         return self.n_x if self.Phi is None else self.Phi.shape[1]
 
-    # ---- files ---------------------------------------------------------------
+    @property
+    def nominal(self) -> Nominal:
+        return Nominal(self.x_bar, self.u_bar, self.Phi)
 
-    @classmethod
-    def load(cls, path: str | Path) -> "FeedbackPolicy":
-        """Read ``policy.npz`` (no pickles: ``allow_pickle=False``)."""
-        path = Path(path)
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                return cls.from_arrays({key: data[key] for key in data.files})
-        except FileNotFoundError:
-            raise ConfigError(f"no policy file {str(path)!r}") from None
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"cannot read policy {str(path)!r} ({exc})") from None
+    # ---- the npz encoding ------------------------------------------------------
 
     @classmethod
     def from_arrays(cls, data: Mapping[str, Any]) -> "FeedbackPolicy":
@@ -116,13 +110,14 @@ class FeedbackPolicy:
             raise ConfigError("policy has identity = False but no Phi")
         goal = data.get("goal")
         return cls(
-            K=np.asarray(data["K"], dtype=float),
-            k=np.asarray(data["k"], dtype=float),
+            feedback=np.asarray(data["K"], dtype=float),
+            feedforward=np.asarray(data["k"], dtype=float),
             u_bar=np.asarray(data["u_bar"], dtype=float),
             x_bar=np.asarray(data["x_bar"], dtype=float),
             Phi=None if identity else np.asarray(data["Phi"], dtype=float),
             problem=str(np.asarray(data.get("problem", ""))),
             goal=None if goal is None else np.asarray(goal, dtype=float),
+            has_feedback=bool(np.asarray(data.get("feedback", True))),
         )
 
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -131,8 +126,9 @@ class FeedbackPolicy:
             "format": np.array(POLICY_FORMAT),
             "problem": np.array(self.problem),
             "identity": np.array(self.identity),
-            "K": self.K,
-            "k": self.k,
+            "feedback": np.array(self.has_feedback),
+            "K": self.feedback,
+            "k": self.feedforward,
             "u_bar": self.u_bar,
             "x_bar": self.x_bar,
         }
@@ -142,43 +138,45 @@ class FeedbackPolicy:
             out["goal"] = self.goal
         return out
 
+    def to_bytes(self) -> bytes:
+        """policy.npz as bytes (a file or an object-store object is written whole from them)."""
+        buffer = io.BytesIO()
+        np.savez(buffer, **self.to_arrays())
+        return buffer.getvalue()
+
+    @classmethod
+    def from_bytes(cls, data: bytes, where: str = "policy.npz") -> "FeedbackPolicy":
+        """Read policy.npz bytes (no pickles: ``allow_pickle=False``); ``where`` names it in errors."""
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as arrays:
+                return cls.from_arrays({key: arrays[key] for key in arrays.files})
+        except (OSError, ValueError) as exc:
+            if isinstance(exc, ConfigError):
+                raise ConfigError(f"{where}: {exc}") from None
+            raise ConfigError(f"cannot read policy {where} ({exc})") from None
+
     # ---- the law -------------------------------------------------------------
 
-    def project(self, dx: np.ndarray) -> np.ndarray:
-        """alpha = Phi^T dx for rows dx [B, n_x], computed so that a row's result never depends on B."""
-        if self.Phi is None:
-            return dx
-        alpha = np.empty((dx.shape[0], self.Phi.shape[1]))
-        for i in range(dx.shape[0]):
-            # Sequential sum over n_x of the elementwise products: a fixed order per entry.
-            alpha[i] = (dx[i, :, None] * self.Phi).sum(axis=0)
-        return alpha
-
     def control(self, t: int, x: np.ndarray) -> np.ndarray:
-        """u_t for states ``x`` [B, n_x] (or one state [n_x]); returns [B, n_u] (or [n_u])."""
+        """u_t for states ``x`` [B, n_x] (or one state [n_x]); returns [B, n_u] (or [n_u]).
+
+        The arithmetic is that of the closed-loop rollout, row by row, so a
+        row's control does not depend on the batch it is in.
+        """
         x = np.asarray(x, dtype=float)
         single = x.ndim == 1
         rows = x[None, :] if single else x
         if rows.shape[1] != self.n_x:
             raise ValueError(f"policy.control: states have {rows.shape[1]} entries, the policy {self.n_x}")
-        alpha = self.project(rows - self.x_bar[t])
-        gain = self.K[t]
-        u = np.empty((rows.shape[0], self.n_u))
-        for i in range(rows.shape[0]):
-            u[i] = self.u_bar[t] + (gain * alpha[i]).sum(axis=1)
+        alpha = project_rows(self.Phi, rows - self.x_bar[t])
+        u = self.u_bar[t] + np.zeros((rows.shape[0], self.n_u))
+        u = u + np.stack([self.feedback[t] @ alpha[i] for i in range(rows.shape[0])])
         return u[0] if single else u
 
     # ---- rollouts ------------------------------------------------------------
 
-    def rollout(
-        self,
-        problem: Any,
-        noise_sigma: float,
-        episodes: int | Sequence[int],
-        seed: int = 0,
-        feedback: bool = True,
-    ) -> Rollouts:
-        """Episodes against the full-order simulator: closed loop (``feedback``) or the open-loop u_bar.
+    def rollout(self, problem: Any, noise_sigma: float, episodes: int | Sequence[int], seed: int = 0, loop: str = "closed") -> Rollouts:
+        """Episodes against the full-order simulator: ``loop = "closed"`` (feedback) or ``"open"`` (u_bar).
 
         ``episodes`` is a count (episodes 0..E-1) or the episode indices.  The
         state gets ``noise_sigma * w_t`` added after each step (see the module
@@ -186,6 +184,8 @@ class FeedbackPolicy:
         nominal trajectory exactly.
         """
         self.check_problem(problem)
+        if loop not in ("closed", "open"):
+            raise ConfigError(f"loop must be closed or open, got {loop!r}")
         indices = np.arange(episodes) if isinstance(episodes, (int, np.integer)) else np.asarray(list(episodes), dtype=np.int64)
         if not (np.isfinite(noise_sigma) and noise_sigma >= 0):
             raise ConfigError(f"noise must be a finite number >= 0, got {noise_sigma!r}")
@@ -196,26 +196,9 @@ class FeedbackPolicy:
             for row, episode in enumerate(indices):
                 noise[row] = stream(seed, NOISE_STREAM, int(episode)).standard_normal((horizon, n_x))
             noise *= noise_sigma
-        states = np.empty((e, horizon + 1, n_x))
-        controls = np.empty((e, horizon, self.n_u))
-        x = np.repeat(np.asarray(problem.x0, dtype=float)[None, :], e, axis=0)
-        states[:, 0] = x
-        alive = np.ones(e, dtype=bool)
-        loop = "closed-loop" if feedback else "open-loop"
-        with np.errstate(all="ignore"):
-            for t in range(horizon):
-                u = self.control(t, x) if feedback else np.repeat(self.u_bar[t][None, :], e, axis=0)
-                controls[:, t] = u
-                x = _step(problem, x, u, f"a {loop} evaluation episode at t = {t}")
-                if x.shape != (e, n_x):
-                    raise SimulationError(f"{problem.name}: step returned shape {x.shape} during a {loop} evaluation episode at t = {t}, expected {(e, n_x)}")
-                if noise is not None:
-                    x = x + noise[:, t]
-                alive &= np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(u), axis=1)
-                x = np.where(alive[:, None], x, problem.x0)  # a blown-up episode stops; keep the others finite
-                states[:, t + 1] = x
-        costs = trajectory_cost(problem.cost, problem.goal, states, controls)
-        costs[~alive] = np.inf
+        offsets = np.zeros((e, horizon, self.n_u))
+        feedback = self.feedback if loop == "closed" else None
+        costs, controls, states = closed_loop(problem, self.nominal, feedback, offsets, noise, what=f"a {loop}-loop evaluation episode")
         return Rollouts(indices, states, controls, costs)
 
     def check_problem(self, problem: Any) -> None:
@@ -233,8 +216,8 @@ def evaluate_episodes(
     """Costs (closed loop [E], open loop [E]) of the given episodes, both under the same noise draws."""
     if not isinstance(policy, FeedbackPolicy):
         policy = FeedbackPolicy.from_arrays(policy)
-    closed = policy.rollout(problem, noise, episode_indices, seed, feedback=True).costs
-    opened = policy.rollout(problem, noise, episode_indices, seed, feedback=False).costs
+    closed = policy.rollout(problem, noise, episode_indices, seed, loop="closed").costs
+    opened = policy.rollout(problem, noise, episode_indices, seed, loop="open").costs
     return closed, opened
 
 

@@ -62,8 +62,14 @@ class PerturbSpec:
 
 @dataclass(frozen=True)
 class Gains:
-    k: np.ndarray  # [T, n_u] feed-forward
-    K: np.ndarray  # [T, n_u, p] feedback on the projected deviation Phi^T (x - xbar)
+    """The control update du_t = eps k_t + K_t Phi^T (x_t - xbar_t) of one backward pass.
+
+    Named in words (``feedforward`` = k, ``feedback`` = K) because ``K`` is also
+    the problems' substep count; ``policy.npz`` keeps the paper's ``k``/``K`` keys.
+    """
+
+    feedforward: np.ndarray  # [T, n_u] k_t
+    feedback: np.ndarray  # [T, n_u, p] K_t, acting on the projected deviation Phi^T (x - xbar)
 
 
 def snapshot_schema(p: int, n_u: int) -> pa.Schema:
@@ -127,14 +133,14 @@ def forward(problem: Problem, controls: np.ndarray) -> np.ndarray:
     return states
 
 
-def perturbation_rollouts(problem: Problem, nominal: Nominal, spec: PerturbSpec, steps: Sequence[int]) -> pa.RecordBatch:
-    """One-step antithetic rollouts at each t in ``steps``, returned as reduced snapshots."""
+def perturbation_rollouts(problem: Problem, nominal: Nominal, spec: PerturbSpec, time_steps: Sequence[int]) -> pa.RecordBatch:
+    """One-step antithetic rollouts at each t in ``time_steps``, returned as reduced snapshots."""
     p, n_u, n = nominal.p, problem.n_u, spec.n_pairs
     per_group = max(1, MAX_BATCH_ENTRIES // (2 * n * problem.n_x))
     t_col, pair_col, da_col, du_col, dy_col = [], [], [], [], []
-    steps = list(steps)
-    for start in range(0, len(steps), per_group):
-        group = steps[start : start + per_group]
+    time_steps = list(time_steps)
+    for start in range(0, len(time_steps), per_group):
+        group = time_steps[start : start + per_group]
         x_in = np.empty((len(group), 2, n, problem.n_x))
         u_in = np.empty((len(group), 2, n, n_u))
         draws = []
@@ -173,34 +179,67 @@ def snapshots_to_arrow(p, n_u, t_col, pair_col, da_col, du_col, dy_col) -> pa.Re
     return pa.RecordBatch.from_arrays(arrays, schema=schema)
 
 
-def closed_loop_candidates(problem: Problem, nominal: Nominal, gains: Gains, steps: np.ndarray, return_states: bool = False):
-    """Closed-loop rollouts u_t = ubar_t + eps k_t + K_t Phi^T (x_t - xbar_t), one per step size.
+def project_rows(nominal_modes: np.ndarray | None, dx: np.ndarray) -> np.ndarray:
+    """alpha = Phi^T dx for rows dx [B, n_x], one row at a time, so a row's result never depends on B."""
+    if nominal_modes is None:
+        return dx.copy()
+    return np.stack([(dx[i : i + 1] @ nominal_modes)[0] for i in range(dx.shape[0])]) if dx.shape[0] else np.empty((0, nominal_modes.shape[1]))
 
-    Returns costs [E] (+inf where the simulation blew up) and the controls
-    actually applied [E, T, n_u] (and the states [E, T+1, n_x] if asked).  The projection is done row by row so a
-    candidate's controls are the same in any batch.
+
+def closed_loop(
+    problem: Problem,
+    nominal: Nominal,
+    feedback: np.ndarray | None,
+    offsets: np.ndarray,
+    noise: np.ndarray | None = None,
+    what: str = "a closed-loop rollout",
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The one closed-loop rollout: u_t = ubar_t + offsets[:, t] + K_t Phi^T (x_t - xbar_t), for a batch of E rows.
+
+    The line search passes offsets eps_e k_t (one row per step size); a saved
+    policy passes zero offsets, and ``feedback = None`` replays the open-loop
+    ubar.  ``noise`` [E, T, n_x] is added to the state after each step (process
+    noise of an evaluation).  A row whose simulation blows up stops (its cost
+    is +inf) while the others go on.  Projections are row by row, so a row's
+    trajectory is the same in any batch and on any worker.
+
+    Returns costs [E], applied controls [E, T, n_u] and states [E, T+1, n_x].
     """
-    steps = np.asarray(steps, dtype=float)
-    e, horizon = steps.shape[0], nominal.controls.shape[0]
-    x = np.repeat(problem.x0[None, :], e, axis=0)
+    e, horizon = offsets.shape[0], nominal.controls.shape[0]
+    x = np.repeat(np.asarray(problem.x0, dtype=float)[None, :], e, axis=0)
     states = np.empty((e, horizon + 1, problem.n_x))
     controls = np.empty((e, horizon, problem.n_u))
     states[:, 0] = x
     alive = np.ones(e, dtype=bool)
     with np.errstate(all="ignore"):
         for t in range(horizon):
-            dx = x - nominal.states[t]
-            feedback = np.stack([gains.K[t] @ nominal.project(dx[i : i + 1])[0] for i in range(e)])
-            u = nominal.controls[t] + steps[:, None] * gains.k[t] + feedback
+            u = nominal.controls[t] + offsets[:, t]
+            if feedback is not None:
+                alpha = project_rows(nominal.modes, x - nominal.states[t])
+                u = u + np.stack([feedback[t] @ alpha[i] for i in range(e)])
             controls[:, t] = u
-            x = _step(problem, x, u, f"the line search at t = {t}")
+            x = _step(problem, x, u, f"{what} at t = {t}")
             if x.shape != (e, problem.n_x):
-                raise SimulationError(f"{problem.name}: step returned shape {x.shape} during the line search, expected {(e, problem.n_x)}")
+                raise SimulationError(f"{problem.name}: step returned shape {x.shape} during {what} at t = {t}, expected {(e, problem.n_x)}")
+            if noise is not None:
+                x = x + noise[:, t]
             alive &= np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(u), axis=1)
-            x = np.where(alive[:, None], x, problem.x0)  # a dead candidate stops; keep the others finite
+            x = np.where(alive[:, None], x, problem.x0)  # a dead row stops; keep the others finite
             states[:, t + 1] = x
     costs = trajectory_cost(problem.cost, problem.goal, states, controls)
     costs[~alive] = np.inf
+    return costs, controls, states
+
+
+def closed_loop_candidates(problem: Problem, nominal: Nominal, gains: Gains, step_sizes: np.ndarray, return_states: bool = False):
+    """The line search: :func:`closed_loop` with offsets eps k_t, one row per step size eps.
+
+    Returns costs [E] (+inf where the simulation blew up) and the controls
+    actually applied [E, T, n_u] (and the states [E, T+1, n_x] if asked).
+    """
+    step_sizes = np.asarray(step_sizes, dtype=float)
+    offsets = step_sizes[:, None, None] * gains.feedforward[None, :, :]
+    costs, controls, states = closed_loop(problem, nominal, gains.feedback, offsets, what="the line search")
     return (costs, controls, states) if return_states else (costs, controls)
 
 

@@ -29,6 +29,15 @@ from .sysid import identify
 PHASES = ("forward", "pod", "rollouts", "identification", "backward", "line_search")
 # Backward passes (with mu raised between them) tried before an iteration gives up.
 MAX_ATTEMPTS = 6
+# Why a solve stopped; only "converged" is a success.
+STOP_MESSAGES = {
+    "converged": "the relative cost decrease fell below tol",
+    "max_iter": "max_iter iterations were reached before the cost stalled",
+    "no admissible step": "no step size of the line search decreased the cost enough (Armijo), even with more regularisation",
+    "regularisation exhausted": "Q_uu + mu I stayed indefinite up to the largest regularisation tried (mu_max, or MAX_ATTEMPTS raises)",
+}
+# One-step simulations are counted per phase of the loop.
+SIMULATION_PHASES = ("forward", "rollouts", "line_search")
 
 
 @dataclass(frozen=True)
@@ -58,10 +67,22 @@ class LoopState:
     initial_cost: float
     records: list[IterationRecord] = field(default_factory=list)
     seconds: float = 0.0  # solver wall time spent so far
+    simulations: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SIMULATION_PHASES, 0))
+    rollout_calls: int = 0  # calls of the backend's forward, perturb and candidates
 
 
 @dataclass(frozen=True)
 class SolveResult:
+    """The outcome of :func:`solve`, read like scipy's ``OptimizeResult``.
+
+    ``success`` is True only for ``stop_reason == "converged"``; ``message``
+    says why the loop stopped in words.  ``simulations`` counts one-step
+    simulations (one row advanced by one control step) per phase; the forward
+    pass of an accepted candidate is answered from the line search's own
+    states by both shipped backends, so it costs none.  ``rollout_calls`` counts
+    the backend calls (forward, perturb, candidates).
+    """
+
     states: np.ndarray  # [T+1, n_x] final nominal trajectory
     controls: np.ndarray  # [T, n_u] final nominal controls
     gains: Gains | None  # k_t, K_t of the last accepted backward pass
@@ -72,10 +93,24 @@ class SolveResult:
     stop_reason: str
     seconds: float
     gain_modes: np.ndarray | None = None  # the basis K_t acts in (that of the last accepted iteration)
+    simulations: dict[str, int] = field(default_factory=dict)
+    rollout_calls: int = 0
 
     @property
     def iterations(self) -> int:
         return len(self.records)
+
+    @property
+    def success(self) -> bool:
+        return self.stop_reason == "converged"
+
+    @property
+    def message(self) -> str:
+        return STOP_MESSAGES.get(self.stop_reason, self.stop_reason)
+
+    @property
+    def total_simulations(self) -> int:
+        return int(sum(self.simulations.values()))
 
 
 def initial_controls(problem: Problem, cfg: SolverConfig) -> np.ndarray:
@@ -130,6 +165,76 @@ def _admissible(cfg: SolverConfig, cost: float, costs: np.ndarray, steps: np.nda
     return np.isfinite(costs) & (costs < cost) & (cost - costs >= required)
 
 
+@dataclass(frozen=True)
+class Attempt:
+    """The outcome of the regularised backward pass + line search of one iteration."""
+
+    accepted: bool
+    mu: float  # the regularisation to start the next iteration with
+    reason: str = ""  # why nothing was accepted
+    backward: BackwardResult | None = None
+    mu_used: float = float("nan")  # the regularisation of the accepted backward pass
+    step_size: float = 0.0
+    controls: np.ndarray | None = None  # the accepted candidate's applied controls [T, n_u]
+
+
+def _raise_mu(cfg: SolverConfig, mu: float) -> float:
+    return min(max(mu * cfg.mu_factor, cfg.mu_min), cfg.mu_max)
+
+
+def _pick(cfg: SolverConfig, costs: np.ndarray, step_sizes: np.ndarray, ok: np.ndarray) -> int:
+    idx = np.flatnonzero(ok)
+    return int(idx[np.argmin(costs[idx])] if cfg.line_search == "best" else idx[np.argmax(step_sizes[idx])])
+
+
+def regularised_step(cfg, backend, a, b, derivatives, cost, mu, step_sizes, work, lap) -> Attempt:
+    """Backward pass then line search, raising mu (Levenberg-Marquardt) until a step is admissible.
+
+    Gives up after MAX_ATTEMPTS passes, or as soon as mu is pinned at mu_max,
+    since a further attempt would only repeat the same computation.
+    """
+    searched = False
+    for _ in range(MAX_ATTEMPTS):
+        try:
+            bp = backward_pass(a, b, *derivatives, mu)
+        except NotPositiveDefinite:
+            lap("backward")
+            if mu >= cfg.mu_max:
+                break
+            mu = _raise_mu(cfg, mu)
+            continue
+        lap("backward")
+        costs, cand_controls = backend.candidates(bp.gains, step_sizes)
+        work.rollout_calls += 1
+        work.simulations["line_search"] += step_sizes.shape[0] * cand_controls.shape[1]
+        searched = True
+        lap("line_search")
+        ok = _admissible(cfg, cost, costs, step_sizes, bp)
+        if ok.any():
+            pick = _pick(cfg, costs, step_sizes, ok)
+            return Attempt(True, max(mu / cfg.mu_factor, cfg.mu_min), "", bp, mu, float(step_sizes[pick]), cand_controls[pick])
+        if mu >= cfg.mu_max:
+            break
+        mu = _raise_mu(cfg, mu)
+    return Attempt(False, mu, "no admissible step" if searched else "regularisation exhausted")
+
+
+def _forward(problem: Problem, backend: RolloutBackend, controls: np.ndarray, work: LoopState, simulated: bool) -> tuple[np.ndarray, float]:
+    """States and cost of the nominal under ``controls``; ``simulated``: whether this costs simulations."""
+    states = backend.forward(controls)
+    work.rollout_calls += 1
+    if simulated:
+        work.simulations["forward"] += controls.shape[0]
+    return states, float(trajectory_cost(problem.cost, problem.goal, states, controls))
+
+
+def _finish_iteration(state: LoopState, record: IterationRecord, on_iteration, elapsed_before: float, started: float) -> None:
+    state.records.append(record)
+    state.seconds = elapsed_before + time.perf_counter() - started
+    if on_iteration:
+        on_iteration(record, state)
+
+
 def solve(
     problem: Problem,
     cfg: SolverConfig,
@@ -142,11 +247,10 @@ def solve(
     state = resume or LoopState(0, initial_controls(problem, cfg), cfg.mu_init, float("nan"))
     elapsed_before = state.seconds
     controls, mu = state.controls, state.mu
-    states = backend.forward(controls)
-    cost = float(trajectory_cost(problem.cost, problem.goal, states, controls))
+    states, cost = _forward(problem, backend, controls, state, simulated=True)
     if resume is None:
         state.initial_cost = cost
-    steps = np.asarray(cfg.steps, dtype=float)
+    step_sizes = np.asarray(cfg.steps, dtype=float)
     gains: Gains | None = None
     modes: np.ndarray | None = None
     gain_modes: np.ndarray | None = None
@@ -169,51 +273,28 @@ def solve(
         backend.set_nominal(nominal)
         lap("pod")
         batch = backend.perturb(PerturbSpec(cfg.seed, m, n_pairs, cfg.sigma))
+        state.rollout_calls += 1
+        state.simulations["rollouts"] += problem.horizon * 2 * n_pairs
         lap("rollouts")
         a, b = identify(batch, problem.horizon)
         derivatives = _cost_derivatives(problem, nominal)
         lap("identification")
-        accepted = None
-        for _ in range(MAX_ATTEMPTS):
-            try:
-                bp = backward_pass(a, b, *derivatives, mu)
-            except NotPositiveDefinite:
-                mu = min(max(mu * cfg.mu_factor, cfg.mu_min), cfg.mu_max)
-                lap("backward")
-                continue
-            lap("backward")
-            costs, cand_controls = backend.candidates(bp.gains, steps)
-            lap("line_search")
-            ok = _admissible(cfg, cost, costs, steps, bp)
-            if ok.any():
-                idx = np.flatnonzero(ok)
-                pick = idx[np.argmin(costs[idx])] if cfg.line_search == "best" else idx[np.argmax(steps[idx])]
-                accepted = (pick, bp, mu, cand_controls[pick])
-                mu = max(mu / cfg.mu_factor, cfg.mu_min)
-                break
-            mu = min(max(mu * cfg.mu_factor, cfg.mu_min), cfg.mu_max)
-        if accepted is None:
+        attempt = regularised_step(cfg, backend, a, b, derivatives, cost, mu, step_sizes, state, lap)
+        mu = attempt.mu
+        state.iteration, state.mu = m + 1, mu
+        if not attempt.accepted:
             record = IterationRecord(m, cost, 0.0, p, captured, n_pairs, 0.0, mu, backend.workers_alive(), sec)
-            state.records.append(record)
-            state.iteration, state.mu = m + 1, mu
-            state.seconds = elapsed_before + time.perf_counter() - started
-            if on_iteration:
-                on_iteration(record, state)
-            stop_reason = "no admissible step"
+            _finish_iteration(state, record, on_iteration, elapsed_before, started)
+            stop_reason = attempt.reason
             break
-        pick, bp, used_mu, new_controls = accepted
-        gains, gain_modes = bp.gains, modes
-        new_states = backend.forward(new_controls)
-        new_cost = float(trajectory_cost(problem.cost, problem.goal, new_states, new_controls))
+        gains, gain_modes = attempt.backward.gains, modes
+        new_states, new_cost = _forward(problem, backend, attempt.controls, state, simulated=False)
         lap("forward")
         ratio = new_cost / cost
-        controls, states, cost = new_controls, new_states, new_cost
-        record = IterationRecord(m, cost, 1.0 - ratio, p, captured, n_pairs, float(steps[pick]), used_mu, backend.workers_alive(), sec)
-        state.records.append(record)
-        state.iteration, state.controls, state.mu = m + 1, controls, mu
-        state.seconds = elapsed_before + time.perf_counter() - started
-        if on_iteration:
-            on_iteration(record, state)
+        controls, states, cost = attempt.controls, new_states, new_cost
+        state.controls = controls
+        record = IterationRecord(m, cost, 1.0 - ratio, p, captured, n_pairs, attempt.step_size, attempt.mu_used, backend.workers_alive(), sec)
+        _finish_iteration(state, record, on_iteration, elapsed_before, started)
         if ratio >= 1.0 - cfg.tol:
             stop_reason = "converged"
             break
@@ -228,4 +309,6 @@ def solve(
         stop_reason=stop_reason,
         seconds=elapsed_before + time.perf_counter() - started,
         gain_modes=gain_modes,
+        simulations=dict(state.simulations),
+        rollout_calls=state.rollout_calls,
     )

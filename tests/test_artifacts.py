@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import sys
@@ -16,7 +15,7 @@ from driver import artifacts
 from driver.cli import main
 from roilqr_dist.backend import SerialBackend
 from roilqr_dist.config import resolve
-from roilqr_dist.policy import FeedbackPolicy
+from driver.formats import read_policy
 from roilqr_dist.solver import PHASES, solve
 
 
@@ -80,14 +79,14 @@ def test_policy_npz_loads_without_pickle_and_reproduces_the_nominal(burgers_run)
     assert all(a.dtype != object for a in arrays.values())
     assert str(arrays["format"]) == "roilqr-policy/1" and str(arrays["problem"]) == "burgers"
     assert not bool(arrays["identity"]) and bool(arrays["feedback"])
-    np.testing.assert_array_equal(arrays["K"], result.gains.K)
-    np.testing.assert_array_equal(arrays["k"], result.gains.k)
+    np.testing.assert_array_equal(arrays["K"], result.gains.feedback)
+    np.testing.assert_array_equal(arrays["k"], result.gains.feedforward)
     np.testing.assert_array_equal(arrays["Phi"], result.modes)
     np.testing.assert_array_equal(arrays["u_bar"], result.controls)
     np.testing.assert_array_equal(arrays["x_bar"], result.states)
     assert arrays["K"].shape == (problem.horizon, 2, result.modes.shape[1])
 
-    policy = FeedbackPolicy.load(out / "policy.npz")
+    policy = read_policy(out / "policy.npz")
     for t in (0, 7, problem.horizon - 1):
         np.testing.assert_array_equal(policy.control(t, result.states[t]), result.controls[t])
     run = policy.rollout(problem, 0.0, 3, seed=0)
@@ -99,11 +98,11 @@ def test_policy_npz_loads_without_pickle_and_reproduces_the_nominal(burgers_run)
 
 def test_policy_control_is_ubar_plus_K_Phi_T_dx(burgers_run):
     out, _, _, result, _ = burgers_run
-    policy = FeedbackPolicy.load(out / "policy.npz")
+    policy = read_policy(out / "policy.npz")
     rng = np.random.default_rng(1)
     t = 5
     x = result.states[t] + 0.01 * rng.standard_normal((4, result.states.shape[1]))
-    expected = result.controls[t] + (x - result.states[t]) @ result.modes @ result.gains.K[t].T
+    expected = result.controls[t] + (x - result.states[t]) @ result.modes @ result.gains.feedback[t].T
     np.testing.assert_allclose(policy.control(t, x), expected, rtol=1e-12, atol=1e-12)
     # a row's control does not depend on the batch it is in
     np.testing.assert_array_equal(policy.control(t, x)[2], policy.control(t, x[2:3])[0])
@@ -145,7 +144,7 @@ def test_identity_basis_stores_a_flag_not_an_eye_matrix(tmp_path, caplog):
         assert data["K"].shape == (problem.horizon, 2, problem.n_x)
     assert "modes" not in written and not (tmp_path / "modes.png").exists()
     assert "identity basis" in caplog.text
-    policy = FeedbackPolicy.load(tmp_path / "policy.npz")
+    policy = read_policy(tmp_path / "policy.npz")
     np.testing.assert_array_equal(policy.rollout(problem, 0.0, 1).states[0], result.states)
 
 
@@ -153,11 +152,11 @@ def test_gains_are_paired_with_their_own_basis(tmp_path):
     """A run ending on 'no admissible step' built one more basis after its last accepted gains: the policy must use the gains' basis."""
     run_config, problem, result = _solve("burgers", max_iter=60, n_nodes=20, tol=0.0)
     assert result.stop_reason == "no admissible step"
-    assert result.gain_modes is not None and result.gains.K.shape[2] == result.gain_modes.shape[1]
+    assert result.gain_modes is not None and result.gains.feedback.shape[2] == result.gain_modes.shape[1]
     artifacts.write_all(tmp_path, run_config, problem, result)
     with np.load(tmp_path / "policy.npz", allow_pickle=False) as data:
         assert bool(data["feedback"])
-        np.testing.assert_array_equal(data["K"], result.gains.K)
+        np.testing.assert_array_equal(data["K"], result.gains.feedback)
         np.testing.assert_array_equal(data["Phi"], result.gain_modes)
 
 

@@ -12,7 +12,7 @@ import pytest
 from driver.cli import main
 from roilqr_dist.config import from_dict, resolve
 from roilqr_dist.errors import ConfigError
-from roilqr_dist.policy import FeedbackPolicy
+from driver.formats import read_policy
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAT = "examples.heat_plate:HeatPlate"
@@ -152,7 +152,7 @@ def test_heat_plate_end_to_end_through_the_cli(tmp_path, monkeypatch):
     # what a worker does: rebuild the model from the run-config dict, by import path
     problem = from_dict(summary["config"]).build_problem()
     assert type(problem).__name__ == "HeatPlate" and problem.n_x == 144
-    policy = FeedbackPolicy.load(out / "policy.npz")
+    policy = read_policy(out / "policy.npz")
     np.testing.assert_array_equal(policy.rollout(problem, 0.0, 1).states[0], policy.x_bar)
     assert main(["evaluate", str(out), "--noise", "0.02", "--episodes", "4", "--backend", "serial"]) == 0
 

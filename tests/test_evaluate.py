@@ -10,7 +10,8 @@ import pytest
 
 from driver.cli import main
 from roilqr_dist.config import from_dict
-from roilqr_dist.policy import FeedbackPolicy, evaluate_episodes
+from driver.formats import read_policy
+from roilqr_dist.policy import evaluate_episodes
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +24,7 @@ def burgers_dir(tmp_path_factory):
 
 def _problem_and_policy(directory):
     summary = json.loads((directory / "summary.json").read_text())
-    return from_dict(summary["config"]).build_problem(), FeedbackPolicy.load(directory / "policy.npz"), summary
+    return from_dict(summary["config"]).build_problem(), read_policy(directory / "policy.npz"), summary
 
 
 def _evaluate(directory, *extra):
@@ -82,7 +83,7 @@ def test_ray_one_and_two_workers_match_serial(burgers_dir, ray_cluster):
     "argv, needle",
     [
         (["evaluate", "/nonexistent-results-dir", "--backend", "serial"], "no results directory"),
-        (["evaluate", "DIR", "--noise", "nan", "--backend", "serial"], "--noise must be"),
+        (["evaluate", "DIR", "--noise", "nan", "--backend", "serial"], "noise must be"),
     ],
 )
 def test_bad_evaluate_input_is_one_line(argv, needle, burgers_dir, capsys):

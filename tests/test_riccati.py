@@ -79,8 +79,8 @@ def test_backward_pass_gives_the_lq_optimum(seed, p, m, horizon):
     ubar = rng.standard_normal((horizon, m))
     xbar = lq.rollout(ubar)  # zero-gap nominal
     res = backward_pass(lq.a, lq.b, *lq.derivatives(xbar, ubar), mu=0.0)
-    assert res.gains.k.shape == (horizon, m) and res.gains.K.shape == (horizon, m, p)
-    u_star = lq.closed_loop(xbar, ubar, res.gains.k, res.gains.K)
+    assert res.gains.feedforward.shape == (horizon, m) and res.gains.feedback.shape == (horizon, m, p)
+    u_star = lq.closed_loop(xbar, ubar, res.gains.feedforward, res.gains.feedback)
     u_bf = lq.brute_force()
     np.testing.assert_allclose(u_star, u_bf, rtol=1e-8, atol=1e-10 * np.max(np.abs(u_bf)))
     # the brute-force optimum really is optimal (sanity of the reference): random directions only increase J
@@ -89,7 +89,7 @@ def test_backward_pass_gives_the_lq_optimum(seed, p, m, horizon):
         assert lq.cost(u_bf + 1e-3 * rng.standard_normal(u_bf.shape)) > j_opt
     # the open-loop update ubar + k is the first-order step: with the feedback it must be the optimum
     # (checked above); the feed-forward at t = 0 alone already equals it, since x_0 has no deviation
-    np.testing.assert_allclose(ubar[0] + res.gains.k[0], u_bf[0], rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(ubar[0] + res.gains.feedforward[0], u_bf[0], rtol=1e-8, atol=1e-10)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -100,14 +100,14 @@ def test_expected_decrease_equals_true_cost_change(seed):
     xbar = lq.rollout(ubar)
     res = backward_pass(lq.a, lq.b, *lq.derivatives(xbar, ubar), mu=0.0)
     j0 = lq.cost(ubar)
-    j1 = lq.cost(lq.closed_loop(xbar, ubar, res.gains.k, res.gains.K, step=1.0))
+    j1 = lq.cost(lq.closed_loop(xbar, ubar, res.gains.feedforward, res.gains.feedback, step=1.0))
     assert res.expected_linear < 0.0
     assert float(res.expected_decrease(1.0)) == pytest.approx(j1 - j0, rel=1e-8)
     assert j1 == pytest.approx(lq.cost(lq.brute_force()), rel=1e-10)
     # at a partial step eps the quadratic model of the closed-loop cost is exact too:
     # J(eps) - J(0) = eps * lin + eps^2 * quad for an LQ problem
     for eps in (0.25, 0.5, 2.0):
-        j_eps = lq.cost(lq.closed_loop(xbar, ubar, res.gains.k, res.gains.K, step=eps))
+        j_eps = lq.cost(lq.closed_loop(xbar, ubar, res.gains.feedforward, res.gains.feedback, step=eps))
         assert float(res.expected_decrease(eps)) == pytest.approx(j_eps - j0, rel=1e-8)
 
 
@@ -115,7 +115,7 @@ def test_nominal_at_the_optimum_gives_zero_feed_forward():
     lq = LQ(seed=5)
     u_bf = lq.brute_force()
     res = backward_pass(lq.a, lq.b, *lq.derivatives(lq.rollout(u_bf), u_bf), mu=0.0)
-    np.testing.assert_allclose(res.gains.k, 0.0, rtol=0, atol=1e-10 * np.max(np.abs(u_bf)))
+    np.testing.assert_allclose(res.gains.feedforward, 0.0, rtol=0, atol=1e-10 * np.max(np.abs(u_bf)))
     assert abs(res.expected_decrease(1.0)) <= 1e-12 * lq.cost(u_bf)
 
 
@@ -126,7 +126,7 @@ def test_regularisation_shrinks_the_step():
     d = lq.derivatives(xbar, ubar)
     free = backward_pass(lq.a, lq.b, *d, mu=0.0)
     damped = backward_pass(lq.a, lq.b, *d, mu=1e3)
-    assert np.linalg.norm(damped.gains.k) < 0.1 * np.linalg.norm(free.gains.k)
+    assert np.linalg.norm(damped.gains.feedforward) < 0.1 * np.linalg.norm(free.gains.feedforward)
     assert damped.expected_linear < 0.0  # still a descent direction
 
 

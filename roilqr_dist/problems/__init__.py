@@ -1,4 +1,10 @@
-"""The built-in benchmark problems, by name."""
+"""The built-in benchmark problems, by name.
+
+Each follows the same protocol as a user's model (see :mod:`roilqr_dist.custom`):
+a class with a frozen ``Config`` dataclass (``build()`` returns the model),
+``control_names`` and ``grid`` or ``grid_shape``.  Adding a PDE is one module
+plus one line in :data:`PROBLEMS`.
+"""
 
 from __future__ import annotations
 
@@ -6,13 +12,15 @@ from .base import Problem, QuadraticCost
 from .burgers import Burgers, BurgersConfig
 from .phase_field import AllenCahn, AllenCahnConfig, CahnHilliard, CahnHilliardConfig
 
-PROBLEM_CONFIGS = {
-    "burgers": BurgersConfig,
-    "allen_cahn": AllenCahnConfig,
-    "cahn_hilliard": CahnHilliardConfig,
+PROBLEMS: dict[str, type[Problem]] = {
+    "burgers": Burgers,
+    "allen_cahn": AllenCahn,
+    "cahn_hilliard": CahnHilliard,
 }
+PROBLEM_CONFIGS = {name: cls.Config for name, cls in PROBLEMS.items()}
 
 __all__ = [
+    "PROBLEMS",
     "PROBLEM_CONFIGS",
     "Problem",
     "QuadraticCost",

@@ -27,11 +27,16 @@ class QuadraticCost:
 class Problem(ABC):
     """A batched black-box simulator with its initial state, goal and cost.
 
-    Subclasses set ``n_x``, ``n_u``, ``horizon``, ``x0``, ``goal`` and ``cost``
-    in ``__init__`` and implement :meth:`step`.
+    Subclasses name their frozen settings dataclass as ``Config`` (whose
+    ``build()`` returns the model), set ``n_x``, ``n_u``, ``horizon``, ``x0``,
+    ``goal`` and ``cost`` in ``__init__`` and implement :meth:`step`.  Optional,
+    for plots and files: ``control_names`` (n_u strings), ``grid_shape``
+    (row-major field shape) or ``grid`` (1-D coordinates).
     """
 
+    Config: type
     name: str = "problem"
+    control_names: tuple[str, ...] | None = None
     n_x: int
     n_u: int
     horizon: int

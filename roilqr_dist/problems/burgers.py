@@ -47,7 +47,9 @@ class BurgersConfig:
 
 
 class Burgers(Problem):
+    Config = BurgersConfig
     name = "burgers"
+    control_names = ("U1", "U2")
 
     def __init__(self, config: BurgersConfig) -> None:
         self.config = config

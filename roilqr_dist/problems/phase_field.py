@@ -61,14 +61,16 @@ class PhaseField(Problem):
     cells and freshly filled ghosts of its own grid.
 
     Arithmetic: every interior cell sees exactly the floating-point operations
-    of mu = ((4 phi^2 + 2T) phi + h) - gamma lap(phi), lap summed as
+    of the chemical potential c = ((4 phi^2 + 2T) phi + h) - gamma lap(phi), lap summed as
     (-4 phi + phi_{i-1}) + phi_{i+1} + phi_{j-1} + phi_{j+1}, in that order.
-    The kernels carry -mu instead of mu: -4 phi (the Laplacian's first term)
+    The kernels carry -c instead of c: -4 phi (the Laplacian's first term)
     times phi is -(4 phi^2) exactly, and negation commutes with rounding, so
     the results are bit-identical to the plain formula while saving the
     multiplication by 4.  All operations are elementwise (no reductions, no
     BLAS), so a row's result does not depend on its batch.
     """
+
+    control_names = ("T_A", "h_A", "T_B", "h_B")
 
     def __init__(self, config: "AllenCahnConfig | CahnHilliardConfig", goal_width: int, x0_value: float) -> None:
         self.config = config
@@ -115,7 +117,7 @@ class PhaseField(Problem):
             out[...] = full.reshape(-1)[block.span]
 
     def _neg_potential(self, block: "_Block", out: np.ndarray) -> None:
-        """-mu = -(4 phi^3 + 2 T phi + h) + gamma lap(phi) on the span, into ``out``.
+        """-c = -(4 phi^3 + 2 T phi + h) + gamma lap(phi) on the span, into ``out``.
 
         Fills phi's ghost cells first.  Numpy calls take their output
         positionally and constants as 0-d arrays: on grids of a few hundred
@@ -142,7 +144,7 @@ _MINUS_FOUR = np.array(-4.0)
 class _Block:
     """Buffers and views of one block of ``rows`` batch rows (see :class:`PhaseField`).
 
-    ``grids`` are phi and -mu, each a flat array of ``rows`` padded grids of
+    ``grids`` are phi and -c (minus the chemical potential), each a flat array of ``rows`` padded grids of
     W^2 entries; the span is their entries W .. rows W^2 - W (all interior
     cells of all grids, and the ghosts between them), and the work arrays
     (Laplacian, -2T, -h) have the span's length.  ``neighbours[g]`` are the
@@ -160,7 +162,7 @@ class _Block:
         self._buffers = _buffers
         self.grids = tuple(buf[:length] for buf in _buffers[0])
         self.lap, self.neg_two_t, self.neg_h = (buf[:span] for buf in _buffers[1])
-        self.phi, self.neg_mu = (g[self.span] for g in self.grids)
+        self.phi, self.neg_chem = (g[self.span] for g in self.grids)
         self.cells = self.grids[0].reshape(rows, width, width)
         self.neighbours = [tuple(g[o : o + span] for o in (0, 2 * width, width - 1, width + 1)) for g in self.grids]
         self.ghosts = []
@@ -224,6 +226,7 @@ class AllenCahnConfig:
 class AllenCahn(PhaseField):
     """phi_t = -M (4 phi^3 + 2 T phi + h - gamma lap phi)."""
 
+    Config = AllenCahnConfig
     name = "allen_cahn"
 
     def __init__(self, config: AllenCahnConfig) -> None:
@@ -233,14 +236,14 @@ class AllenCahn(PhaseField):
         return self.config.dt_limit()[0]
 
     def _substeps(self, block: _Block) -> None:
-        """K substeps phi += -M dt mu, written as phi += (M dt) (-mu)."""
+        """K substeps phi += -M dt c, written as phi += (M dt) (-c)."""
         add, mul = np.add, np.multiply
-        phi, neg_mu = block.phi, block.neg_mu
+        phi, neg_chem = block.phi, block.neg_chem
         rate = np.array(self.config.M * self.config.dt)
         for _ in range(self.config.K):
-            self._neg_potential(block, neg_mu)
-            mul(neg_mu, rate, neg_mu)
-            add(phi, neg_mu, phi)
+            self._neg_potential(block, neg_chem)
+            mul(neg_chem, rate, neg_chem)
+            add(phi, neg_chem, phi)
 
 
 @dataclass(frozen=True)
@@ -270,6 +273,7 @@ class CahnHilliardConfig:
 class CahnHilliard(PhaseField):
     """phi_t = M lap(4 phi^3 + 2 T phi + h - gamma lap phi); conserves the mean of phi."""
 
+    Config = CahnHilliardConfig
     name = "cahn_hilliard"
 
     def __init__(self, config: CahnHilliardConfig) -> None:
@@ -279,15 +283,15 @@ class CahnHilliard(PhaseField):
         return self.config.dt_limit()[0]
 
     def _substeps(self, block: _Block) -> None:
-        """K substeps phi += M dt lap(mu), written as phi += (-M dt) lap(-mu)."""
+        """K substeps phi += M dt lap(c), written as phi += (-M dt) lap(-c)."""
         add, mul = np.add, np.multiply
-        phi, lap, neg_mu = block.phi, block.lap, block.neg_mu
+        phi, lap, neg_chem = block.phi, block.lap, block.neg_chem
         rate = np.array(-(self.config.M * self.config.dt))
         for _ in range(self.config.K):
-            self._neg_potential(block, neg_mu)
+            self._neg_potential(block, neg_chem)
             for dst, src in block.ghosts[1]:
                 dst[...] = src
-            mul(neg_mu, _MINUS_FOUR, lap)  # lap(-mu) = -lap(mu), exactly
+            mul(neg_chem, _MINUS_FOUR, lap)  # lap(-c) = -lap(c), exactly
             for term in block.neighbours[1]:
                 add(lap, term, lap)
             mul(lap, rate, lap)

@@ -1,0 +1,346 @@
+"""The public Python API: ``run``, ``load`` and ``evaluate``, the way the CLI uses them.
+
+One call solves a problem, the way ``scipy.optimize.minimize`` does::
+
+    from driver.api import run
+    result = run("burgers", set={"max_iter": 20}, backend="serial")
+    print(result.success, result.stop_reason, result.final_cost, result.simulations)
+
+``backend="ray"`` with ``address=None`` starts a private single-node Ray
+cluster for the call and shuts it down at the end, exactly as ``roilqr run``
+does, so repeated calls in a notebook leave no Ray processes behind; when this
+process is already connected to Ray (``ray.init`` by the user), the call uses
+that connection and leaves it open.  ``output=None`` keeps everything in
+memory; a directory gets the same files as the CLI writes (``summary.json``
+last, so its presence means the run completed) and a checkpoint after every
+iteration, which ``resume=`` continues from bit-exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from roilqr_dist.config import RunConfig, from_dict, load_toml, resolve
+from roilqr_dist.custom import SEPARATOR
+from roilqr_dist.errors import ConfigError
+from roilqr_dist.policy import FeedbackPolicy
+from roilqr_dist.rollouts import Gains
+from roilqr_dist.solver import IterationRecord, LoopState, SolveResult, initial_controls, solve
+
+from . import artifacts, checkpoint
+from . import formats as f
+from .evaluate import Evaluation, evaluate_dir, evaluate_policy
+from .progress import Progress
+from .results import write_results
+
+BACKENDS = ("ray", "serial")
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """A finished run: the solver's :class:`SolveResult` plus where and how it ran."""
+
+    result: SolveResult
+    config: RunConfig
+    policy: FeedbackPolicy
+    output: Path | None  # results directory (None: nothing was written)
+    backend: str  # "serial" or "ray"
+    address: str | None  # "embedded", a cluster address, or None for serial
+    workers: int  # rollout workers alive at the end (1 for serial)
+    wall_seconds: float  # the whole call: cluster start, solve, files
+
+    # The solver's answer, as attributes of the run (scipy-style).
+    @property
+    def success(self) -> bool:
+        return self.result.success
+
+    @property
+    def stop_reason(self) -> str:
+        return self.result.stop_reason
+
+    @property
+    def message(self) -> str:
+        return self.result.message
+
+    @property
+    def final_cost(self) -> float:
+        return self.result.final_cost
+
+    @property
+    def initial_cost(self) -> float:
+        return self.result.initial_cost
+
+    @property
+    def iterations(self) -> int:
+        return self.result.iterations
+
+    @property
+    def simulations(self) -> dict[str, int]:
+        return self.result.simulations
+
+    @property
+    def rollout_calls(self) -> int:
+        return self.result.rollout_calls
+
+    @property
+    def controls(self) -> np.ndarray:
+        return self.result.controls
+
+    @property
+    def states(self) -> np.ndarray:
+        return self.result.states
+
+    @property
+    def records(self) -> list[IterationRecord]:
+        return self.result.records
+
+
+# ---- resolving what to run ---------------------------------------------------
+
+
+def _problem_name(problem: Any, backend: str) -> tuple[str, dict[str, Any]]:
+    """A built-in name, an import path, or a model instance -> (name or import path, its config fields)."""
+    if isinstance(problem, str):
+        return problem, {}
+    cls = type(problem)
+    config = getattr(problem, "config", None)
+    if getattr(cls, "Config", None) is None or not isinstance(config, cls.Config):
+        raise ConfigError(
+            f"problem: a model instance needs a `Config` dataclass on its class and its own settings as `.config` "
+            f"(got {cls.__name__}); or pass a built-in name or 'pkg.module:Class'"
+        )
+    if cls.__module__ == "__main__" and backend == "ray":
+        raise ConfigError(
+            f"problem: {cls.__name__} is defined in __main__, which Ray workers cannot import; "
+            "move it to a module (pkg.module:Class) or use backend='serial'"
+        )
+    return f"{cls.__module__}{SEPARATOR}{cls.__qualname__}", dataclasses.asdict(config)
+
+
+def resolve_run(
+    problem: Any,
+    *,
+    set: Mapping[str, Any] | None = None,  # noqa: A002 - the CLI's --set, by name
+    config: str | Path | Mapping[str, Any] | None = None,
+    preset: str | None = None,
+    basis: str | None = None,
+    seed: int | None = None,
+    backend: str = "ray",
+) -> RunConfig:
+    """The validated RunConfig of a run; layers (later wins): model instance, config file/dict, ``set``, flags."""
+    name, overrides = _problem_name(problem, backend)
+    if config is not None:
+        overrides.update(load_toml(config) if isinstance(config, (str, Path)) else dict(config))
+    overrides.update(set or {})
+    for key, value in (("preset", preset), ("basis", basis), ("seed", seed)):
+        if value is not None:
+            overrides[key] = value
+    return resolve(name, overrides)
+
+
+# ---- backends ----------------------------------------------------------------
+
+
+def _open_backend(backend: str, run_config: RunConfig, problem, address, num_cpus, workers, max_workers):
+    """The serial backend, or a Ray pool on an embedded or existing cluster; returns (backend, close, address)."""
+    if backend == "serial":
+        from roilqr_dist.backend import SerialBackend
+
+        return SerialBackend(problem), (lambda: None), None
+    from workers.cluster import connect
+    from workers.pool import WorkerPool
+
+    disconnect = connect(address, num_cpus)
+    if address and max_workers:
+        # Ask the cluster autoscaler for the CPUs the pool may grow into (the
+        # pool picks up new nodes at the start of each iteration), and withdraw
+        # the request when the run ends so the cluster can scale back down.
+        from ray.autoscaler.sdk import request_resources
+
+        request_resources(num_cpus=max_workers)
+
+        def shutdown() -> None:
+            try:
+                request_resources(num_cpus=0)
+            finally:
+                disconnect()
+    else:
+        shutdown = disconnect
+    try:
+        pool = WorkerPool(run_config.to_dict(), num_workers=workers, max_workers=max_workers)
+    except BaseException:
+        shutdown()
+        raise
+    return pool, shutdown, address or "embedded"
+
+
+def _check_count(name: str, value: Any) -> None:
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        raise ConfigError(f"{name} must be an integer >= 1 or None, got {value!r}")
+
+
+def _prepare_output(output: str | Path) -> tuple[Path, bool]:
+    out_dir = Path(output)
+    created = not out_dir.exists()
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"output {str(out_dir)!r} cannot be used as a results directory ({exc.strerror or exc})") from None
+    return out_dir, created
+
+
+# ---- the calls -----------------------------------------------------------------
+
+
+def run(
+    problem: Any = None,
+    *,
+    set: Mapping[str, Any] | None = None,  # noqa: A002
+    config: str | Path | Mapping[str, Any] | None = None,
+    preset: str | None = None,
+    basis: str | None = None,
+    seed: int | None = None,
+    backend: str = "ray",
+    address: str | None = None,
+    workers: int | None = None,
+    max_workers: int | None = None,
+    num_cpus: int | None = None,
+    output: str | Path | None = None,
+    resume: str | Path | None = None,
+    progress: bool = True,
+    on_iteration: Callable[[IterationRecord], None] | None = None,
+) -> RunResult:
+    """Solve ``problem`` with RO-ILQR (``basis="identity"``: full-order ILQR).
+
+    Args:
+        problem: a built-in name (``"burgers"``, ``"allen_cahn"``, ``"cahn_hilliard"``),
+            an import path ``"pkg.module:Class"``, or a model instance (its class
+            has a ``Config`` dataclass, the instance its ``.config``).
+        set: problem and solver fields, e.g. ``{"N": 32, "max_iter": 50}``.
+        config: a TOML file (flat, or ``[problem]``/``[solver]`` tables) or a dict.
+        preset, basis, seed: shortcuts for those fields (``preset="paper"``).
+        backend: ``"ray"`` (worker pool) or ``"serial"`` (this process).
+        address: None for an embedded local cluster, or ``"auto"`` / ``"HOST:PORT"``.
+        workers, max_workers, num_cpus: pool size, its growth bound, the embedded cluster's CPUs.
+        output: results directory (None: write nothing).
+        resume: a results directory whose checkpoint to continue (``problem`` may be omitted).
+        progress: print one line per iteration.
+        on_iteration: called with each :class:`IterationRecord`.
+    """
+    wall = time.perf_counter()
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
+    for name, value in (("workers", workers), ("max_workers", max_workers), ("num_cpus", num_cpus)):
+        _check_count(name, value)
+    resume_state: LoopState | None = None
+    if resume is not None:
+        run_config, resume_state = checkpoint.load(Path(resume))
+        if isinstance(problem, str) and problem != run_config.problem:
+            raise ConfigError(f"resume: {resume} holds a {run_config.problem} run, not {problem}")
+        output = resume if output is None else output
+    else:
+        if problem is None:
+            raise ConfigError("run needs a problem (burgers, allen_cahn, cahn_hilliard, module:Class or a model instance) or resume=DIR")
+        run_config = resolve_run(problem, set=set, config=config, preset=preset, basis=basis, seed=seed, backend=backend)
+    instance = problem if not isinstance(problem, str) and problem is not None and not set and config is None else None
+    model = instance if instance is not None else run_config.build_problem()
+    if resume_state is None:
+        initial_controls(model, run_config.solver)  # a bad init file fails here, before any cluster starts
+    out_dir, created = _prepare_output(output) if output is not None else (None, False)
+    reporter = Progress(run_config.problem, run_config.solver.max_iter, quiet=not progress)
+    try:
+        rollouts, close, where = _open_backend(backend, run_config, model, address, num_cpus, workers, max_workers)
+    except BaseException:
+        if created and out_dir.is_dir() and not any(out_dir.iterdir()):
+            out_dir.rmdir()  # leave no empty results directory behind a run that never started
+        raise
+    try:
+        reporter.start(None if resume_state is None else resume_state.initial_cost, backend, rollouts.workers_alive())
+
+        def step_done(record: IterationRecord, state: LoopState) -> None:
+            if out_dir is not None:
+                checkpoint.save(out_dir, run_config, state)
+            reporter.iteration(record)
+            if on_iteration is not None:
+                on_iteration(record)
+
+        result = solve(model, run_config.solver, rollouts, on_iteration=step_done, resume=resume_state)
+        workers_final = rollouts.workers_alive()
+    finally:
+        rollouts.close()
+        close()
+    policy, note = artifacts.policy_from_result(run_config, model, result)
+    info = {"backend": backend, "address": where, "workers": workers_final, "resumed": resume is not None}
+    if out_dir is not None:
+        artifacts.write_all(out_dir, run_config, model, result, policy, note)  # Parquet, npz, plots
+        info["wall_seconds"] = time.perf_counter() - wall
+        write_results(out_dir, run_config, result, info)  # summary.json last: the run is complete
+    reporter.finish(result.final_cost, result.initial_cost, result.iterations, result.stop_reason, result.seconds, out_dir)
+    return RunResult(result, run_config, policy, out_dir, backend, where, workers_final, time.perf_counter() - wall)
+
+
+def load(run_dir: str | Path) -> RunResult:
+    """Read a results directory back: config, records, final trajectory and controls, policy."""
+    directory = Path(run_dir)
+    if not directory.is_dir():
+        raise ConfigError(f"no results directory {str(directory)!r}")
+    summary = f.read_json(directory / f.SUMMARY_FILE, f"{directory} has no {f.SUMMARY_FILE} (not a finished run of `roilqr run`?)")
+    try:
+        run_config = from_dict(summary["config"])
+        records = [IterationRecord(**r) for r in summary["records"]]
+    except (KeyError, TypeError) as exc:
+        raise ConfigError(f"{directory / f.SUMMARY_FILE} is incomplete or damaged ({type(exc).__name__}: {exc})") from None
+    files = artifacts.load(directory)
+    policy = f.read_policy(directory / f.POLICY_FILE)
+    gains = Gains(policy.feedforward, policy.feedback) if policy.has_feedback else None
+    result = SolveResult(
+        states=files.states,
+        controls=files.controls,
+        gains=gains,
+        modes=files.modes,
+        initial_cost=float(summary["initial_cost"]),
+        final_cost=float(summary["final_cost"]),
+        records=records,
+        stop_reason=str(summary["stop_reason"]),
+        seconds=float(summary["seconds"]),
+        gain_modes=policy.Phi,
+        simulations=dict(summary.get("simulations", {})),
+        rollout_calls=int(summary.get("rollout_calls", 0)),
+    )
+    run = summary.get("run", {})
+    return RunResult(
+        result, run_config, policy, directory, str(run.get("backend", "")), run.get("address"), int(run.get("workers", 0) or 0), float(run.get("wall_seconds", 0.0))
+    )
+
+
+def evaluate(
+    run: RunResult | str | Path,
+    *,
+    noise: float = 0.01,
+    episodes: int = 32,
+    seed: int = 0,
+    backend: str = "ray",
+    address: str | None = None,
+    workers: int | None = None,
+    num_cpus: int | None = None,
+) -> Evaluation:
+    """The saved feedback law against open loop under process noise (see ``roilqr evaluate``).
+
+    A results directory (or a RunResult that has one) gets ``evaluation.parquet``
+    and ``evaluation.png``; an in-memory RunResult is evaluated without files.
+    """
+    kwargs = dict(noise=noise, episodes=episodes, seed=seed, backend=backend, address=address, workers=workers, num_cpus=num_cpus)
+    if isinstance(run, RunResult):
+        if run.output is not None:
+            return evaluate_dir(run.output, **kwargs)
+        return evaluate_policy(run.config, run.policy, run.final_cost, **kwargs)
+    return evaluate_dir(Path(run), **kwargs)
+
+
+__all__ = ["RunResult", "run", "load", "evaluate", "resolve_run"]
