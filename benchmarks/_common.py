@@ -11,8 +11,9 @@ import platform
 import statistics
 import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -97,7 +98,21 @@ def add_out_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"directory for the JSON and Markdown results (default {DEFAULT_OUT.relative_to(ROOT)})")
 
 
-def write_results(out_dir: Path, stem: str, data: dict[str, Any], markdown: str) -> tuple[Path, Path]:
+def results_dir(out_dir: Path, quick: bool | None = None) -> Path:
+    """Where results go: a --quick or --smoke run never replaces the committed full results.
+
+    Those land in ``benchmarks/results/quick/`` when ``--out`` is left at its
+    default (``quick`` None: read from the command line's flags).
+    """
+    if quick is None:
+        quick = any(flag in sys.argv[1:] for flag in ("--quick", "--smoke"))
+    if quick and Path(out_dir).resolve() == DEFAULT_OUT.resolve():
+        return DEFAULT_OUT / "quick"
+    return Path(out_dir)
+
+
+def write_results(out_dir: Path, stem: str, data: dict[str, Any], markdown: str, quick: bool | None = None) -> tuple[Path, Path]:
+    out_dir = results_dir(out_dir, quick)
     out_dir.mkdir(parents=True, exist_ok=True)
     data.setdefault("machine", {})["load_average_at_end"] = load_average()
     note = noise_note(data["machine"])

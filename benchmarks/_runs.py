@@ -1,42 +1,24 @@
-"""Solver runs for the benchmarks: counting simulator calls, and summarising a SolveResult."""
+"""Solver runs for the benchmarks, through the public API (``driver.api.run``), and their summaries.
+
+The solver itself counts its one-step simulations (``SolveResult.simulations``),
+so nothing here patches a simulator to count.
+"""
 
 from __future__ import annotations
 
-import dataclasses
 import resource
-from typing import Any, Callable, Mapping
-
-import numpy as np
+import tempfile
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import _common  # noqa: F401  (puts the project root on sys.path)
-
-from roilqr_dist import SerialBackend, resolve, solve
-from roilqr_dist.backend import RolloutBackend
-from roilqr_dist.solver import PHASES, LoopState, SolveResult
+from driver import api
+from roilqr_dist.solver import PHASES, SolveResult
 
 # The problems of the paper's table at its sizes, and the small sizes of --quick / --smoke.
 PAPER_SIZES = {"burgers": {}, "allen_cahn": {"N": 50}, "cahn_hilliard": {"N": 20}}
 QUICK_SIZES = {"burgers": {}, "allen_cahn": {"N": 20}, "cahn_hilliard": {"N": 20}}
 SMOKE_SIZES = {"burgers": {"n_nodes": 20, "T": 5}, "allen_cahn": {"N": 10, "T": 3}, "cahn_hilliard": {"N": 8, "T": 3, "K": 20}}
-
-
-class StepCounter:
-    """Counts ``problem.step`` calls and the rows they simulated (one-step simulations) on one instance."""
-
-    def __init__(self, problem) -> None:
-        self.calls = 0
-        self.rows = 0
-        inner = problem.step
-
-        def counted(states: np.ndarray, controls: np.ndarray) -> np.ndarray:
-            self.calls += 1
-            self.rows += int(np.shape(states)[0])
-            return inner(states, controls)
-
-        problem.step = counted  # the instance attribute shadows the method
-
-    def snapshot(self) -> dict[str, int]:
-        return {"step_calls": self.calls, "one_step_simulations": self.rows}
 
 
 def size_label(problem) -> str:
@@ -50,7 +32,7 @@ def describe(name: str, overrides: Mapping[str, Any], problem) -> dict[str, Any]
     return {"name": name, "overrides": dict(overrides), "n_x": problem.n_x, "n_u": problem.n_u, "T": problem.horizon, "size": size_label(problem)}
 
 
-def summarise(result: SolveResult, problem, counter: StepCounter | None = None) -> dict[str, Any]:
+def summarise(result: SolveResult, problem) -> dict[str, Any]:
     """The numbers the benchmark tables report about one solve."""
     records = result.records
     phases = {p: float(sum(r.seconds.get(p, 0.0) for r in records)) for p in PHASES}
@@ -69,34 +51,33 @@ def summarise(result: SolveResult, problem, counter: StepCounter | None = None) 
         "phase_seconds": phases,
         "costs": [r.cost for r in records],
         "workers": [r.workers for r in records],
+        "simulations": dict(result.simulations),
+        "one_step_simulations": result.total_simulations,
+        "rollout_calls": result.rollout_calls,
     }
-    if counter is not None:
-        out.update(counter.snapshot())
     return out
 
 
 def run_solver(
     name: str,
     overrides: Mapping[str, Any],
-    backend_factory: Callable[[Any, Any], RolloutBackend] | None = None,
+    backend: str = "serial",
+    workers: int | None = None,
     on_iteration: Callable | None = None,
 ) -> tuple[dict[str, Any], SolveResult, Any]:
-    """Solve ``name`` with flat ``overrides`` (problem and solver keys) on a fresh problem instance.
+    """Solve ``name`` with flat ``overrides`` (problem and solver keys) through ``driver.api.run``.
 
-    ``backend_factory(run_config, problem)`` gives the backend (default: serial).
-    Returns (summary, result, run_config).
+    ``backend="ray"`` uses the Ray connection of this process when there is
+    one (the benchmark connects once), else an embedded cluster for the call.
+    Returns (summary, result, run_config); the summary's ``startup_seconds`` is
+    the call's wall time beyond the solver's own (pool start, cluster start).
     """
-    run_config = resolve(name, dict(overrides))
-    problem = run_config.build_problem()
-    counter = StepCounter(problem)
-    backend = backend_factory(run_config, problem) if backend_factory else SerialBackend(problem)
-    try:
-        result = solve(problem, run_config.solver, backend, on_iteration=on_iteration)
-    finally:
-        backend.close()
-    summary = summarise(result, problem, counter)
+    run = api.run(name, set=dict(overrides), backend=backend, workers=workers, max_workers=workers, progress=False, on_iteration=on_iteration)
+    problem = run.config.build_problem()
+    summary = summarise(run.result, problem)
     summary["problem"] = describe(name, overrides, problem)
-    return summary, result, run_config
+    summary["startup_seconds"] = max(run.wall_seconds - run.result.seconds, 0.0)
+    return summary, run.result, run.config
 
 
 def run_capped(
@@ -112,19 +93,15 @@ def run_capped(
     ``expected_iterations``.  With ``max_iter`` given the run continues up to
     that many iterations; otherwise it continues to the end when the
     projection fits ``budget_s``, else up to the iterations that fit (at least
-    the one done).  The continuation resumes the loop state exactly (as the
+    the one done).  The continuation resumes the checkpoint exactly (as the
     CLI's --resume does), so a capped run is the first iterations of the full
     one.  A run stopped by the cap is marked ``truncated`` and carries an
     extrapolated total: its measured seconds plus its mean seconds per
     iteration times the iterations still expected.
     """
-    run_config = resolve(name, dict(overrides))
-    problem = run_config.build_problem()
-    counter = StepCounter(problem)
-    full_max = run_config.solver.max_iter
-    states: list[LoopState] = []
-    with SerialBackend(problem) as backend:
-        first = solve(problem, dataclasses.replace(run_config.solver, max_iter=min(1, full_max)), backend, on_iteration=lambda rec, st: states.append(st))
+    full_max = api.resolve_run(name, set=dict(overrides), backend="serial").solver.max_iter
+    with tempfile.TemporaryDirectory(prefix="roilqr-bench-") as tmp:
+        first = api.run(name, set={**overrides, "max_iter": min(1, full_max)}, backend="serial", output=tmp, progress=False).result
         first_seconds = first.seconds
         projected = first_seconds * max(expected_iterations, 1)
         if max_iter is not None:
@@ -133,10 +110,12 @@ def run_capped(
             cap = full_max
         else:
             cap = max(1, int(budget_s // max(first_seconds, 1e-9)))
-        result = first
-        if first.stop_reason == "max_iter" and cap > first.iterations and states:
-            result = solve(problem, dataclasses.replace(run_config.solver, max_iter=cap), backend, resume=states[-1])
-    summary = summarise(result, problem, counter)
+        result, run_config = first, None
+        if first.stop_reason == "max_iter" and cap > first.iterations:
+            resumed = api.run(resume=tmp, set={"max_iter": cap}, backend="serial", progress=False)
+            result, run_config = resumed.result, resumed.config
+    problem = (run_config or api.resolve_run(name, set=dict(overrides), backend="serial")).build_problem()
+    summary = summarise(result, problem)
     summary["problem"] = describe(name, overrides, problem)
     truncated = result.stop_reason == "max_iter" and cap < full_max
     summary["first_iteration_seconds"] = first_seconds

@@ -21,7 +21,6 @@ from typing import Any
 
 import _common as c
 import _runs
-
 from roilqr_dist import rollouts
 
 
@@ -41,29 +40,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.max_iter is not None:
         overrides["max_iter"] = args.max_iter
 
-    shutdown = lambda: None  # noqa: E731
-    factory = None
-    if args.backend == "ray":
-        from workers.cluster import connect
-        from workers.pool import WorkerPool
-
-        shutdown = connect(None, args.workers)
-
-        def factory(run_config, problem):
-            return WorkerPool(run_config.to_dict(), num_workers=args.workers)
-
     progress = []
 
-    def on_iteration(record, state):
+    def on_iteration(record):
         progress.append(record)
         print(f"  iteration {record.iteration:3d}  cost {record.cost:.8g}  modes {record.modes:3d}  {sum(record.seconds.values()):7.2f} s", flush=True)
 
-    try:
-        started = time.perf_counter()
-        summary, result, run_config = _runs.run_solver("allen_cahn", overrides, backend_factory=factory, on_iteration=on_iteration)
-        wall = time.perf_counter() - started
-    finally:
-        shutdown()
+    started = time.perf_counter()
+    summary, result, run_config = _runs.run_solver("allen_cahn", overrides, backend=args.backend, workers=args.workers, on_iteration=on_iteration)
+    wall = time.perf_counter() - started
     n_x = summary["problem"]["n_x"]
     largest_pairs = max(summary["pairs"]) if summary["pairs"] else 0
     per_group = max(1, rollouts.MAX_BATCH_ENTRIES // (2 * max(largest_pairs, 1) * n_x))
@@ -78,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
             "peak_rss_gb": _runs.peak_rss_gb(),
         }
     )
-    data = {"benchmark": "large_problem", "machine": c.machine(), "settings": {"N": args.N, "backend": args.backend, "workers": args.workers, "max_iter": args.max_iter, "seed": args.seed}, "result": summary}
+    settings = {"N": args.N, "backend": args.backend, "workers": args.workers, "max_iter": args.max_iter, "seed": args.seed}
+    data = {"benchmark": "large_problem", "machine": c.machine(), "settings": settings, "result": summary}
     phases = ", ".join(f"{p} {c.fmt_seconds(s)}" for p, s in summary["phase_seconds"].items())
     md = "\n\n".join(
         [

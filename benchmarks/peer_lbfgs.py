@@ -28,7 +28,6 @@ from typing import Any
 
 import _common as c
 import _runs
-
 from roilqr_dist import initial_controls, lbfgs, resolve
 
 
@@ -36,30 +35,17 @@ def run_lbfgs(name: str, size: dict[str, Any], seed: int, max_iter: int, gtol: f
     """L-BFGS-B with a trace of (seconds, one-step simulations, cost) at every function evaluation."""
     run_config = resolve(name, dict(size, seed=seed))
     problem = run_config.build_problem()
-    counter = _runs.StepCounter(problem)
     initial = initial_controls(problem, run_config.solver)
     trace: list[tuple[float, int, float]] = []
-    original = lbfgs.trajectory_cost
     started = time.perf_counter()
-
-    def recording(cost, goal, states, controls):
-        # lbfgs_reference prices every batch with trajectory_cost; row 0 is the point itself.
-        out = original(cost, goal, states, controls)
-        trace.append((time.perf_counter() - started, counter.rows, float(out[0])))
-        return out
-
-    lbfgs.trajectory_cost = recording
-    try:
-        result = lbfgs.lbfgs_reference(problem, initial, max_iter=max_iter, gtol=gtol)
-    finally:
-        lbfgs.trajectory_cost = original
+    result = lbfgs.lbfgs_reference(problem, initial, max_iter=max_iter, gtol=gtol, trace=trace)
     seconds = time.perf_counter() - started
     return {
         "seconds": seconds,
         "iterations": result.iterations,
         "function_evaluations": len(trace),
         "trajectories": result.simulations,
-        **counter.snapshot(),
+        "one_step_simulations": result.simulations * problem.horizon,
         "final_cost": result.cost,
         "message": result.message,
         "trace": trace,
@@ -96,7 +82,7 @@ def run_problem(name: str, size: dict[str, Any], args: argparse.Namespace) -> di
 
 
 def verdict(r: dict[str, Any]) -> str:
-    ro, peer, reach = r["roilqr"], r["lbfgs"], r["lbfgs"]["to_roilqr_cost"]
+    ro, reach = r["roilqr"], r["lbfgs"]["to_roilqr_cost"]
     name = f"{r['problem']} ({r['size']})"
     parts = []
     if reach is None:

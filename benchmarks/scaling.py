@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from typing import Any
 
 import _common as c
@@ -51,8 +50,6 @@ def per_iteration(summary: dict[str, Any]) -> dict[str, float]:
 
 
 def run_size(n: int, args: argparse.Namespace) -> list[dict[str, Any]]:
-    from workers.pool import WorkerPool
-
     overrides = {"N": n, "max_iter": args.max_iter, "tol": 0.0, "seed": args.seed}
     rows = []
     serial, _, _ = _runs.run_solver("allen_cahn", overrides)
@@ -60,15 +57,7 @@ def run_size(n: int, args: argparse.Namespace) -> list[dict[str, Any]]:
     rows.append({"N": n, "backend": "serial", "workers": 0, "startup_seconds": 0.0, "iterations": serial["iterations"], "final_cost": serial["final_cost"], **base})
     print(f"N={n:4d} serial     {base['seconds_per_iteration']:8.3f} s/it  (rollouts {base['rollout_seconds_per_iteration']:.3f})", flush=True)
     for k in range(1, args.max_workers + 1):
-        startup: dict[str, float] = {}
-
-        def pool_factory(run_config, problem, k=k):
-            started = time.perf_counter()
-            pool = WorkerPool(run_config.to_dict(), num_workers=k, max_workers=k)
-            startup["seconds"] = time.perf_counter() - started
-            return pool
-
-        summary, _, _ = _runs.run_solver("allen_cahn", overrides, backend_factory=pool_factory)
+        summary, _, _ = _runs.run_solver("allen_cahn", overrides, backend="ray", workers=k)
         it = per_iteration(summary)
         speedup = base["seconds_per_iteration"] / it["seconds_per_iteration"]
         rollout_speedup = base["rollout_seconds_per_iteration"] / it["rollout_seconds_per_iteration"]
@@ -77,7 +66,7 @@ def run_size(n: int, args: argparse.Namespace) -> list[dict[str, Any]]:
             "backend": "ray",
             "workers": k,
             "workers_alive": summary["workers"],
-            "startup_seconds": startup.get("seconds", float("nan")),
+            "startup_seconds": summary["startup_seconds"],
             "iterations": summary["iterations"],
             "final_cost": summary["final_cost"],
             **it,

@@ -33,10 +33,9 @@ import sys
 from typing import Any
 
 import numpy as np
-
-import _common as c  # noqa: E402  (puts the project root on sys.path)
 from reference_kernels import REFERENCE
 
+import _common as c  # noqa: E402  (puts the project root on sys.path)
 from roilqr_dist.config import parse_value, resolve
 
 DEFAULT_PROBLEMS = ["burgers", "allen_cahn:N=50", "cahn_hilliard:N=20"]

@@ -20,9 +20,10 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -144,6 +145,22 @@ def resolve_run(
     return resolve(name, overrides)
 
 
+# Fields a resumed run may change: they decide when to stop, not what an iteration computes.
+RESUME_FIELDS = ("max_iter", "tol")
+
+
+def _extend(run_config: RunConfig, changes: Mapping[str, Any], where: Any) -> RunConfig:
+    """The checkpoint's config with new stopping rules (``max_iter``, ``tol``) and nothing else changed."""
+    if not changes:
+        return run_config
+    other = sorted(set(changes) - set(RESUME_FIELDS))
+    if other:
+        raise ConfigError(f"resume: only {', '.join(RESUME_FIELDS)} may change when resuming {where}, not {', '.join(other)}")
+    data = run_config.to_dict()
+    data["solver"] = {**data["solver"], **changes}
+    return from_dict(data)
+
+
 # ---- backends ----------------------------------------------------------------
 
 
@@ -243,6 +260,7 @@ def run(
         run_config, resume_state = checkpoint.load(Path(resume))
         if isinstance(problem, str) and problem != run_config.problem:
             raise ConfigError(f"resume: {resume} holds a {run_config.problem} run, not {problem}")
+        run_config = _extend(run_config, set or {}, resume)
         output = resume if output is None else output
     else:
         if problem is None:

@@ -12,8 +12,9 @@ import datetime as _dt
 import logging
 import os
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from roilqr_dist.config import load_toml, parse_set
 from roilqr_dist.errors import ConfigError, RoilqrError
@@ -132,7 +133,7 @@ def default_output(problem: str) -> Path:
 def cmd_run(args: argparse.Namespace) -> int:
     if args.resume:
         api.run(
-            args.problem, resume=args.resume, backend=args.backend, address=args.address, workers=args.workers,
+            args.problem, resume=args.resume, set=parse_set(args.sets), backend=args.backend, address=args.address, workers=args.workers,
             max_workers=args.max_workers, num_cpus=args.num_cpus, output=args.output, progress=not args.quiet,
         )
         return 0

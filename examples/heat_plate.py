@@ -75,7 +75,7 @@ class HeatPlateConfig:
         k = max(1, math.ceil(self.tau / longest - 1e-12))
         return k, self.tau / k
 
-    def build(self) -> "HeatPlate":
+    def build(self) -> HeatPlate:
         return HeatPlate(self)
 
 

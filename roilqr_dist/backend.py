@@ -40,7 +40,7 @@ class RolloutBackend(ABC):
     def workers_alive(self) -> int:
         return 1
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - optional: most backends hold nothing
         """Release whatever the backend holds."""
 
     def __enter__(self):

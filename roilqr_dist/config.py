@@ -12,9 +12,10 @@ import dataclasses
 import math
 import tomllib
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from . import custom as _custom
 from . import validation as v
@@ -77,7 +78,7 @@ class SolverConfig:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"seed must be an integer >= 0, got {self.seed!r}")
         v.positive("init_std", self.init_std)
-        if self.init not in ("random", "zeros") and not Path(self.init).suffix in (".npy", ".npz"):
+        if self.init not in ("random", "zeros") and Path(self.init).suffix not in (".npy", ".npz"):
             raise ConfigError(f"init must be random, zeros or a path to a .npy/.npz control sequence; got {self.init!r}")
 
 

@@ -7,6 +7,7 @@ all 2 T n_u perturbed sequences simulated as one batched rollout.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,15 +27,28 @@ class LbfgsResult:
     message: str
 
 
-def lbfgs_reference(problem: Problem, initial: np.ndarray, fd_step: float = 1e-6, max_iter: int = 2000, gtol: float = 1e-10) -> LbfgsResult:
+def lbfgs_reference(
+    problem: Problem,
+    initial: np.ndarray,
+    fd_step: float = 1e-6,
+    max_iter: int = 2000,
+    gtol: float = 1e-10,
+    trace: list[tuple[float, int, float]] | None = None,
+) -> LbfgsResult:
+    """Minimise J over the whole control sequence; ``trace`` (if given) gets
+    (seconds, one-step simulations so far, cost) at every function evaluation."""
     shape = initial.shape
     n = initial.size
     simulations = 0
+    started = time.perf_counter()
 
     def costs(batch: np.ndarray) -> np.ndarray:
         nonlocal simulations
         simulations += batch.shape[0]
-        return trajectory_cost(problem.cost, problem.goal, open_loop_many(problem, batch), batch)
+        out = trajectory_cost(problem.cost, problem.goal, open_loop_many(problem, batch), batch)
+        if trace is not None:  # row 0 is the point itself
+            trace.append((time.perf_counter() - started, simulations * shape[0], float(out[0])))
+        return out
 
     def fun_grad(flat: np.ndarray) -> tuple[float, np.ndarray]:
         base = flat.reshape(1, *shape)

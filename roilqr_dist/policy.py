@@ -23,8 +23,9 @@ closed and open loop see the same draws.
 from __future__ import annotations
 
 import io
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -97,7 +98,7 @@ class FeedbackPolicy:
     # ---- the npz encoding ------------------------------------------------------
 
     @classmethod
-    def from_arrays(cls, data: Mapping[str, Any]) -> "FeedbackPolicy":
+    def from_arrays(cls, data: Mapping[str, Any]) -> FeedbackPolicy:
         """From the arrays of policy.npz (or :meth:`to_arrays`)."""
         fmt = str(data.get("format", POLICY_FORMAT))
         if fmt != POLICY_FORMAT:
@@ -145,7 +146,7 @@ class FeedbackPolicy:
         return buffer.getvalue()
 
     @classmethod
-    def from_bytes(cls, data: bytes, where: str = "policy.npz") -> "FeedbackPolicy":
+    def from_bytes(cls, data: bytes, where: str = "policy.npz") -> FeedbackPolicy:
         """Read policy.npz bytes (no pickles: ``allow_pickle=False``); ``where`` names it in errors."""
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as arrays:

@@ -18,6 +18,13 @@ import pytest
 _ENV = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "disabled"}
 
 
+def pytest_collection_modifyitems(config, items):
+    """Every test that uses the shared Ray cluster is a `ray` test, whether or not it says so."""
+    for item in items:
+        if "ray_cluster" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.ray)
+
+
 @pytest.fixture(scope="session")
 def ray_cluster():
     import ray

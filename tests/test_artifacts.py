@@ -13,9 +13,9 @@ import pytest
 
 from driver import artifacts
 from driver.cli import main
+from driver.formats import read_policy
 from roilqr_dist.backend import SerialBackend
 from roilqr_dist.config import resolve
-from driver.formats import read_policy
 from roilqr_dist.solver import PHASES, solve
 
 

@@ -88,8 +88,8 @@ def test_large_problem_smoke(tmp_path):
     assert all(m < 32 * 32 for m in result["modes"])
 
 
+@pytest.mark.ray
 def test_scaling_smoke(tmp_path):
-    pytest.importorskip("ray")
     env = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "disabled"}  # a throwaway embedded cluster, as in conftest.py
     data = run_script("scaling.py", tmp_path, "--max-workers", "2", env=env, timeout=180)
     backends = [(r["backend"], r["workers"]) for r in data["results"]]

@@ -61,7 +61,14 @@ def test_run_writes_summary(tmp_path):
     assert summary["config"]["problem_config"]["N"] == 16
     assert summary["config"]["problem_config"]["r"] == pytest.approx(10 * (16 / 50) ** 2)
     assert summary["config"]["solver"]["max_iter"] == 4
-    assert 1 <= summary["iterations"] <= 4 == len(summary["records"]) or summary["stop_reason"] != "max_iter"
+    assert summary["iterations"] == len(summary["records"])
+    assert 1 <= summary["iterations"] <= 4
+    # max_iter = 4 stops it at exactly 4 iterations, and any other stop comes earlier or at 4 with its own reason
+    assert summary["stop_reason"] in ("max_iter", "converged", "no admissible step", "regularisation exhausted")
+    if summary["stop_reason"] == "max_iter":
+        assert summary["iterations"] == 4
+    if summary["iterations"] < 4:
+        assert summary["stop_reason"] != "max_iter"
     assert summary["final_cost"] < summary["initial_cost"]
     assert summary["final_cost"] == summary["records"][-1]["cost"]
     costs = [r["cost"] for r in summary["records"]]
@@ -124,6 +131,7 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
+@pytest.mark.ray
 def test_default_backend_is_an_embedded_ray_cluster(tmp_path):
     """`roilqr run burgers` with no backend options: starts a local Ray cluster, solves on the pool, shuts it down."""
     out = tmp_path / "ray-run"

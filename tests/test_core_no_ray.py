@@ -1,39 +1,130 @@
-"""The numerical core must import without Ray (workers import it, not the other way round)."""
+"""The import structure: the numerical core never imports Ray, and no module imports in a cycle.
+
+Layout and import direction (README): ``roilqr_dist`` (numerics) <- ``workers``
+(Ray actors, pool) <- ``driver`` (API, CLI).  The cycle check reads every
+module's imports from its source (``ast``), so it sees lazy imports inside
+functions too, which a runtime walk of ``sys.modules`` would miss.
+"""
 
 from __future__ import annotations
 
+import ast
 import json
 import subprocess
 import sys
+from pathlib import Path
 
-SCRIPT = r"""
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("roilqr_dist", "workers", "driver")
+
+# Import every core module in a fresh interpreter; report which modules it loaded.
+PROBE = r"""
 import importlib, json, pkgutil, sys
 import roilqr_dist
 names = ["roilqr_dist"]
 for info in pkgutil.walk_packages(roilqr_dist.__path__, prefix="roilqr_dist."):
     importlib.import_module(info.name)
     names.append(info.name)
+for extra in sys.argv[1:]:
+    importlib.import_module(extra)
 print(json.dumps({"modules": names, "ray": sorted(m for m in sys.modules if m == "ray" or m.startswith("ray."))}))
 """
 
 
+def _probe(*extra: str) -> dict:
+    out = subprocess.run([sys.executable, "-c", PROBE, *extra], capture_output=True, text=True, timeout=120, check=True, cwd=ROOT)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def test_importing_every_core_module_does_not_import_ray():
-    out = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, timeout=120, check=True)
-    data = json.loads(out.stdout.strip().splitlines()[-1])
+    data = _probe()
     # the walk really covered the core (a silent empty walk would pass trivially)
-    for name in (
-        "roilqr_dist.solver",
-        "roilqr_dist.backend",
-        "roilqr_dist.rollouts",
-        "roilqr_dist.lbfgs",
-        "roilqr_dist.problems.phase_field",
-    ):
+    for name in ("roilqr_dist.solver", "roilqr_dist.backend", "roilqr_dist.rollouts", "roilqr_dist.lbfgs", "roilqr_dist.problems.phase_field"):
         assert name in data["modules"]
     assert data["ray"] == []
 
 
-def test_the_probe_would_see_ray():
-    """The same probe flags ray when it is imported, so the check above can fail."""
-    script = "import ray, sys, json; print(json.dumps('ray' in sys.modules))"
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0 and json.loads(out.stdout.strip().splitlines()[-1]) is True
+def test_the_same_probe_sees_ray_when_a_module_imports_it():
+    """The probe above, run with one extra module that does import Ray, reports it: the check can fail."""
+    data = _probe("workers.actor")
+    assert "ray" in data["ray"]
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
+    return ".".join(parts)
+
+
+def _imports(path: Path, name: str) -> set[str]:
+    """Project modules that ``path`` imports (at top level or inside functions)."""
+    tree = ast.parse(path.read_text(), str(path))
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                module = ".".join(base + ([node.module] if node.module else []))
+            else:
+                module = node.module or ""
+            found.add(module)
+            found.update(f"{module}.{alias.name}" for alias in node.names)  # `from pkg import module`
+    return {m for m in found if m.split(".")[0] in PACKAGES}
+
+
+def _graph() -> dict[str, set[str]]:
+    files = {_module_name(p): p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py")}
+    graph = {}
+    for name, path in files.items():
+        graph[name] = {m for m in _imports(path, name) if m in files and m != name}
+    return graph
+
+
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """A cycle of module imports, ignoring a package's import of its own submodules (``__init__`` re-exports)."""
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = 1
+        stack.append(node)
+        for nxt in sorted(graph[node]):
+            if nxt.startswith(node + "."):  # a package importing its own submodule
+                continue
+            if state.get(nxt) == 1:
+                return stack[stack.index(nxt) :] + [nxt]
+            if nxt not in state and (found := visit(nxt)):
+                return found
+        stack.pop()
+        state[node] = 2
+        return None
+
+    for node in sorted(graph):
+        if node not in state and (found := visit(node)):
+            return found
+    return None
+
+
+def test_no_import_cycle_and_imports_only_go_downwards():
+    graph = _graph()
+    assert {"roilqr_dist.solver", "workers.pool", "driver.api", "driver.formats"} <= set(graph)
+    assert _cycle(graph) is None, f"import cycle: {' -> '.join(_cycle(graph))}"
+    for name, deps in graph.items():
+        if name.startswith("roilqr_dist"):
+            assert not any(d.startswith(("workers", "driver")) for d in deps), f"{name} imports upwards: {deps}"
+        if name.startswith("workers"):
+            assert not any(d.startswith("driver") for d in deps), f"{name} imports upwards: {deps}"
+    for path in (ROOT / "roilqr_dist").rglob("*.py"):  # the core never imports Ray, not even lazily
+        tree = ast.parse(path.read_text())
+        names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+        names += [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+        assert not any(m == "ray" or m.startswith("ray.") for m in names), f"{path} imports ray"
+
+
+def test_the_cycle_check_finds_a_cycle():
+    assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert _cycle({"a": {"b"}, "b": set()}) is None
+    assert _cycle({"pkg": {"pkg.mod"}, "pkg.mod": {"pkg"}}) is None  # __init__ re-exporting its submodule

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from driver.cli import main
+from driver.formats import read_policy
 from roilqr_dist.config import from_dict, resolve
 from roilqr_dist.errors import ConfigError
-from driver.formats import read_policy
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAT = "examples.heat_plate:HeatPlate"

@@ -16,8 +16,9 @@ import copy
 import json
 import re
 import shlex
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import jsonschema
 import yaml
@@ -170,7 +171,7 @@ def test_token_auth_on_every_ray_container_from_the_secret():
         assert (ref["name"], ref["key"]) == (name, key), f"{where}: RAY_AUTH_TOKEN from {ref}, not the Secret {name}/{key}"
     # And nowhere is authentication switched off.
     for doc in _all_docs():
-        for path, k, v in _walk(doc):
+        for path, _key, v in _walk(doc):
             if isinstance(v, dict) and v.get("name") == "RAY_AUTH_MODE":
                 assert v.get("value") == "token", f"{path}: RAY_AUTH_MODE={v.get('value')}"
 

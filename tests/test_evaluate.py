@@ -9,8 +9,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from driver.cli import main
-from roilqr_dist.config import from_dict
 from driver.formats import read_policy
+from roilqr_dist.config import from_dict
 from roilqr_dist.policy import evaluate_episodes
 
 

@@ -14,7 +14,7 @@ from roilqr_dist.errors import RoilqrError, SimulationError
 from roilqr_dist.rollouts import Nominal, PerturbSpec, snapshot_schema
 from roilqr_dist.solver import initial_controls
 
-pytestmark = pytest.mark.usefixtures("ray_cluster")
+pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.usefixtures("ray_cluster")]
 
 FAST = {"T": 5, "max_iter": 3}
 # Chunks of ~50-100 ms, so that a kill right after dispatch lands while the chunk runs.

@@ -17,6 +17,8 @@ import time
 
 import pytest
 
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
 GROW = {"T": 5, "max_iter": 3}
 # Chunks of ~100 ms or more, so that the node goes while its worker is busy.
 SHRINK = {"T": 3, "max_iter": 2, "K": 5000}

@@ -20,7 +20,8 @@ and a simulator error (``SimulationError``) propagates to the caller as is.
 from __future__ import annotations
 
 import os
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import pyarrow as pa

@@ -18,7 +18,7 @@ import logging
 import os
 import shutil
 import socket
-from typing import Callable
+from collections.abc import Callable
 
 import ray
 

@@ -42,7 +42,7 @@ class BurgersConfig:
         dx = 2.0 / (self.n_nodes + 1)
         return dx * dx / (2.0 * self.nu), f"diffusion: dx^2 / (2 nu) with dx = {dx:.6g}, nu = {self.nu:g}"
 
-    def build(self) -> "Burgers":
+    def build(self) -> Burgers:
         return Burgers(self)
 
 

@@ -72,7 +72,7 @@ class PhaseField(Problem):
 
     control_names = ("T_A", "h_A", "T_B", "h_B")
 
-    def __init__(self, config: "AllenCahnConfig | CahnHilliardConfig", goal_width: int, x0_value: float) -> None:
+    def __init__(self, config: AllenCahnConfig | CahnHilliardConfig, goal_width: int, x0_value: float) -> None:
         self.config = config
         n = config.N
         self.grid_shape = (n, n)
@@ -106,7 +106,7 @@ class PhaseField(Problem):
             block.store(out[start:stop])
         return out
 
-    def _neg_fields(self, controls: np.ndarray, block: "_Block") -> None:
+    def _neg_fields(self, controls: np.ndarray, block: _Block) -> None:
         """-2T and -h per cell of the block's span (T_A, h_A in region A, T_B, h_B elsewhere).
 
         Bit-identical to 2 (T_A a + T_B b) and h_A a + h_B b with 0/1 masks
@@ -116,7 +116,7 @@ class PhaseField(Problem):
             full = np.where(self._padded_a, scale * controls[:, col_a : col_a + 1], scale * controls[:, col_b : col_b + 1])
             out[...] = full.reshape(-1)[block.span]
 
-    def _neg_potential(self, block: "_Block", out: np.ndarray) -> None:
+    def _neg_potential(self, block: _Block, out: np.ndarray) -> None:
         """-c = -(4 phi^3 + 2 T phi + h) + gamma lap(phi) on the span, into ``out``.
 
         Fills phi's ghost cells first.  Numpy calls take their output
@@ -176,7 +176,7 @@ class _Block:
                 )
             )
 
-    def prefix(self, rows: int) -> "_Block":
+    def prefix(self, rows: int) -> _Block:
         return _Block(self.n, rows, self._buffers)
 
     def load(self, states: np.ndarray) -> None:
@@ -186,7 +186,7 @@ class _Block:
         out.reshape(self.rows, self.n, self.n)[...] = self.cells[:, 1:-1, 1:-1]
 
 
-def _validate(cfg: "AllenCahnConfig | CahnHilliardConfig", r_default: float, bands_divisor: int) -> None:
+def _validate(cfg: AllenCahnConfig | CahnHilliardConfig, r_default: float, bands_divisor: int) -> None:
     """Checks shared by both phase-field configs; resolves the N-dependent default of r."""
     v.positive_int("N", cfg.N, 2)
     for name in ("M", "gamma", "dt"):
@@ -219,7 +219,7 @@ class AllenCahnConfig:
         """Linear stability of explicit Euler for M gamma lap: dt <= 2 / (8 M gamma)."""
         return 1.0 / (4.0 * self.M * self.gamma), f"Laplacian: 1 / (4 M gamma) with M = {self.M:g}, gamma = {self.gamma:g}"
 
-    def build(self) -> "AllenCahn":
+    def build(self) -> AllenCahn:
         return AllenCahn(self)
 
 
@@ -266,7 +266,7 @@ class CahnHilliardConfig:
         """Linear stability of explicit Euler for M gamma lap^2: dt <= 2 / (64 M gamma)."""
         return 1.0 / (32.0 * self.M * self.gamma), f"biharmonic: 1 / (32 M gamma) with M = {self.M:g}, gamma = {self.gamma:g}"
 
-    def build(self) -> "CahnHilliard":
+    def build(self) -> CahnHilliard:
         return CahnHilliard(self)
 
 
