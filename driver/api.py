@@ -25,8 +25,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from roilqr_dist.config import RunConfig, from_dict, load_toml, resolve
 from roilqr_dist.custom import SEPARATOR
 from roilqr_dist.errors import ConfigError
@@ -36,7 +34,7 @@ from roilqr_dist.solver import IterationRecord, LoopState, SolveResult, initial_
 
 from . import artifacts, checkpoint
 from . import formats as f
-from .evaluate import Evaluation, evaluate_dir, evaluate_policy
+from .evaluate import Evaluation, EvaluationOptions, evaluate_dir, evaluate_policy
 from .progress import Progress
 from .results import write_results
 
@@ -56,50 +54,13 @@ class RunResult:
     workers: int  # rollout workers alive at the end (1 for serial)
     wall_seconds: float  # the whole call: cluster start, solve, files
 
-    # The solver's answer, as attributes of the run (scipy-style).
-    @property
-    def success(self) -> bool:
-        return self.result.success
+    # The solver's answer is also read as attributes of the run (scipy-style): see _DELEGATED.
 
-    @property
-    def stop_reason(self) -> str:
-        return self.result.stop_reason
 
-    @property
-    def message(self) -> str:
-        return self.result.message
-
-    @property
-    def final_cost(self) -> float:
-        return self.result.final_cost
-
-    @property
-    def initial_cost(self) -> float:
-        return self.result.initial_cost
-
-    @property
-    def iterations(self) -> int:
-        return self.result.iterations
-
-    @property
-    def simulations(self) -> dict[str, int]:
-        return self.result.simulations
-
-    @property
-    def rollout_calls(self) -> int:
-        return self.result.rollout_calls
-
-    @property
-    def controls(self) -> np.ndarray:
-        return self.result.controls
-
-    @property
-    def states(self) -> np.ndarray:
-        return self.result.states
-
-    @property
-    def records(self) -> list[IterationRecord]:
-        return self.result.records
+# RunResult.success, .final_cost, ... are those of its SolveResult.
+_DELEGATED = ("success", "stop_reason", "message", "final_cost", "initial_cost", "iterations", "simulations", "rollout_calls", "controls", "states", "records")
+for _name in _DELEGATED:
+    setattr(RunResult, _name, property(lambda run, _n=_name: getattr(run.result, _n), doc=f"``result.{_name}`` (see SolveResult)"))
 
 
 # ---- resolving what to run ---------------------------------------------------
@@ -337,28 +298,24 @@ def load(run_dir: str | Path) -> RunResult:
     )
 
 
-def evaluate(
-    run: RunResult | str | Path,
-    *,
-    noise: float = 0.01,
-    episodes: int = 32,
-    seed: int = 0,
-    backend: str = "ray",
-    address: str | None = None,
-    workers: int | None = None,
-    num_cpus: int | None = None,
-) -> Evaluation:
+def evaluate(run: RunResult | str | Path, **options: Any) -> Evaluation:
     """The saved feedback law against open loop under process noise (see ``roilqr evaluate``).
 
-    A results directory (or a RunResult that has one) gets ``evaluation.parquet``
-    and ``evaluation.png``; an in-memory RunResult is evaluated without files.
+    ``options`` are the fields of :class:`~driver.evaluate.EvaluationOptions`:
+    ``noise`` (sigma, 0.01), ``episodes`` (32), ``seed`` (0), ``backend``
+    (``"ray"`` or ``"serial"``), ``address``, ``workers``, ``num_cpus``.  A results
+    directory (or a RunResult that has one) gets ``evaluation.parquet`` and
+    ``evaluation.png``; an in-memory RunResult is evaluated without files.
     """
-    kwargs = dict(noise=noise, episodes=episodes, seed=seed, backend=backend, address=address, workers=workers, num_cpus=num_cpus)
+    try:
+        opts = EvaluationOptions(**options)
+    except TypeError as exc:
+        raise ConfigError(f"evaluate: {exc}") from None
     if isinstance(run, RunResult):
         if run.output is not None:
-            return evaluate_dir(run.output, **kwargs)
-        return evaluate_policy(run.config, run.policy, run.final_cost, **kwargs)
-    return evaluate_dir(Path(run), **kwargs)
+            return evaluate_dir(run.output, opts)
+        return evaluate_policy(run.config, run.policy, run.final_cost, opts)
+    return evaluate_dir(Path(run), opts)
 
 
 __all__ = ["RunResult", "run", "load", "evaluate", "resolve_run"]

@@ -158,48 +158,48 @@ class Evaluation:
         return "\n".join(lines)
 
 
-def _check(noise: Any, episodes: Any, backend: str) -> None:
-    if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not (math.isfinite(noise) and noise >= 0):
-        raise ConfigError(f"noise must be a finite number >= 0, got {noise!r}")
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ConfigError(f"episodes must be an integer >= 1, got {episodes!r}")
-    if backend not in ("ray", "serial"):
-        raise ConfigError(f"backend must be ray or serial, got {backend!r}")
+@dataclass(frozen=True)
+class EvaluationOptions:
+    """How to evaluate: process-noise sigma, episodes, noise seed, and where the episodes run."""
+
+    noise: float = 0.01
+    episodes: int = 32
+    seed: int = 0
+    backend: str = "ray"
+    address: str | None = None
+    workers: int | None = None
+    num_cpus: int | None = None
+
+    def __post_init__(self) -> None:
+        noise = self.noise
+        if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not (math.isfinite(noise) and noise >= 0):
+            raise ConfigError(f"noise must be a finite number >= 0, got {noise!r}")
+        if isinstance(self.episodes, bool) or not isinstance(self.episodes, int) or self.episodes < 1:
+            raise ConfigError(f"episodes must be an integer >= 1, got {self.episodes!r}")
+        if self.backend not in ("ray", "serial"):
+            raise ConfigError(f"backend must be ray or serial, got {self.backend!r}")
 
 
-def evaluate_policy(
-    run_config: RunConfig,
-    policy: FeedbackPolicy,
-    nominal_cost: float,
-    *,
-    noise: float = 0.01,
-    episodes: int = 32,
-    seed: int = 0,
-    backend: str = "ray",
-    address: str | None = None,
-    workers: int | None = None,
-    num_cpus: int | None = None,
-) -> Evaluation:
+def evaluate_policy(run_config: RunConfig, policy: FeedbackPolicy, nominal_cost: float, options: EvaluationOptions) -> Evaluation:
     """Closed and open loop of ``policy`` under the same noise draws, in memory (no files)."""
-    _check(noise, episodes, backend)
+    o = options
     problem = run_config.build_problem()
     policy.check_problem(problem)
-    if backend == "serial":
-        closed, opened = run_serial(problem, policy, noise, seed, episodes)
+    if o.backend == "serial":
+        closed, opened = run_serial(problem, policy, o.noise, o.seed, o.episodes)
         where = "serial"
     else:
-        closed, opened, chunks = run_ray(run_config, policy, noise, seed, episodes, address, num_cpus, workers)
+        closed, opened, chunks = run_ray(run_config, policy, o.noise, o.seed, o.episodes, o.address, o.num_cpus, o.workers)
         where = f"ray, {chunks} task{'s' if chunks != 1 else ''}"
-    return Evaluation(run_config.problem, noise, seed, closed, opened, nominal_cost, policy.has_feedback, where, None, summarize(closed, opened))
+    return Evaluation(run_config.problem, o.noise, o.seed, closed, opened, nominal_cost, policy.has_feedback, where, None, summarize(closed, opened))
 
 
-def evaluate_dir(directory: Path, **options: Any) -> Evaluation:
+def evaluate_dir(directory: Path, options: EvaluationOptions) -> Evaluation:
     """Evaluate the policy saved in ``directory``; writes evaluation.parquet (and .png with matplotlib) there."""
     directory = Path(directory)
-    _check(options.get("noise", 0.01), options.get("episodes", 32), options.get("backend", "ray"))
     run_config, summary, policy = load_run(directory)
     nominal = float(summary.get("final_cost", math.nan))
-    result = evaluate_policy(run_config, policy, nominal, **options)
+    result = evaluate_policy(run_config, policy, nominal, options)
     table = evaluation_table(run_config.problem, result.closed_loop, result.open_loop, result.noise, result.seed, nominal, policy.has_feedback)
     result = dataclasses.replace(result, path=f.write_parquet(table, directory / f.EVALUATION_FILE))
     try:
@@ -207,6 +207,6 @@ def evaluate_dir(directory: Path, **options: Any) -> Evaluation:
     except ImportError:
         pass  # the CLI says so; the numbers are written
     else:
-        data = {"cost_closed_loop": result.closed_loop, "cost_open_loop": result.open_loop, "meta": {"noise": result.noise, "problem": run_config.problem, "nominal_cost": nominal}}
-        plots.evaluation(data, directory / f.EVALUATION_PLOT, run_config.problem)
+        meta = {"noise": result.noise, "problem": run_config.problem, "nominal_cost": nominal}
+        plots.evaluation({"cost_closed_loop": result.closed_loop, "cost_open_loop": result.open_loop, "meta": meta}, directory / f.EVALUATION_PLOT, run_config.problem)
     return result
