@@ -7,7 +7,9 @@ unit square with theta = 0 on the boundary (Dirichlet), on the N x N interior
 nodes of a uniform grid (spacing h = 1 / (N + 1)), 5-point Laplacian, explicit
 Euler with substep dt <= h^2 / (4 kappa).  The four controls are the powers of
 heaters with Gaussian footprints g_j centred at (x, y) = (0.3, 0.3), (0.7, 0.3),
-(0.3, 0.7), (0.7, 0.7); a control may be negative (a cooler).  The plate starts
+(0.3, 0.7), (0.7, 0.7).  A heater cannot take heat out: the model declares
+the actuator limit u_min = 0 (``--set u_min=-inf`` lifts it, and
+``--set u_max=...`` adds a power limit).  The plate starts
 cold (theta = 0) and should reach the goal pattern: warm spots over heaters 1
 and 4 ("diagonal") or a uniform temperature ("uniform").
 
@@ -15,7 +17,7 @@ The file is the whole protocol: a frozen ``Config`` dataclass whose fields are
 the ``--set`` keys and whose ``build()`` returns the model, and a model class
 with ``n_x``, ``n_u``, ``horizon``, ``x0``, ``goal``, ``cost`` and a batched
 ``step``.  ``grid_shape`` and ``control_names`` are optional and only used by
-the plots.
+the plots; ``u_min`` / ``u_max`` are optional default actuator limits.
 """
 
 from __future__ import annotations
@@ -85,6 +87,7 @@ class HeatPlate(Problem):
     Config = HeatPlateConfig
     name = "heat_plate"
     control_names = ("heater 1", "heater 2", "heater 3", "heater 4")
+    u_min = 0.0  # heaters, not coolers (the u_min field overrides it)
 
     def __init__(self, config: HeatPlateConfig) -> None:
         self.config = config

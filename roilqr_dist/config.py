@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from . import custom as _custom
+from . import limits as lim
 from . import validation as v
 from .errors import ConfigError
 from .problems import PROBLEM_CONFIGS
@@ -51,8 +52,13 @@ class SolverConfig:
     init: str = "random"  # random | zeros | path to a .npy/.npz control sequence
     init_std: float = 0.1
     preset: str = "default"
+    # Actuator limits (see roilqr_dist.limits): a number for every control or a list of n_u; None = the model's default (unbounded).
+    u_min: float | tuple[float, ...] | None = None
+    u_max: float | tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
+        for name in lim.FIELDS:
+            object.__setattr__(self, name, lim.coerce(name, getattr(self, name)))
         v.one_of("basis", self.basis, BASES)
         v.one_of("line_search", self.line_search, LINE_SEARCHES)
         v.one_of("preset", self.preset, PRESETS)
@@ -103,6 +109,10 @@ class RunConfig:
 
     def build_problem(self):
         return self.problem_config.build()
+
+    def limits(self, problem=None) -> lim.Limits:
+        """The run's actuator limits: the u_min / u_max fields over the model's own defaults."""
+        return lim.resolve(problem if problem is not None else self.build_problem(), self.solver.u_min, self.solver.u_max)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -213,6 +223,8 @@ def resolve(problem: str, overrides: Mapping[str, Any] = ()) -> RunConfig:
     for key, value in overrides.items():
         if key in problem_hints:
             problem_kw[key] = _coerce(key, problem_hints[key], value)
+        elif key in lim.FIELDS:
+            solver_kw[key] = lim.coerce(key, value)
         elif key in solver_hints:
             solver_kw[key] = _coerce(key, solver_hints[key], value)
         else:
@@ -220,9 +232,12 @@ def resolve(problem: str, overrides: Mapping[str, Any] = ()) -> RunConfig:
             raise ConfigError(f"unknown key {key!r} for problem {problem}; allowed keys: {allowed}")
     if custom is None:
         try:
-            return RunConfig(problem, problem_cls(**problem_kw), SolverConfig(**solver_kw))
+            run = RunConfig(problem, problem_cls(**problem_kw), SolverConfig(**solver_kw))
         except TypeError as exc:  # pragma: no cover - guarded by the key check above
             raise ConfigError(str(exc)) from None
+        if run.solver.u_min is not None or run.solver.u_max is not None:
+            run.limits()  # lengths and u_min < u_max need n_u: refuse bad limits before any run starts
+        return run
     solver = SolverConfig(**solver_kw)
     try:
         problem_config = problem_cls(**problem_kw)
@@ -230,8 +245,9 @@ def resolve(problem: str, overrides: Mapping[str, Any] = ()) -> RunConfig:
         raise
     except Exception as exc:  # the user's Config rejected a value (or lacks a default)
         raise ConfigError(f"{problem}: {problem_cls.__name__}({', '.join(f'{k}={v!r}' for k, v in problem_kw.items())}) raised {type(exc).__name__}: {exc}") from None
-    custom.build(problem, problem_config)  # build once and check it against the protocol
-    return RunConfig(problem, problem_config, solver)
+    run = RunConfig(problem, problem_config, solver)
+    run.limits(custom.build(problem, problem_config))  # build once, check it against the protocol, and its limits
+    return run
 
 
 def from_dict(data: Mapping[str, Any]) -> RunConfig:

@@ -162,7 +162,13 @@ def check_problem(problem: Any, spec: str) -> Any:
     shape (n_x,); ``cost`` with finite ``q``, ``q_terminal``, ``r`` (> 0) and
     ``cell_volume`` (> 0); a callable ``step``.  Optional: ``stability_limit()``
     (a float or None), ``grid_shape`` (2-D fields, row-major) or ``grid`` (1-D
-    coordinates) and ``control_names`` for the plots.
+    coordinates) and ``control_names`` for the plots, and ``u_min`` / ``u_max``:
+    default actuator limits, a number or n_u numbers (-inf / inf: none), which
+    the solver fields of the same names override (checked by
+    :func:`roilqr_dist.limits.resolve`).  Under limits the model is still
+    stepped slightly outside them: the identification rollouts perturb the
+    nominal controls by about ``sigma`` in every direction, so ``step`` must
+    accept controls a little beyond the box.
     """
     if problem is None:
         raise ConfigError(f"{spec}: Config.build() returned None, expected the model")

@@ -2,7 +2,11 @@
 
 This is what a practitioner would try first, and it is the independent truth
 the tests hold RO-ILQR against.  Gradients are central finite differences,
-all 2 T n_u perturbed sequences simulated as one batched rollout.
+all 2 T n_u perturbed sequences simulated as one batched rollout.  Actuator
+limits go to scipy's native ``bounds`` (the start is projected into the box),
+so the peer stays independent truth for constrained problems; the difference
+stencil may step outside a bound by ``fd_step``, as the identification
+rollouts of RO-ILQR do by sigma.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from .cost import trajectory_cost
+from .limits import Limits
 from .problems.base import Problem
 from .rollouts import open_loop_many
 
@@ -26,7 +31,14 @@ class LbfgsResult:
     message: str
 
 
-def lbfgs_reference(problem: Problem, initial: np.ndarray, fd_step: float = 1e-6, max_iter: int = 2000, gtol: float = 1e-10) -> LbfgsResult:
+def lbfgs_reference(
+    problem: Problem,
+    initial: np.ndarray,
+    fd_step: float = 1e-6,
+    max_iter: int = 2000,
+    gtol: float = 1e-10,
+    limits: Limits | None = None,
+) -> LbfgsResult:
     shape = initial.shape
     n = initial.size
     simulations = 0
@@ -44,5 +56,12 @@ def lbfgs_reference(problem: Problem, initial: np.ndarray, fd_step: float = 1e-6
         grad = (c[1 : n + 1] - c[n + 1 :]) / (2.0 * fd_step)
         return float(c[0]), grad
 
-    res = minimize(fun_grad, initial.ravel(), jac=True, method="L-BFGS-B", options={"maxiter": max_iter, "gtol": gtol, "ftol": 1e-15})
+    bounds = None
+    if limits is not None and limits.bounded:
+        lower = np.broadcast_to(limits.lower_array, shape).ravel()
+        upper = np.broadcast_to(limits.upper_array, shape).ravel()
+        bounds = list(zip(lower, upper))
+        initial = limits.clip(initial)
+    options = {"maxiter": max_iter, "gtol": gtol, "ftol": 1e-15}
+    res = minimize(fun_grad, initial.ravel(), jac=True, method="L-BFGS-B", bounds=bounds, options=options)
     return LbfgsResult(res.x.reshape(shape), float(res.fun), int(res.nit), simulations, str(res.message))
