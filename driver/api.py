@@ -31,7 +31,7 @@ from roilqr_dist.custom import SEPARATOR
 from roilqr_dist.errors import ConfigError
 from roilqr_dist.policy import FeedbackPolicy
 from roilqr_dist.rollouts import Gains
-from roilqr_dist.solver import IterationRecord, LoopState, SolveResult, initial_controls, solve
+from roilqr_dist.solver import IterationRecord, LoopState, SolveResult, projected_initial, run_limits, solve
 
 from . import artifacts, checkpoint
 from . import formats as f
@@ -250,10 +250,13 @@ def run(
         run_config = resolve_run(problem, set=set, config=config, preset=preset, basis=basis, seed=seed, backend=backend)
     instance = problem if not isinstance(problem, str) and problem is not None and not set and config is None else None
     model = instance if instance is not None else run_config.build_problem()
-    if resume_state is None:
-        initial_controls(model, run_config.solver)  # a bad init file fails here, before any cluster starts
-    out_dir, created = _prepare_output(output) if output is not None else (None, False)
     reporter = Progress(run_config.problem, run_config.solver.max_iter, quiet=not progress)
+    if resume_state is None:
+        _, projected = projected_initial(model, run_config.solver)  # a bad init file fails here, before any cluster starts
+        if projected:
+            box = run_limits(model, run_config.solver).to_json()
+            reporter.note(f"initial guess projected into the actuator limits: {projected} control value(s) clamped (u_min {box['u_min']}, u_max {box['u_max']})")
+    out_dir, created = _prepare_output(output) if output is not None else (None, False)
     try:
         rollouts, close, where = _open_backend(backend, run_config, model, address, num_cpus, workers, max_workers)
     except BaseException:
@@ -312,6 +315,7 @@ def load(run_dir: str | Path) -> RunResult:
         gain_modes=policy.Phi,
         simulations=dict(summary.get("simulations", {})),
         rollout_calls=int(summary.get("rollout_calls", 0)),
+        limits=policy.limits,
     )
     run = summary.get("run", {})
     return RunResult(

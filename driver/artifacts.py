@@ -63,7 +63,7 @@ def iterations_table(run_config, result) -> pa.Table:
     schema = f.iterations_schema(PHASES)
     columns: dict[str, list] = {name: [] for name in schema.names}
     for r in records:
-        for name in ("iteration", "cost", "relative_decrease", "modes", "energy_captured", "pairs", "step", "mu", "workers"):
+        for name in ("iteration", "cost", "relative_decrease", "modes", "energy_captured", "pairs", "step", "mu", "workers", "clamped"):
             columns[name].append(getattr(r, name))
         for phase in PHASES:
             columns[f"seconds_{phase}"].append(float(r.seconds.get(phase, 0.0)))
@@ -145,6 +145,7 @@ def policy_from_result(run_config, problem, result) -> tuple[FeedbackPolicy, str
         problem=run_config.problem,
         goal=np.asarray(problem.goal, dtype=float),
         has_feedback=gains is not None,
+        limits=result.limits if result.limits is not None and result.limits.bounded else None,
     )
     return policy, note
 
@@ -199,6 +200,8 @@ class RunFiles:
     goal: np.ndarray | None = None
     modes: np.ndarray | None = None  # [n_x, p]; None for the identity basis
     evaluation: dict[str, Any] | None = None
+    u_min: np.ndarray | None = None  # [n_u] actuator limits (None: a run without limits)
+    u_max: np.ndarray | None = None
 
 
 def load(directory) -> RunFiles:
@@ -227,6 +230,8 @@ def load(directory) -> RunFiles:
     if policy_path.exists():
         policy = f.read_policy(policy_path)
         files.goal, files.modes = policy.goal, policy.Phi
+        if policy.limits is not None:
+            files.u_min, files.u_max = policy.limits.lower_array, policy.limits.upper_array
     eval_path = directory / f.EVALUATION_FILE
     if eval_path.exists():
         files.evaluation = f.read_evaluation(eval_path)

@@ -33,6 +33,7 @@ def save(out_dir: Path, run_config: RunConfig, state: LoopState) -> Path:
         "records": [r.to_dict() for r in state.records],
         "simulations": state.simulations,
         "rollout_calls": state.rollout_calls,
+        "feed_forward": None if state.feed_forward is None else state.feed_forward.tolist(),  # box-QP warm start (limits only)
     }
     return write_json(Path(out_dir) / CHECKPOINT_FILE, payload, indent=1)
 
@@ -54,6 +55,8 @@ def load(out_dir: Path) -> tuple[RunConfig, LoopState]:
         )
         state.simulations.update({k: int(v) for k, v in payload.get("simulations", {}).items()})
         state.rollout_calls = int(payload.get("rollout_calls", 0))
+        if payload.get("feed_forward") is not None:
+            state.feed_forward = np.asarray(payload["feed_forward"], dtype=float)
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"--resume: {path} is incomplete or damaged ({type(exc).__name__}: {exc})") from None
     return run_config, state

@@ -165,6 +165,7 @@ def iterations_schema(phases: tuple[str, ...]) -> pa.Schema:
         pa.field("step", pa.float64(), nullable=False),
         pa.field("mu", pa.float64(), nullable=False),
         pa.field("workers", pa.int32(), nullable=False),
+        pa.field("clamped", pa.int32(), nullable=False),
     ]
     fields += [pa.field(f"seconds_{phase}", pa.float64(), nullable=False) for phase in phases]
     return pa.schema(fields)

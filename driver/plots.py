@@ -202,6 +202,7 @@ def controls(files, path: Path) -> Path:
             style = LINESTYLES[j % len(LINESTYLES)]
             ax.step(t, np.append(u[:, j], u[-1, j]), where="post", lw=2.0, ls=style, label=name)
         ax.axhline(0.0, color="0.5", lw=0.8)
+        _draw_limits(ax, files)
         ax.set_xlim(0, horizon)
         ax.xaxis.get_major_locator().set_params(integer=True)
         ax.set_xlabel("t (control step; u_t is held on [t, t+1))")
@@ -210,6 +211,16 @@ def controls(files, path: Path) -> Path:
         ax.legend(loc="best", ncols=min(4, len(files.control_names)))
         fig.suptitle(f"{_title(files)}: nominal controls")
         return _save(fig, path)
+
+
+def _draw_limits(ax, files) -> None:
+    """Finite actuator limits as dotted lines (one per distinct value), labelled once per side."""
+    for name, bound in (("u_min", getattr(files, "u_min", None)), ("u_max", getattr(files, "u_max", None))):
+        if bound is None:
+            continue
+        values = sorted({float(b) for b in np.asarray(bound) if np.isfinite(b)})
+        for i, value in enumerate(values):
+            ax.axhline(value, color="black", lw=1.2, ls=":", label=name if i == 0 else None)
 
 
 def draw_all(files, out_dir) -> list[Path]:

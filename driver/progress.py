@@ -27,16 +27,20 @@ class Progress:
             text = f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {text}"
         print(text, file=self.stream, flush=True)
 
+    def note(self, text: str) -> None:
+        """One line about the run before it starts (e.g. the initial guess was projected into the limits)."""
+        self._emit(f"{self.problem}: {text}")
+
     def start(self, initial_cost: float | None, backend: str, workers: int) -> None:
         cost = "" if initial_cost is None else f" initial cost {initial_cost:.6e}"
         self._emit(f"{self.problem}: backend {backend}, workers {workers}{cost}")
-        self._emit(f"{'iter':>4} {'cost':>13} {'rel.decr':>9} {'modes':>5} {'step':>8} {'mu':>8} {'workers':>7} {'sec':>7}")
+        self._emit(f"{'iter':>4} {'cost':>13} {'rel.decr':>9} {'modes':>5} {'step':>8} {'mu':>8} {'clamped':>7} {'workers':>7} {'sec':>7}")
 
     def iteration(self, record: IterationRecord) -> None:
         seconds = sum(record.seconds.values())
         line = (
             f"{record.iteration:>4d} {record.cost:>13.6e} {record.relative_decrease:>9.2e} {record.modes:>5d} "
-            f"{record.step:>8.4g} {record.mu:>8.1e} {record.workers:>7d} {seconds:>7.3f}"
+            f"{record.step:>8.4g} {record.mu:>8.1e} {record.clamped:>7d} {record.workers:>7d} {seconds:>7.3f}"
         )
         if self.tty:
             done = min(record.iteration + 1, self.max_iter)

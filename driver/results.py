@@ -52,8 +52,16 @@ def summary(run_config: RunConfig, result: SolveResult, run_info: dict[str, Any]
         "horizon": int(result.controls.shape[0]),
         "seconds": result.seconds,
         "seconds_by_phase": phase_seconds(result),
+        "limits": _limits(result),
         "records": [r.to_dict() for r in result.records],
     }
+
+
+def _limits(result: SolveResult) -> dict[str, Any]:
+    """u_min / u_max per control (null: unbounded side) and how many final controls sit at a limit."""
+    if result.limits is None:
+        return {"u_min": None, "u_max": None, "clamped": 0}
+    return {**result.limits.to_json(), "clamped": result.limits.at_limit(result.controls)}
 
 
 def write_results(out_dir: Path, run_config: RunConfig, result: SolveResult, run_info: dict[str, Any]) -> dict[str, Any]:

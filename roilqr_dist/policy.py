@@ -6,7 +6,9 @@ nominal trajectory::
     u_t = u_bar_t + K_t Phi^T (x_t - x_bar_t)
 
 the solver's sign convention (the line search's closed loop with the
-feed-forward step eps = 0: the nominal already includes it).  With
+feed-forward step eps = 0: the nominal already includes it), clamped to the
+run's actuator limits: ``u_min``, ``u_max`` [n_u] (-inf / inf where a side is
+open; absent for a run without limits, and in files older than them).  With
 ``identity = True`` the basis is the identity (full-order ILQR) and no Phi is
 stored.  This module owns the npz encoding (:meth:`FeedbackPolicy.to_bytes`,
 :meth:`FeedbackPolicy.from_bytes`); ``driver.formats`` owns where the bytes go.
@@ -29,6 +31,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from .errors import ConfigError
+from .limits import Limits
 from .rollouts import NOISE_STREAM, Nominal, closed_loop, project_rows, stream
 
 POLICY_FORMAT = "roilqr-policy/1"
@@ -56,6 +59,7 @@ class FeedbackPolicy:
     problem: str = ""
     goal: np.ndarray | None = None  # [n_x], when the file has it
     has_feedback: bool = True  # False when the run accepted no iteration (K = 0)
+    limits: Limits | None = None  # actuator limits the law is clamped to (None: unbounded)
 
     def __post_init__(self) -> None:
         horizon, n_u = self.u_bar.shape
@@ -69,6 +73,8 @@ class FeedbackPolicy:
             raise ConfigError(f"policy: K has shape {self.feedback.shape}, expected (T, n_u, p) = {(horizon, n_u, p)}")
         if self.feedforward.shape != (horizon, n_u):
             raise ConfigError(f"policy: k has shape {self.feedforward.shape}, expected (T, n_u) = {(horizon, n_u)}")
+        if self.limits is not None and self.limits.n_u != n_u:
+            raise ConfigError(f"policy: u_min / u_max have {self.limits.n_u} entries, expected n_u = {n_u}")
 
     @property
     def horizon(self) -> int:
@@ -92,7 +98,8 @@ class FeedbackPolicy:
 
     @property
     def nominal(self) -> Nominal:
-        return Nominal(self.x_bar, self.u_bar, self.Phi)
+        bounded = self.limits is not None and self.limits.bounded
+        return Nominal(self.x_bar, self.u_bar, self.Phi, self.limits if bounded else None)
 
     # ---- the npz encoding ------------------------------------------------------
 
@@ -109,6 +116,13 @@ class FeedbackPolicy:
         if not identity and "Phi" not in data:
             raise ConfigError("policy has identity = False but no Phi")
         goal = data.get("goal")
+        limits = None
+        if "u_min" in data or "u_max" in data:
+            lower = np.broadcast_to(np.asarray(data.get("u_min", -np.inf), dtype=float), np.shape(data["u_bar"])[1:])
+            upper = np.broadcast_to(np.asarray(data.get("u_max", np.inf), dtype=float), np.shape(data["u_bar"])[1:])
+            if np.isnan(lower).any() or np.isnan(upper).any() or not np.all(lower < upper):
+                raise ConfigError("policy: u_min / u_max hold NaN or u_min >= u_max")
+            limits = Limits(tuple(float(x) for x in lower), tuple(float(x) for x in upper))
         return cls(
             feedback=np.asarray(data["K"], dtype=float),
             feedforward=np.asarray(data["k"], dtype=float),
@@ -118,6 +132,7 @@ class FeedbackPolicy:
             problem=str(np.asarray(data.get("problem", ""))),
             goal=None if goal is None else np.asarray(goal, dtype=float),
             has_feedback=bool(np.asarray(data.get("feedback", True))),
+            limits=limits,
         )
 
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -136,6 +151,8 @@ class FeedbackPolicy:
             out["Phi"] = self.Phi
         if self.goal is not None:
             out["goal"] = self.goal
+        if self.limits is not None:
+            out["u_min"], out["u_max"] = self.limits.lower_array, self.limits.upper_array
         return out
 
     def to_bytes(self) -> bytes:
@@ -171,6 +188,8 @@ class FeedbackPolicy:
         alpha = project_rows(self.Phi, rows - self.x_bar[t])
         u = self.u_bar[t] + np.zeros((rows.shape[0], self.n_u))
         u = u + np.stack([self.feedback[t] @ alpha[i] for i in range(rows.shape[0])])
+        if self.limits is not None:
+            u = self.limits.clip(u)
         return u[0] if single else u
 
     # ---- rollouts ------------------------------------------------------------
@@ -181,7 +200,8 @@ class FeedbackPolicy:
         ``episodes`` is a count (episodes 0..E-1) or the episode indices.  The
         state gets ``noise_sigma * w_t`` added after each step (see the module
         docstring); with ``noise_sigma = 0`` the closed loop reproduces the
-        nominal trajectory exactly.
+        nominal trajectory exactly.  Both loops clamp the controls to the
+        policy's actuator limits.
         """
         self.check_problem(problem)
         if loop not in ("closed", "open"):

@@ -19,6 +19,7 @@ import pyarrow as pa
 
 from .cost import trajectory_cost
 from .errors import SimulationError
+from .limits import Limits
 from .problems.base import Problem
 
 # Domain tags of the seed tree, so that the initial guess and the
@@ -38,6 +39,7 @@ class Nominal:
     states: np.ndarray  # [T+1, n_x]
     controls: np.ndarray  # [T, n_u]
     modes: np.ndarray | None  # [n_x, p] orthonormal basis, None for the identity
+    limits: Limits | None = None  # actuator limits every closed-loop control is clamped to (None: unbounded)
 
     @property
     def p(self) -> int:
@@ -199,7 +201,9 @@ def closed_loop(
     The line search passes offsets eps_e k_t (one row per step size); a saved
     policy passes zero offsets, and ``feedback = None`` replays the open-loop
     ubar.  ``noise`` [E, T, n_x] is added to the state after each step (process
-    noise of an evaluation).  A row whose simulation blows up stops (its cost
+    noise of an evaluation).  Under actuator limits (``nominal.limits``) every
+    u_t is clamped to the box before it is applied, so no rollout of this
+    function, line search or replay, leaves it.  A row whose simulation blows up stops (its cost
     is +inf) while the others go on.  Projections are row by row, so a row's
     trajectory is the same in any batch and on any worker.
 
@@ -217,6 +221,8 @@ def closed_loop(
             if feedback is not None:
                 alpha = project_rows(nominal.modes, x - nominal.states[t])
                 u = u + np.stack([feedback[t] @ alpha[i] for i in range(e)])
+            if nominal.limits is not None:
+                u = nominal.limits.clip(u)
             controls[:, t] = u
             x = _step(problem, x, u, f"{what} at t = {t}")
             if x.shape != (e, problem.n_x):

@@ -20,6 +20,8 @@ from .backend import RolloutBackend
 from .config import SolverConfig
 from .cost import state_weights, trajectory_cost
 from .errors import ConfigError
+from .limits import Limits
+from .limits import resolve as resolve_limits
 from .pod import pod_basis
 from .problems.base import Problem
 from .riccati import BackwardResult, NotPositiveDefinite, backward_pass
@@ -52,6 +54,7 @@ class IterationRecord:
     mu: float  # regularisation used by the accepted backward pass
     workers: int
     seconds: dict[str, float]
+    clamped: int = 0  # entries of the new nominal controls [T, n_u] at an actuator limit
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -69,6 +72,7 @@ class LoopState:
     seconds: float = 0.0  # solver wall time spent so far
     simulations: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SIMULATION_PHASES, 0))
     rollout_calls: int = 0  # calls of the backend's forward, perturb and candidates
+    feed_forward: np.ndarray | None = None  # k of the last accepted pass: warm start of the box QPs (limits only)
 
 
 @dataclass(frozen=True)
@@ -95,6 +99,7 @@ class SolveResult:
     gain_modes: np.ndarray | None = None  # the basis K_t acts in (that of the last accepted iteration)
     simulations: dict[str, int] = field(default_factory=dict)
     rollout_calls: int = 0
+    limits: Limits | None = None  # the actuator limits every control above respects
 
     @property
     def iterations(self) -> int:
@@ -114,6 +119,23 @@ class SolveResult:
 
 
 def initial_controls(problem: Problem, cfg: SolverConfig) -> np.ndarray:
+    """U_0 projected into the actuator limits (see :func:`projected_initial`)."""
+    return projected_initial(problem, cfg)[0]
+
+
+def projected_initial(problem: Problem, cfg: SolverConfig) -> tuple[np.ndarray, int]:
+    """U_0 clamped into the actuator limits, and how many of its entries the clamp changed."""
+    raw = _raw_initial(problem, cfg)
+    clipped = run_limits(problem, cfg).clip(raw)
+    return clipped, int(np.count_nonzero(clipped != raw))
+
+
+def run_limits(problem: Problem, cfg: SolverConfig) -> Limits:
+    """The run's actuator limits: the u_min / u_max fields over the model's defaults."""
+    return resolve_limits(problem, cfg.u_min, cfg.u_max)
+
+
+def _raw_initial(problem: Problem, cfg: SolverConfig) -> np.ndarray:
     """U_0: N(0, init_std^2) from the run's seed, zeros, or a saved sequence."""
     shape = (problem.horizon, problem.n_u)
     if cfg.init == "random":
@@ -187,16 +209,18 @@ def _pick(cfg: SolverConfig, costs: np.ndarray, step_sizes: np.ndarray, ok: np.n
     return int(idx[np.argmin(costs[idx])] if cfg.line_search == "best" else idx[np.argmax(step_sizes[idx])])
 
 
-def regularised_step(cfg, backend, a, b, derivatives, cost, mu, step_sizes, work, lap) -> Attempt:
+def regularised_step(cfg, backend, a, b, derivatives, cost, mu, step_sizes, work, lap, du_box=(None, None)) -> Attempt:
     """Backward pass then line search, raising mu (Levenberg-Marquardt) until a step is admissible.
 
     Gives up after MAX_ATTEMPTS passes, or as soon as mu is pinned at mu_max,
-    since a further attempt would only repeat the same computation.
+    since a further attempt would only repeat the same computation.  ``du_box``
+    bounds the control update under actuator limits (the box QPs start from
+    ``work.feed_forward``).
     """
     searched = False
     for _ in range(MAX_ATTEMPTS):
         try:
-            bp = backward_pass(a, b, *derivatives, mu)
+            bp = backward_pass(a, b, *derivatives, mu, *du_box, warm_start=work.feed_forward)
         except NotPositiveDefinite:
             lap("backward")
             if mu >= cfg.mu_max:
@@ -244,6 +268,8 @@ def solve(
 ) -> SolveResult:
     """Run RO-ILQR (or ILQR with the identity basis) until the cost ratio stalls or max_iter."""
     started = time.perf_counter()
+    limits = run_limits(problem, cfg)
+    box = limits if limits.bounded else None  # None: the unconstrained code path, bit for bit
     state = resume or LoopState(0, initial_controls(problem, cfg), cfg.mu_init, float("nan"))
     elapsed_before = state.seconds
     controls, mu = state.controls, state.mu
@@ -269,7 +295,7 @@ def solve(
         n_pairs = cfg.pairs or p + problem.n_u
         if n_pairs < p + problem.n_u:
             raise ConfigError(f"pairs = {cfg.pairs} is below p + n_u = {p + problem.n_u} at iteration {m}; use pairs = 0 (auto) or more")
-        nominal = Nominal(states, controls, modes)
+        nominal = Nominal(states, controls, modes, box)
         backend.set_nominal(nominal)
         lap("pod")
         batch = backend.perturb(PerturbSpec(cfg.seed, m, n_pairs, cfg.sigma))
@@ -279,21 +305,26 @@ def solve(
         a, b = identify(batch, problem.horizon)
         derivatives = _cost_derivatives(problem, nominal)
         lap("identification")
-        attempt = regularised_step(cfg, backend, a, b, derivatives, cost, mu, step_sizes, state, lap)
+        du_box = (None, None) if box is None else box.step_box(controls)
+        attempt = regularised_step(cfg, backend, a, b, derivatives, cost, mu, step_sizes, state, lap, du_box)
         mu = attempt.mu
         state.iteration, state.mu = m + 1, mu
         if not attempt.accepted:
-            record = IterationRecord(m, cost, 0.0, p, captured, n_pairs, 0.0, mu, backend.workers_alive(), sec)
+            record = IterationRecord(m, cost, 0.0, p, captured, n_pairs, 0.0, mu, backend.workers_alive(), sec, limits.at_limit(controls))
             _finish_iteration(state, record, on_iteration, elapsed_before, started)
             stop_reason = attempt.reason
             break
         gains, gain_modes = attempt.backward.gains, modes
+        if box is not None:
+            state.feed_forward = gains.feedforward
         new_states, new_cost = _forward(problem, backend, attempt.controls, state, simulated=False)
         lap("forward")
         ratio = new_cost / cost
         controls, states, cost = attempt.controls, new_states, new_cost
         state.controls = controls
-        record = IterationRecord(m, cost, 1.0 - ratio, p, captured, n_pairs, attempt.step_size, attempt.mu_used, backend.workers_alive(), sec)
+        record = IterationRecord(
+            m, cost, 1.0 - ratio, p, captured, n_pairs, attempt.step_size, attempt.mu_used, backend.workers_alive(), sec, limits.at_limit(controls)
+        )
         _finish_iteration(state, record, on_iteration, elapsed_before, started)
         if ratio >= 1.0 - cfg.tol:
             stop_reason = "converged"
@@ -311,4 +342,5 @@ def solve(
         gain_modes=gain_modes,
         simulations=dict(state.simulations),
         rollout_calls=state.rollout_calls,
+        limits=limits,
     )
