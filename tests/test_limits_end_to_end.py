@@ -15,11 +15,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from driver import checkpoint
+from driver import api, checkpoint
+from driver import formats as f
 from driver.cli import main
 from roilqr_dist import SerialBackend, resolve, solve
 from roilqr_dist.lbfgs import lbfgs_reference
-from roilqr_dist.policy import FeedbackPolicy
 from roilqr_dist.solver import initial_controls, run_limits
 
 BOUNDED = {
@@ -103,12 +103,12 @@ def test_every_saved_and_replayed_control_is_inside_the_limits(tmp_path, capsys)
     assert summary["limits"]["clamped"] == summary["records"][-1]["clamped"] > 0
     assert pq.read_table(out / "iterations.parquet").column("clamped").to_pylist() == [r["clamped"] for r in summary["records"]]
     # replay of policy.npz under process noise: closed loop and open loop stay in the box
-    policy = FeedbackPolicy.load(out / "policy.npz")
+    policy = f.read_policy(out / "policy.npz")
     problem = resolve("burgers", {}).build_problem()
-    for feedback in (True, False):
-        replay = policy.rollout(problem, 0.05, 8, seed=1, feedback=feedback)
+    for loop in ("closed", "open"):
+        replay = policy.rollout(problem, 0.05, 8, seed=1, loop=loop)
         assert np.all((replay.controls >= lower) & (replay.controls <= upper))
-    noiseless = policy.rollout(problem, 0.0, 1, feedback=True)
+    noiseless = policy.rollout(problem, 0.0, 1, loop="closed")
     np.testing.assert_array_equal(noiseless.controls[0], files["policy.npz u_bar"])  # the nominal, exactly
     # `roilqr evaluate` on it works (serial)
     assert main(["evaluate", str(out), "--episodes", "4", "--noise", "0.02", "--backend", "serial"]) == 0
@@ -128,7 +128,7 @@ def test_resume_with_limits_is_bit_identical(tmp_path):
         pass
 
     def on_iteration(record, state):
-        checkpoint.save(stopped, run, state, {"backend": "serial"})
+        checkpoint.save(stopped, run, state)
         if state.iteration == 3:
             raise Stop
 
@@ -158,7 +158,7 @@ def test_ray_pool_with_limits_is_bit_identical_to_serial(workers):
         result = solve(problem, run.solver, pool)
     assert [r.cost for r in result.records] == [r.cost for r in reference.records]
     assert [r.clamped for r in result.records] == [r.clamped for r in reference.records]
-    assert np.array_equal(result.controls, reference.controls) and np.array_equal(result.gains.K, reference.gains.K)
+    assert np.array_equal(result.controls, reference.controls) and np.array_equal(result.gains.feedback, reference.gains.feedback)
     assert reference.records[-1].clamped > 0
 
 
@@ -193,3 +193,15 @@ def test_unbounded_fields_give_the_unbounded_run():
             results.append(solve(problem, run.solver, backend))
     assert [r.cost for r in results[0].records] == [r.cost for r in results[1].records]
     assert np.array_equal(results[0].controls, results[1].controls)
+
+
+def test_python_api_with_limits(tmp_path):
+    """driver.api.run(..., set={"u_max": ...}), then load and evaluate: the limits hold throughout."""
+    out = tmp_path / "api"
+    res = api.run("burgers", set={"u_max": 1.5, "u_min": -1.5, "T": 8, "max_iter": 5}, backend="serial", output=out, progress=False)
+    assert res.result.limits.upper == (1.5, 1.5)
+    assert np.all(np.abs(res.controls) <= 1.5) and res.records[-1].clamped == res.result.limits.at_limit(res.controls)
+    loaded = api.load(out)
+    assert loaded.result.limits == res.result.limits and np.array_equal(loaded.controls, res.controls)
+    evaluation = api.evaluate(loaded, noise=0.05, episodes=4, backend="serial")
+    assert np.all(np.isfinite(evaluation.closed_loop)) and np.all(np.isfinite(evaluation.open_loop))

@@ -68,7 +68,7 @@ class BoxLQ:
         applied = np.array(u, dtype=float)
         for t in range(self.T):
             if gains is not None:
-                applied[t] = np.clip(ubar[t] + gains.k[t] + gains.K[t] @ (x[t] - xbar[t]), lower, upper)
+                applied[t] = np.clip(ubar[t] + gains.feedforward[t] + gains.feedback[t] @ (x[t] - xbar[t]), lower, upper)
             x[t + 1] = self.a[t] @ x[t] + self.b[t] @ applied[t]
         return x, applied
 
@@ -119,7 +119,7 @@ def test_infinite_limits_run_todays_pass_bit_for_bit(seed, mu):
     inf = np.full((horizon, m), np.inf)
     for kwargs in ({}, {"lower": -inf, "upper": inf}, {"lower": -inf, "upper": inf, "warm_start": rng.standard_normal((horizon, m))}, {"upper": np.inf}):
         res = backward_pass(a, b, l_a, l_aa, l_u, l_uu, mu, **kwargs)
-        assert np.array_equal(res.gains.k, k0) and np.array_equal(res.gains.K, gain0)
+        assert np.array_equal(res.gains.feedforward, k0) and np.array_equal(res.gains.feedback, gain0)
         assert res.expected_linear == lin0 and res.expected_quadratic == quad0
 
 
@@ -130,8 +130,8 @@ def test_inactive_finite_limits_agree_with_the_unconstrained_pass():
     d = lq.derivatives(xbar, ubar)
     free = backward_pass(lq.a, lq.b, *d, mu=0.0)
     boxed = backward_pass(lq.a, lq.b, *d, mu=0.0, lower=np.full((lq.T, lq.m), -1e6), upper=np.full((lq.T, lq.m), 1e6))
-    np.testing.assert_allclose(boxed.gains.k, free.gains.k, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(boxed.gains.K, free.gains.K, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(boxed.gains.feedforward, free.gains.feedforward, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(boxed.gains.feedback, free.gains.feedback, rtol=1e-10, atol=1e-12)
 
 
 def solve_by_constrained_ilqr(lq, lower, upper, max_iter=100):
@@ -144,7 +144,7 @@ def solve_by_constrained_ilqr(lq, lower, upper, max_iter=100):
         x_new, u_new = lq.rollout(ubar, xbar, ubar, res.gains, lower, upper)
         assert lq.cost(u_new) <= lq.cost(ubar) * (1 + 1e-12)  # never worse: the step is exact on the model
         change = np.max(np.abs(u_new - ubar))
-        ubar, xbar, warm = u_new, x_new, res.gains.k
+        ubar, xbar, warm = u_new, x_new, res.gains.feedforward
         if change < 1e-13:
             return ubar, res, it
     raise AssertionError(f"no convergence in {max_iter} iterations (last change {change:g})")
@@ -170,8 +170,8 @@ def test_constrained_lq_reaches_the_direct_qp_optimum(seed):
     assert lq.cost(u_ilqr) == pytest.approx(lq.cost(u_qp), rel=1e-12)
     assert np.all(u_ilqr >= lower) and np.all(u_ilqr <= upper)
     # at the fixed point the feed-forward vanishes, and a control held at its limit gets no feedback
-    np.testing.assert_allclose(last.gains.k, 0.0, atol=1e-10 * scale)
+    np.testing.assert_allclose(last.gains.feedforward, 0.0, atol=1e-10 * scale)
     held = (u_ilqr == lower) | (u_ilqr == upper)
     assert held.any()
-    np.testing.assert_array_equal(last.gains.K[held], 0.0)
-    assert np.all(np.any(last.gains.K[~held] != 0.0, axis=-1))
+    np.testing.assert_array_equal(last.gains.feedback[held], 0.0)
+    assert np.all(np.any(last.gains.feedback[~held] != 0.0, axis=-1))
