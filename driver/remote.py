@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shlex
 import socket
@@ -68,6 +69,15 @@ def client(args: argparse.Namespace):
 
 
 
+def toml_value(value) -> str:
+    """A value as a TOML literal, which is how ``--set`` parses it (JSON has no inf: u_min = -inf must survive)."""
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, float) and not math.isfinite(value):
+        return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    return json.dumps(value)
+
+
 def entrypoint(args: argparse.Namespace) -> str:
     """The `roilqr run ...` command the job runs on the cluster."""
     if not args.problem:
@@ -77,7 +87,7 @@ def entrypoint(args: argparse.Namespace) -> str:
     # pairs (before the explicit ones, so those still win).
     if args.config:
         for key, value in load_toml(args.config).items():
-            words += ["--set", f"{key}={json.dumps(list(value) if isinstance(value, tuple) else value)}"]
+            words += ["--set", f"{key}={toml_value(value)}"]
     for pair in args.sets:
         words += ["--set", pair]
     ignored = [flag for flag, default in (("backend", "ray"), ("num_cpus", None)) if getattr(args, flag) != default]

@@ -127,3 +127,19 @@ def test_lbfgs_peer_respects_the_bounds_and_finds_the_bounded_optimum():
     np.testing.assert_allclose(res.controls.ravel(), exact.x, atol=1e-5 * np.max(np.abs(exact.x)))
     unbounded = lbfgs_reference(prob, start)
     assert unbounded.cost < j_exact * (1 - 1e-3)  # the limits are active: without them the cost is lower
+
+
+def test_submit_sends_toml_limits_as_set_pairs_that_parse_back(tmp_path):
+    """`roilqr submit --config` inlines the file as --set pairs; infinite limits must survive (JSON has no inf)."""
+    import shlex
+
+    from driver.cli import build_parser
+    from driver.remote import entrypoint
+
+    toml = tmp_path / "limits.toml"
+    toml.write_text("[solver]\nu_min = -inf\nu_max = [1.5, inf]\n")
+    args = build_parser().parse_args(["submit", "burgers", "--config", str(toml), "--address", "http://127.0.0.1:8265"])
+    words = shlex.split(entrypoint(args))
+    pairs = [words[i + 1] for i, w in enumerate(words) if w == "--set"]
+    run = resolve("burgers", parse_set(pairs))
+    assert run.limits() == Limits((-math.inf, -math.inf), (1.5, math.inf))

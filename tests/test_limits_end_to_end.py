@@ -8,6 +8,7 @@ independent truth; RO-ILQR must end within 0.1 % of it, from the random and the 
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 
@@ -40,8 +41,8 @@ def solve_serial(name, **overrides):
 def bounded_optimum():
     """Bounded L-BFGS-B optimum per problem, from the zero guess."""
     out = {}
-    for name in BOUNDED:
-        run = resolve(name, {**BOUNDED[name], "init": "zeros"})
+    for name, limits_and_size in BOUNDED.items():
+        run = resolve(name, {**limits_and_size, "init": "zeros"})
         problem = run.build_problem()
         limits = run_limits(problem, run.solver)
         ref = lbfgs_reference(problem, initial_controls(problem, run.solver), limits=limits)
@@ -58,7 +59,7 @@ def test_bounded_roilqr_reaches_the_bounded_lbfgs_optimum(bounded_optimum, name,
     run, problem, res = solve_serial(name, init=init)
     limits = run_limits(problem, run.solver)
     costs = [res.initial_cost] + [r.cost for r in res.records]
-    assert all(b <= a for a, b in zip(costs, costs[1:]))
+    assert all(b <= a for a, b in itertools.pairwise(costs))
     gap = (res.final_cost - bounded_optimum[name]) / bounded_optimum[name]
     assert -REL <= gap <= REL, f"{name}/{init}: RO-ILQR {res.final_cost!r} vs bounded L-BFGS-B {bounded_optimum[name]!r} (gap {gap:.3e})"
     assert limits.contains(res.controls) and res.records[-1].clamped == limits.at_limit(res.controls) > 0
