@@ -58,7 +58,9 @@ def _save(fig: Figure, path: Path) -> Path:
 
 
 def _title(files) -> str:
-    return files.problem or "run"
+    shape = getattr(files, "grid_shape", None)
+    plane = f" (3-D; images: the plane i = {shape[0] // 2}, rows j, columns k)" if shape is not None and len(shape) == 3 else ""
+    return (files.problem or "run") + plane
 
 
 # ---- convergence ---------------------------------------------------------------
@@ -118,6 +120,12 @@ def _field_norm(arrays: list[np.ndarray]) -> tuple[Normalize, str]:
     return Normalize(lo, hi), "inferno"
 
 
+def _field(flat: np.ndarray, shape) -> np.ndarray:
+    """A flat state as an image: the grid itself in 2-D, its mid-plane slice (first index N // 2) in 3-D."""
+    grid = flat.reshape(shape)
+    return grid[shape[0] // 2] if len(shape) == 3 else grid
+
+
 def _image_row(fig: Figure, panels: list[tuple[str, np.ndarray]], norm: Normalize, cmap: str, label: str) -> None:
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
     image = None
@@ -135,11 +143,11 @@ def _image_row(fig: Figure, panels: list[tuple[str, np.ndarray]], norm: Normaliz
 def state(files, path: Path) -> Path:
     states, horizon = files.states, files.states.shape[0] - 1
     with _style():
-        if files.grid_shape is not None and len(files.grid_shape) == 2:
+        if files.grid_shape is not None and len(files.grid_shape) in (2, 3):
             times = _times(horizon, 4)
-            panels = [(f"t = {t}", states[t].reshape(files.grid_shape)) for t in times]
+            panels = [(f"t = {t}", _field(states[t], files.grid_shape)) for t in times]
             if files.goal is not None:
-                panels.append(("goal", files.goal.reshape(files.grid_shape)))
+                panels.append(("goal", _field(files.goal, files.grid_shape)))
             norm, cmap = _field_norm([p[1] for p in panels])
             fig = Figure(figsize=(2.6 * len(panels) + 1.2, 3.2), layout="constrained")
             _image_row(fig, panels, norm, cmap, "state")
@@ -170,8 +178,8 @@ def modes(files, path: Path) -> Path | None:
         return None
     shown = files.modes[:, : min(4, files.modes.shape[1])]
     with _style():
-        if files.grid_shape is not None and len(files.grid_shape) == 2:
-            panels = [(f"mode {j + 1}", shown[:, j].reshape(files.grid_shape)) for j in range(shown.shape[1])]
+        if files.grid_shape is not None and len(files.grid_shape) in (2, 3):
+            panels = [(f"mode {j + 1}", _field(shown[:, j], files.grid_shape)) for j in range(shown.shape[1])]
             m = float(np.max(np.abs(shown))) or 1.0
             fig = Figure(figsize=(2.6 * len(panels) + 1.2, 3.2), layout="constrained")
             _image_row(fig, panels, Normalize(-m, m), "RdBu_r", "mode value")

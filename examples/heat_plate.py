@@ -69,6 +69,10 @@ class HeatPlateConfig:
     def stability_limit(self) -> float:
         return self.h * self.h / (4.0 * self.kappa)
 
+    def state_size(self) -> int:
+        """n_x, declared before building: the memory check refuses a plate too large for this machine up front."""
+        return self.N * self.N
+
     def substeps(self) -> tuple[int, float]:
         """(K, dt): K Euler substeps of length dt = tau / K, with dt <= the requested or stable substep."""
         longest = self.dt if self.dt is not None else 0.9 * self.stability_limit()

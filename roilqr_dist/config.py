@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from . import custom as _custom
+from . import memory
 from . import validation as v
 from .errors import ConfigError
 from .problems import PROBLEM_CONFIGS
@@ -220,17 +221,20 @@ def resolve(problem: str, overrides: Mapping[str, Any] = ()) -> RunConfig:
             raise ConfigError(f"unknown key {key!r} for problem {problem}; allowed keys: {allowed}")
     if custom is None:
         try:
-            return RunConfig(problem, problem_cls(**problem_kw), SolverConfig(**solver_kw))
+            problem_config, solver = problem_cls(**problem_kw), SolverConfig(**solver_kw)
         except TypeError as exc:  # pragma: no cover - guarded by the key check above
             raise ConfigError(str(exc)) from None
-    solver = SolverConfig(**solver_kw)
-    try:
-        problem_config = problem_cls(**problem_kw)
-    except ConfigError:
-        raise
-    except Exception as exc:  # the user's Config rejected a value (or lacks a default)
-        raise ConfigError(f"{problem}: {problem_cls.__name__}({', '.join(f'{k}={v!r}' for k, v in problem_kw.items())}) raised {type(exc).__name__}: {exc}") from None
-    custom.build(problem, problem_config)  # build once and check it against the protocol
+    else:
+        solver = SolverConfig(**solver_kw)
+        try:
+            problem_config = problem_cls(**problem_kw)
+        except ConfigError:
+            raise
+        except Exception as exc:  # the user's Config rejected a value (or lacks a default)
+            raise ConfigError(f"{problem}: {problem_cls.__name__}({', '.join(f'{k}={v!r}' for k, v in problem_kw.items())}) raised {type(exc).__name__}: {exc}") from None
+    memory.check(problem, problem_config, solver)  # from the declared size, before anything large exists
+    if custom is not None:
+        custom.build(problem, problem_config)  # build once and check it against the protocol
     return RunConfig(problem, problem_config, solver)
 
 

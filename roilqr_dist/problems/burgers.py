@@ -3,6 +3,10 @@
 u_t + u u_x = nu u_xx on [-1, 1]; the two controls are the boundary values
 u(-1) = U1 and u(1) = U2.  Conservative central advection
 (u_{i+1}^2 - u_{i-1}^2) / (4 dx), 3-point diffusion, explicit Euler.
+
+``kernel = "numba"`` (default) steps with the compiled kernel of
+:mod:`.kernels`; ``kernel = "numpy"`` with :meth:`Burgers.step_numpy`, the
+numpy formulas kept as its oracle (bit-identical results, slower).
 """
 
 from __future__ import annotations
@@ -13,6 +17,8 @@ import numpy as np
 
 from .. import validation as v
 from .base import Problem, QuadraticCost
+
+KERNELS = ("numba", "numpy")
 
 # Entries of one block of rows (see Burgers.step): 16 Ki doubles, ~0.5 MB of buffers.
 BLOCK_ENTRIES = 1 << 14
@@ -29,9 +35,11 @@ class BurgersConfig:
     qT: float = 20.0
     r: float = 0.02
     goal_value: float = -0.5
+    kernel: str = "numba"  # numba: compiled (default); numpy: the oracle formulas
 
     def __post_init__(self) -> None:
         v.positive_int("n_nodes", self.n_nodes, 3)
+        v.one_of("kernel", self.kernel, KERNELS)
         v.positive("nu", self.nu)
         v.positive("dt", self.dt)
         v.step_and_cost(self)
@@ -41,6 +49,10 @@ class BurgersConfig:
         """Linear stability of explicit Euler for the 3-point diffusion: dt <= dx^2 / (2 nu)."""
         dx = 2.0 / (self.n_nodes + 1)
         return dx * dx / (2.0 * self.nu), f"diffusion: dx^2 / (2 nu) with dx = {dx:.6g}, nu = {self.nu:g}"
+
+    def state_size(self) -> int:
+        """n_x, known before building (the memory check uses it)."""
+        return self.n_nodes
 
     def build(self) -> "Burgers":
         return Burgers(self)
@@ -67,6 +79,15 @@ class Burgers(Problem):
         return self.config.dt_limit()[0]
 
     def step(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        if self.config.kernel == "numpy":
+            return self.step_numpy(states, controls)
+        from . import kernels  # numba is imported only when a compiled kernel runs
+
+        states = np.ascontiguousarray(states, dtype=float)
+        controls = np.ascontiguousarray(controls, dtype=float)
+        return kernels.burgers(states, controls, self.config.K, self._adv, self._dif)
+
+    def step_numpy(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
         """K explicit-Euler substeps of each row, in blocks of rows that stay in cache.
 
         Layout: a block of m rows is one contiguous [m, n + 2] array with the

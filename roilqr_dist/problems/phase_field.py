@@ -1,9 +1,28 @@
-"""Allen-Cahn and Cahn-Hilliard phase-field models on a periodic N x N grid.
+"""Allen-Cahn and Cahn-Hilliard phase-field models on a periodic N x N (dim = 2) or N x N x N (dim = 3) grid.
 
 Free energy F = phi^4 + T phi^2 + h phi, so dF/dphi = 4 phi^3 + 2 T phi + h.
 The four controls (T_A, h_A, T_B, h_B) act on region A (cells whose goal is
-+1) and region B (goal -1).  Grid spacing 1, 5-point periodic Laplacian,
-states flattened row-major from the [N, N] grid indexed (i, j).
++1) and region B (goal -1).  Grid spacing 1, periodic 5-point (2-D) or
+7-point (3-D) Laplacian, states flattened row-major from the grid indexed
+(i, j) or (i, j, k).  Goals: ``bands`` (stripes of constant j in 2-D, slabs
+of constant k in 3-D, width floor(N / 10) for Allen-Cahn and floor(N / 4) for
+Cahn-Hilliard) or ``checkerboard`` (squares / cubes of width floor(N / 5)).
+
+Stability limits (explicit Euler, linearised about phi = 0 with T = h = 0).
+With h = 1 the d-dimensional periodic Laplacian has eigenvalues
+s = -sum_{a=1..d} 4 sin^2(pi k_a / N), so s lies in [-4d, 0] and reaches
+-4d at the checkerboard mode (-1)^(i+j[+k]) when N is even.  Allen-Cahn:
+phi_t = M gamma lap(phi), one substep multiplies a mode by 1 + dt M gamma s,
+and |1 + dt M gamma s| <= 1 for all s in [-4d, 0] iff dt <= 2 / (4d M gamma)
+= 1 / (2d M gamma): 1 / (4 M gamma) in 2-D, 1 / (6 M gamma) in 3-D.
+Cahn-Hilliard: phi_t = -M gamma lap^2(phi), factor 1 - dt M gamma s^2 with
+s^2 <= 16 d^2, stable iff dt <= 2 / (16 d^2 M gamma) = 1 / (8 d^2 M gamma):
+1 / (32 M gamma) in 2-D, 1 / (72 M gamma) in 3-D.  A larger dt is refused.
+
+Kernels: ``kernel = "numba"`` (default) steps with :mod:`.kernels` (compiled,
+one fused pass per substep); ``kernel = "numpy"`` with ``step_numpy``, the
+numpy formulas kept as the oracle (2-D below, 3-D in :mod:`.kernels_numpy`);
+the two agree bit for bit.
 """
 
 from __future__ import annotations
@@ -17,15 +36,17 @@ from ..errors import ConfigError
 from .base import Problem, QuadraticCost
 
 GOALS = ("bands", "checkerboard")
+DIMS = (2, 3)
+KERNELS = ("numba", "numpy")
 
 
-def goal_pattern(kind: str, n: int, width: int) -> np.ndarray:
-    """+1/-1 goal field [N, N]: vertical bands of ``width`` columns or blocks of ``width`` squared."""
-    i, j = np.indices((n, n))
+def goal_pattern(kind: str, n: int, width: int, dim: int = 2) -> np.ndarray:
+    """+1/-1 goal field [N]*dim: bands of ``width`` along the last axis, or blocks (squares, cubes) of side ``width``."""
+    index = np.indices((n,) * dim)
     if kind == "bands":
-        plus = (j // width) % 2 == 0
+        plus = (index[-1] // width) % 2 == 0
     elif kind == "checkerboard":
-        plus = ((i // width) + (j // width)) % 2 == 0
+        plus = sum(ix // width for ix in index) % 2 == 0
     else:  # pragma: no cover - configs validate first
         raise ConfigError(f"goal must be one of {', '.join(GOALS)}; got {kind!r}")
     return np.where(plus, 1.0, -1.0)
@@ -74,22 +95,45 @@ class PhaseField(Problem):
 
     def __init__(self, config: "AllenCahnConfig | CahnHilliardConfig", goal_width: int, x0_value: float) -> None:
         self.config = config
-        n = config.N
-        self.grid_shape = (n, n)
-        goal = goal_pattern(config.goal, n, goal_width)
+        n, dim = config.N, config.dim
+        self.grid_shape = (n,) * dim
+        goal = goal_pattern(config.goal, n, goal_width, dim)
         self.goal = goal.reshape(-1)
         self.region_a = (self.goal > 0).astype(float)
         self.region_b = 1.0 - self.region_a
-        self.n_x, self.n_u, self.horizon = n * n, 4, config.T
-        self.x0 = np.full(n * n, x0_value)
+        self.n_x, self.n_u, self.horizon = n**dim, 4, config.T
+        self.x0 = np.full(self.n_x, x0_value)
         self.cost = QuadraticCost(config.q, config.qT, config.r, 1.0)
+        self._mask = (goal > 0).astype(np.uint8)  # region A [N]*dim, for the compiled kernels
+        if dim == 3:
+            return  # the 3-D numpy oracle (kernels_numpy) needs none of the 2-D block layout below
         padded_a = np.zeros((n + 2, n + 2), dtype=bool)  # region A in a padded grid; ghosts count as B
         padded_a[1:-1, 1:-1] = goal > 0
         self._padded_a = padded_a.reshape(-1)
         self._block_rows = max(1, BLOCK_ENTRIES // ((n + 2) * (n + 2)))
         self._gamma = np.array(config.gamma)
 
+    def stability_limit(self) -> float:
+        return self.config.dt_limit()[0]
+
     def step(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        if cfg.kernel == "numpy":
+            return self.step_numpy(states, controls)
+        from . import kernels  # numba is imported only when a compiled kernel runs
+
+        states = np.ascontiguousarray(states, dtype=float)
+        controls = np.ascontiguousarray(controls, dtype=float)
+        ch = isinstance(self, CahnHilliard)
+        rate = -(cfg.M * cfg.dt) if ch else cfg.M * cfg.dt
+        return kernels.phase_field(states, controls, self._mask, ch, cfg.K, float(cfg.gamma), rate)
+
+    def step_numpy(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """The numpy formulas (the oracle of the compiled kernels)."""
+        if self.config.dim == 3:
+            from .kernels_numpy import phase_field_3d
+
+            return phase_field_3d(self, states, controls)
         states = np.asarray(states, dtype=float)
         controls = np.asarray(controls, dtype=float)
         rows = states.shape[0]
@@ -186,14 +230,22 @@ class _Block:
         out.reshape(self.rows, self.n, self.n)[...] = self.cells[:, 1:-1, 1:-1]
 
 
-def _validate(cfg: "AllenCahnConfig | CahnHilliardConfig", r_default: float, bands_divisor: int) -> None:
-    """Checks shared by both phase-field configs; resolves the N-dependent default of r."""
+def _validate(cfg: "AllenCahnConfig | CahnHilliardConfig", r_scale: float, r_base: int, bands_divisor: int) -> None:
+    """Checks shared by both phase-field configs; resolves the size-dependent default of r.
+
+    r defaults to r_scale (N / r_base)^2 in 2-D, and to r_scale N^3 / r_base^2
+    in 3-D: in both, proportional to the number of cells, so that a 3-D grid
+    weighs the controls against the state as a 2-D grid of as many cells does.
+    """
     v.positive_int("N", cfg.N, 2)
     for name in ("M", "gamma", "dt"):
         v.positive(name, getattr(cfg, name))
     v.one_of("goal", cfg.goal, GOALS)
+    v.one_of("dim", cfg.dim, DIMS)
+    v.one_of("kernel", cfg.kernel, KERNELS)
     goal_width(cfg.goal, cfg.N, bands_divisor)
     if cfg.r is None:
+        r_default = r_scale * (cfg.N / r_base) ** 2 if cfg.dim == 2 else r_scale * cfg.N**3 / r_base**2
         object.__setattr__(cfg, "r", r_default)
     v.step_and_cost(cfg)
     v.stable_dt(cfg.dt, *cfg.dt_limit())
@@ -209,15 +261,22 @@ class AllenCahnConfig:
     T: int = 10
     q: float = 1.0
     qT: float = 10.0
-    r: float | None = None  # default 10 (N/50)^2, resolved in __post_init__
+    r: float | None = None  # default 10 (N/50)^2 (3-D: 10 N^3 / 50^2), resolved in __post_init__
     goal: str = "bands"
+    dim: int = 2  # 2: N x N grid; 3: N x N x N
+    kernel: str = "numba"  # numba: compiled (default); numpy: the oracle formulas
 
     def __post_init__(self) -> None:
-        _validate(self, r_default=10.0 * (self.N / 50) ** 2, bands_divisor=10)
+        _validate(self, r_scale=10.0, r_base=50, bands_divisor=10)
+
+    def state_size(self) -> int:
+        """n_x = N^dim, known before building (the memory check uses it)."""
+        return self.N**self.dim
 
     def dt_limit(self) -> tuple[float, str]:
-        """Linear stability of explicit Euler for M gamma lap: dt <= 2 / (8 M gamma)."""
-        return 1.0 / (4.0 * self.M * self.gamma), f"Laplacian: 1 / (4 M gamma) with M = {self.M:g}, gamma = {self.gamma:g}"
+        """Linear stability of explicit Euler for M gamma lap: dt <= 2 / (4 dim M gamma) (module docstring)."""
+        d = 2 * self.dim
+        return 1.0 / (d * self.M * self.gamma), f"Laplacian ({self.dim}-D): 1 / ({d} M gamma) with M = {self.M:g}, gamma = {self.gamma:g}"
 
     def build(self) -> "AllenCahn":
         return AllenCahn(self)
@@ -231,9 +290,6 @@ class AllenCahn(PhaseField):
 
     def __init__(self, config: AllenCahnConfig) -> None:
         super().__init__(config, goal_width(config.goal, config.N, 10), -1.0)
-
-    def stability_limit(self) -> float:
-        return self.config.dt_limit()[0]
 
     def _substeps(self, block: _Block) -> None:
         """K substeps phi += -M dt c, written as phi += (M dt) (-c)."""
@@ -256,15 +312,22 @@ class CahnHilliardConfig:
     T: int = 10
     q: float = 1.0
     qT: float = 10.0
-    r: float | None = None  # default 3 (N/20)^2, resolved in __post_init__
+    r: float | None = None  # default 3 (N/20)^2 (3-D: 3 N^3 / 20^2), resolved in __post_init__
     goal: str = "bands"
+    dim: int = 2  # 2: N x N grid; 3: N x N x N
+    kernel: str = "numba"  # numba: compiled (default); numpy: the oracle formulas
 
     def __post_init__(self) -> None:
-        _validate(self, r_default=3.0 * (self.N / 20) ** 2, bands_divisor=4)
+        _validate(self, r_scale=3.0, r_base=20, bands_divisor=4)
+
+    def state_size(self) -> int:
+        """n_x = N^dim, known before building (the memory check uses it)."""
+        return self.N**self.dim
 
     def dt_limit(self) -> tuple[float, str]:
-        """Linear stability of explicit Euler for M gamma lap^2: dt <= 2 / (64 M gamma)."""
-        return 1.0 / (32.0 * self.M * self.gamma), f"biharmonic: 1 / (32 M gamma) with M = {self.M:g}, gamma = {self.gamma:g}"
+        """Linear stability of explicit Euler for M gamma lap^2: dt <= 2 / (16 dim^2 M gamma) (module docstring)."""
+        d = 8 * self.dim * self.dim
+        return 1.0 / (d * self.M * self.gamma), f"biharmonic ({self.dim}-D): 1 / ({d} M gamma) with M = {self.M:g}, gamma = {self.gamma:g}"
 
     def build(self) -> "CahnHilliard":
         return CahnHilliard(self)
@@ -278,9 +341,6 @@ class CahnHilliard(PhaseField):
 
     def __init__(self, config: CahnHilliardConfig) -> None:
         super().__init__(config, goal_width(config.goal, config.N, 4), 0.0)
-
-    def stability_limit(self) -> float:
-        return self.config.dt_limit()[0]
 
     def _substeps(self, block: _Block) -> None:
         """K substeps phi += M dt lap(c), written as phi += (-M dt) lap(-c)."""

@@ -1,0 +1,258 @@
+"""Compiled (numba) substep kernels of the built-in simulators: one fused pass over a row's data per substep.
+
+Why compiled: numpy makes one memory pass per arithmetic operation (13-19 per
+substep), so the numpy kernels run at a few per cent of a streaming copy.  Here
+each row of a batch is advanced through all K substeps while its grid stays in
+cache, and each substep is one loop over the cells (Cahn-Hilliard: two, since
+its update is a Laplacian of the chemical potential).
+
+Reproducibility: ``fastmath`` is off and every cell sees exactly the
+floating-point operations, in the same order, of the numpy formulas the
+problems keep as ``step_numpy`` (the oracle), so the results are bit-identical
+to them (the tests require 1e-12 relative).  A row is computed by one thread
+from its own data only, so its bits do not depend on the batch it travels in
+or on the number of threads.
+
+Threads: a batch of two or more rows with at least PARALLEL_MIN_WORK
+cell-updates runs over rows with ``prange`` (numba's ``parallel=True``);
+smaller ones stay on the calling thread, since waking the pool costs more
+than they take (microseconds on an idle machine, milliseconds on a loaded
+one).  The count is numba's: ``NUMBA_NUM_THREADS`` if set, else
+``os.cpu_count()``, for a serial run; a Ray worker should call
+:func:`set_threads` with the CPUs it reserved (its ``num_cpus``).
+
+Compile cache: ``cache=True`` writes the machine code next to this file
+(``__pycache__``) or, where that is not writable or ``NUMBA_CACHE_DIR`` is set,
+under ``NUMBA_CACHE_DIR``; a process then loads instead of compiling.  The
+deploy files pre-warm it (see deploy/Dockerfile).  Kernels compile lazily, on
+a problem's first ``step``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import config as _numba_config
+from numba import get_num_threads, njit, prange
+from numba import set_num_threads as _set_num_threads
+
+__all__ = ["burgers", "phase_field", "set_threads", "threads"]
+
+# Cell-updates (rows x cells x substeps) below which a batch runs on one thread (~1-2 ms of work).
+PARALLEL_MIN_WORK = 1 << 22
+
+
+def set_threads(n: int) -> int:
+    """Use ``n`` threads (clipped to 1 .. NUMBA_NUM_THREADS) for batched steps in this process; returns the count set."""
+    n = max(1, min(int(n), _numba_config.NUMBA_NUM_THREADS))
+    _set_num_threads(n)
+    return n
+
+
+def threads() -> int:
+    """Threads a batched step uses now."""
+    return get_num_threads()
+
+
+def _parallel(states: np.ndarray, substeps: int) -> bool:
+    rows, cells = states.shape
+    return rows > 1 and rows * cells * substeps >= PARALLEL_MIN_WORK and get_num_threads() > 1
+
+
+# ---------------------------------------------------------------------------- Burgers
+
+
+@njit(cache=True)
+def _burgers_row(u0, c0, c1, substeps, adv, dif, out):
+    """K substeps of one row; ``a`` and ``b`` are padded [n + 2] grids holding U1, U2 at the ends."""
+    n = u0.shape[0]
+    a = np.empty(n + 2)
+    b = np.empty(n + 2)
+    a[0] = c0
+    b[0] = c0
+    a[n + 1] = c1
+    b[n + 1] = c1
+    for i in range(n):
+        a[i + 1] = u0[i]
+    for _ in range(substeps):
+        for i in range(1, n + 1):
+            up, uh, un = a[i - 1], a[i], a[i + 1]
+            # numpy: ((u_{i-1}^2 - u_{i+1}^2) adv) + ((((u_{i+1} + u_{i-1}) - u_i) - u_i) dif), then u_i + that
+            b[i] = uh + ((up * up - un * un) * adv + (((un + up) - uh) - uh) * dif)
+        a, b = b, a
+    for i in range(n):
+        out[i] = a[i + 1]
+
+
+@njit(cache=True, parallel=True)
+def _burgers_par(states, controls, substeps, adv, dif, out):
+    for r in prange(states.shape[0]):
+        _burgers_row(states[r], controls[r, 0], controls[r, 1], substeps, adv, dif, out[r])
+
+
+@njit(cache=True)
+def _burgers_ser(states, controls, substeps, adv, dif, out):
+    for r in range(states.shape[0]):
+        _burgers_row(states[r], controls[r, 0], controls[r, 1], substeps, adv, dif, out[r])
+
+
+def burgers(states: np.ndarray, controls: np.ndarray, substeps: int, adv: float, dif: float) -> np.ndarray:
+    out = np.empty_like(states)
+    kernel = _burgers_par if _parallel(states, substeps) else _burgers_ser
+    kernel(states, controls, substeps, adv, dif, out)
+    return out
+
+
+# ---------------------------------------------------------------------------- phase field
+#
+# -mu = (((-4 phi) phi + (-2T)) phi + (-h)) + gamma lap(phi), the Laplacian summed left to right as
+# (-2d phi) + phi_{i-1} + phi_{i+1} + phi_{j-1} + phi_{j+1} [+ phi_{k-1} + phi_{k+1}].  Grids are
+# [N, N] or [N, N, N] views; each loop runs along the last axis over views of the neighbouring lines,
+# which the compiler vectorises (flat arrays with computed offsets ran 2-4x slower).  -2T, -h are
+# picked per cell from the uint8 region mask (1: region A), which costs one byte per cell instead of
+# sixteen.  Allen-Cahn: phi' = phi + (-mu) (M dt), one pass between two buffers.  Cahn-Hilliard:
+# -mu into a work grid, then phi += lap(-mu) (-M dt), centre term -4 (-mu) (3-D: -6).
+
+
+@njit(cache=True, inline="always")
+def _neg_mu(p, lap, mask, ta, ha, tb, hb, gamma):
+    t = ta if mask else tb
+    h = ha if mask else hb
+    return (((-4.0 * p) * p + t) * p + h) + lap * gamma
+
+
+@njit(cache=True, inline="always")
+def _cell(p, lap, mask, ta, ha, tb, hb, gamma, rate, mode):
+    """mode 0: p + (-mu) rate (Allen-Cahn substep); mode 1: -mu."""
+    v = _neg_mu(p, lap, mask, ta, ha, tb, hb, gamma)
+    return p + v * rate if mode == 0 else v
+
+
+@njit(cache=True)
+def _potential_2d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode):
+    """dst = src + (-mu) rate (mode 0) or dst = -mu (mode 1) on an [N, N] grid; the wrapped ends of each line apart."""
+    n = src.shape[0]
+    for i in range(n):
+        here, up, down, out, m = src[i], src[i - 1 if i > 0 else n - 1], src[i + 1 if i < n - 1 else 0], dst[i], mask[i]
+        for j in range(1, n - 1):
+            p = here[j]
+            lap = ((((-4.0 * p) + up[j]) + down[j]) + here[j - 1]) + here[j + 1]
+            out[j] = _cell(p, lap, m[j], ta, ha, tb, hb, gamma, rate, mode)
+        for j in (0, n - 1):
+            p = here[j]
+            lap = ((((-4.0 * p) + up[j]) + down[j]) + here[j - 1 if j > 0 else n - 1]) + here[j + 1 if j < n - 1 else 0]
+            out[j] = _cell(p, lap, m[j], ta, ha, tb, hb, gamma, rate, mode)
+
+
+@njit(cache=True)
+def _laplacian_step_2d(src, dst, rate):
+    """dst += lap(src) rate on an [N, N] grid (Cahn-Hilliard's update, src = -mu)."""
+    n = src.shape[0]
+    for i in range(n):
+        here, up, down, out = src[i], src[i - 1 if i > 0 else n - 1], src[i + 1 if i < n - 1 else 0], dst[i]
+        for j in range(1, n - 1):
+            out[j] = out[j] + (((((-4.0 * here[j]) + up[j]) + down[j]) + here[j - 1]) + here[j + 1]) * rate
+        for j in (0, n - 1):
+            lap = ((((-4.0 * here[j]) + up[j]) + down[j]) + here[j - 1 if j > 0 else n - 1]) + here[j + 1 if j < n - 1 else 0]
+            out[j] = out[j] + lap * rate
+
+
+@njit(cache=True)
+def _potential_3d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode):
+    """As :func:`_potential_2d` on an [N, N, N] grid (7-point Laplacian)."""
+    n = src.shape[0]
+    for i in range(n):
+        plane, below, above = src[i], src[i - 1 if i > 0 else n - 1], src[i + 1 if i < n - 1 else 0]
+        for j in range(n):
+            here, xm, xp = plane[j], below[j], above[j]
+            ym, yp = plane[j - 1 if j > 0 else n - 1], plane[j + 1 if j < n - 1 else 0]
+            out, m = dst[i, j], mask[i, j]
+            for k in range(1, n - 1):
+                p = here[k]
+                lap = ((((((-6.0 * p) + xm[k]) + xp[k]) + ym[k]) + yp[k]) + here[k - 1]) + here[k + 1]
+                out[k] = _cell(p, lap, m[k], ta, ha, tb, hb, gamma, rate, mode)
+            for k in (0, n - 1):
+                p = here[k]
+                lap = ((((((-6.0 * p) + xm[k]) + xp[k]) + ym[k]) + yp[k]) + here[k - 1 if k > 0 else n - 1]) + here[k + 1 if k < n - 1 else 0]
+                out[k] = _cell(p, lap, m[k], ta, ha, tb, hb, gamma, rate, mode)
+
+
+@njit(cache=True)
+def _laplacian_step_3d(src, dst, rate):
+    n = src.shape[0]
+    for i in range(n):
+        plane, below, above = src[i], src[i - 1 if i > 0 else n - 1], src[i + 1 if i < n - 1 else 0]
+        for j in range(n):
+            here, xm, xp = plane[j], below[j], above[j]
+            ym, yp = plane[j - 1 if j > 0 else n - 1], plane[j + 1 if j < n - 1 else 0]
+            out = dst[i, j]
+            for k in range(1, n - 1):
+                out[k] = out[k] + (((((((-6.0 * here[k]) + xm[k]) + xp[k]) + ym[k]) + yp[k]) + here[k - 1]) + here[k + 1]) * rate
+            for k in (0, n - 1):
+                lap = ((((((-6.0 * here[k]) + xm[k]) + xp[k]) + ym[k]) + yp[k]) + here[k - 1 if k > 0 else n - 1]) + here[k + 1 if k < n - 1 else 0]
+                out[k] = out[k] + lap * rate
+
+
+@njit(cache=True)
+def _phase_row_2d(phi0, c, mask, cahn_hilliard, substeps, gamma, rate, out):
+    """K substeps of one row [N^2]; ``mask`` the region-A grid (uint8 [N, N]), ``c`` = (T_A, h_A, T_B, h_B)."""
+    ta, ha, tb, hb = -2.0 * c[0], -1.0 * c[1], -2.0 * c[2], -1.0 * c[3]
+    a = phi0.reshape(mask.shape).copy()
+    b = np.empty_like(a)
+    for _ in range(substeps):
+        if cahn_hilliard:  # b = -mu, then a += lap(-mu) (-M dt)
+            _potential_2d(a, b, mask, ta, ha, tb, hb, gamma, 0.0, 1)
+            _laplacian_step_2d(b, a, rate)
+        else:  # b = a + (-mu) (M dt), then swap
+            _potential_2d(a, b, mask, ta, ha, tb, hb, gamma, rate, 0)
+            a, b = b, a
+    out[:] = a.reshape(-1)
+
+
+@njit(cache=True)
+def _phase_row_3d(phi0, c, mask, cahn_hilliard, substeps, gamma, rate, out):
+    """As :func:`_phase_row_2d` for a row [N^3] and a mask [N, N, N]."""
+    ta, ha, tb, hb = -2.0 * c[0], -1.0 * c[1], -2.0 * c[2], -1.0 * c[3]
+    a = phi0.reshape(mask.shape).copy()
+    b = np.empty_like(a)
+    for _ in range(substeps):
+        if cahn_hilliard:
+            _potential_3d(a, b, mask, ta, ha, tb, hb, gamma, 0.0, 1)
+            _laplacian_step_3d(b, a, rate)
+        else:
+            _potential_3d(a, b, mask, ta, ha, tb, hb, gamma, rate, 0)
+            a, b = b, a
+    out[:] = a.reshape(-1)
+
+
+@njit(cache=True, parallel=True)
+def _phase_par_2d(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out):
+    for r in prange(states.shape[0]):
+        _phase_row_2d(states[r], controls[r], mask, cahn_hilliard, substeps, gamma, rate, out[r])
+
+
+@njit(cache=True)
+def _phase_ser_2d(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out):
+    for r in range(states.shape[0]):
+        _phase_row_2d(states[r], controls[r], mask, cahn_hilliard, substeps, gamma, rate, out[r])
+
+
+@njit(cache=True, parallel=True)
+def _phase_par_3d(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out):
+    for r in prange(states.shape[0]):
+        _phase_row_3d(states[r], controls[r], mask, cahn_hilliard, substeps, gamma, rate, out[r])
+
+
+@njit(cache=True)
+def _phase_ser_3d(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out):
+    for r in range(states.shape[0]):
+        _phase_row_3d(states[r], controls[r], mask, cahn_hilliard, substeps, gamma, rate, out[r])
+
+
+_PHASE = {(2, False): _phase_ser_2d, (2, True): _phase_par_2d, (3, False): _phase_ser_3d, (3, True): _phase_par_3d}
+
+
+def phase_field(states, controls, mask, cahn_hilliard: bool, substeps: int, gamma: float, rate: float) -> np.ndarray:
+    """One control step of a batch [B, N^dim]; ``mask`` [N]*dim uint8 region A; ``rate`` M dt (AC) or -M dt (CH)."""
+    out = np.empty_like(states)
+    _PHASE[mask.ndim, _parallel(states, substeps)](states, controls, mask, cahn_hilliard, substeps, gamma, rate, out)
+    return out
