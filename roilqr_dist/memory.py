@@ -28,6 +28,11 @@ steps), the arrays of the loop alive at the same time, each counted once:
   Riccati matrices, times 4;
 * the compiled kernels: two grids per row on each thread, 2 threads n_x.
 
+It is an upper bound by design: p is taken at its largest and the
+perturbation call and the line search are counted as if alive together.
+Measured with tracemalloc over whole solves it is 1.0-3.4x the real peak
+(tests/test_memory.py holds it between 1x and 4x).
+
 A Ray worker needs its share only (the nominal, the basis, one perturbation
 call, the line search); :func:`set_role` ("worker") switches the check to
 that share in the worker's process.

@@ -52,9 +52,15 @@ def goal_pattern(kind: str, n: int, width: int, dim: int = 2) -> np.ndarray:
     return np.where(plus, 1.0, -1.0)
 
 
-def goal_width(kind: str, n: int, bands_divisor: int) -> int:
-    """Band width floor(N / bands_divisor) or block width floor(N / 5); refuse a grid too small for it."""
+def goal_width(kind: str, n: int, bands_divisor: int, dim: int = 2) -> int:
+    """Band width floor(N / bands_divisor) or block width floor(N / 5); refuse a 2-D grid too small for it.
+
+    In 3-D the width is at least 1 (slabs or cubes of one cell on grids below
+    the divisor), so that small cubes such as the quality test's N = 8 are valid.
+    """
     divisor = bands_divisor if kind == "bands" else 5
+    if dim == 3:
+        return max(1, n // divisor)
     if n // divisor < 1:
         raise ConfigError(f"N must be >= {divisor} for goal = {kind} (width floor(N/{divisor}) >= 1), got {n}")
     return n // divisor
@@ -243,7 +249,7 @@ def _validate(cfg: "AllenCahnConfig | CahnHilliardConfig", r_scale: float, r_bas
     v.one_of("goal", cfg.goal, GOALS)
     v.one_of("dim", cfg.dim, DIMS)
     v.one_of("kernel", cfg.kernel, KERNELS)
-    goal_width(cfg.goal, cfg.N, bands_divisor)
+    goal_width(cfg.goal, cfg.N, bands_divisor, cfg.dim)
     if cfg.r is None:
         r_default = r_scale * (cfg.N / r_base) ** 2 if cfg.dim == 2 else r_scale * cfg.N**3 / r_base**2
         object.__setattr__(cfg, "r", r_default)
@@ -289,7 +295,7 @@ class AllenCahn(PhaseField):
     name = "allen_cahn"
 
     def __init__(self, config: AllenCahnConfig) -> None:
-        super().__init__(config, goal_width(config.goal, config.N, 10), -1.0)
+        super().__init__(config, goal_width(config.goal, config.N, 10, config.dim), -1.0)
 
     def _substeps(self, block: _Block) -> None:
         """K substeps phi += -M dt c, written as phi += (M dt) (-c)."""
@@ -340,7 +346,7 @@ class CahnHilliard(PhaseField):
     name = "cahn_hilliard"
 
     def __init__(self, config: CahnHilliardConfig) -> None:
-        super().__init__(config, goal_width(config.goal, config.N, 4), 0.0)
+        super().__init__(config, goal_width(config.goal, config.N, 4, config.dim), 0.0)
 
     def _substeps(self, block: _Block) -> None:
         """K substeps phi += M dt lap(c), written as phi += (-M dt) lap(-c)."""
