@@ -8,6 +8,8 @@ reduced space, from both initial guesses.
 
 from __future__ import annotations
 
+from itertools import pairwise
+
 import pytest
 
 from roilqr_dist import SerialBackend, initial_controls, resolve, solve
@@ -33,7 +35,7 @@ def test_roilqr_3d_allen_cahn_reaches_lbfgs_optimum(optimum, init):
     with SerialBackend(prob) as backend:
         res = solve(prob, cfg.solver, backend)
     costs = [res.initial_cost] + [r.cost for r in res.records]
-    assert all(b <= a for a, b in zip(costs, costs[1:])), costs
+    assert all(b <= a for a, b in pairwise(costs)), costs
     gap = (res.final_cost - optimum) / optimum
     assert -REL <= gap <= REL, f"RO-ILQR {res.final_cost!r} vs L-BFGS-B {optimum!r} (gap {gap:.3e})"
     assert res.final_cost < 0.5 * res.initial_cost

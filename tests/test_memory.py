@@ -28,7 +28,7 @@ TOO_LARGE = [
 
 def cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     full_env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0", **(env or {}))
-    return subprocess.run([sys.executable, "-m", "driver", *args], cwd=ROOT, env=full_env, capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "driver", *args], cwd=ROOT, env=full_env, capture_output=True, text=True, timeout=120, check=False)
 
 
 @pytest.mark.parametrize("problem, sets", TOO_LARGE, ids=[f"{p}-{'-'.join(s)}" for p, s in TOO_LARGE])
