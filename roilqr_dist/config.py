@@ -19,6 +19,7 @@ from typing import Any
 
 from . import custom as _custom
 from . import limits as lim
+from . import memory
 from . import validation as v
 from .errors import ConfigError
 from .problems import PROBLEM_CONFIGS
@@ -233,21 +234,23 @@ def resolve(problem: str, overrides: Mapping[str, Any] = ()) -> RunConfig:
             raise ConfigError(f"unknown key {key!r} for problem {problem}; allowed keys: {allowed}")
     if custom is None:
         try:
-            run = RunConfig(problem, problem_cls(**problem_kw), SolverConfig(**solver_kw))
+            problem_config, solver = problem_cls(**problem_kw), SolverConfig(**solver_kw)
         except TypeError as exc:  # pragma: no cover - guarded by the key check above
             raise ConfigError(str(exc)) from None
-        if run.solver.u_min is not None or run.solver.u_max is not None:
-            run.limits()  # lengths and u_min < u_max need n_u: refuse bad limits before any run starts
-        return run
-    solver = SolverConfig(**solver_kw)
-    try:
-        problem_config = problem_cls(**problem_kw)
-    except ConfigError:
-        raise
-    except Exception as exc:  # the user's Config rejected a value (or lacks a default)
-        raise ConfigError(f"{problem}: {problem_cls.__name__}({', '.join(f'{k}={v!r}' for k, v in problem_kw.items())}) raised {type(exc).__name__}: {exc}") from None
+    else:
+        solver = SolverConfig(**solver_kw)
+        try:
+            problem_config = problem_cls(**problem_kw)
+        except ConfigError:
+            raise
+        except Exception as exc:  # the user's Config rejected a value (or lacks a default)
+            raise ConfigError(f"{problem}: {problem_cls.__name__}({', '.join(f'{k}={v!r}' for k, v in problem_kw.items())}) raised {type(exc).__name__}: {exc}") from None
+    memory.check(problem, problem_config, solver)  # from the declared size, before anything large exists
     run = RunConfig(problem, problem_config, solver)
-    run.limits(custom.build(problem, problem_config))  # build once, check it against the protocol, and its limits
+    if custom is not None:
+        run.limits(custom.build(problem, problem_config))  # build once, check it against the protocol, and its limits
+    elif solver.u_min is not None or solver.u_max is not None:
+        run.limits()  # lengths and u_min < u_max need n_u: refuse bad limits before any run starts
     return run
 
 
