@@ -9,9 +9,18 @@ run it in a subprocess of their own.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
+import signal
+import socket
+import subprocess
+import sys
 import tempfile
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 
@@ -52,3 +61,83 @@ def _reread_auth_mode() -> None:
     except ImportError:  # a Ray without token authentication
         return
     reset_auth_token_state()
+
+
+# ---- a real S3-compatible server for the storage tests -----------------------
+
+
+@dataclass(frozen=True)
+class S3Server:
+    """moto's standalone server on loopback, with request signing checked (wrong keys are refused)."""
+
+    endpoint: str  # http://127.0.0.1:PORT
+    bucket: str
+    access_key: str
+    secret_key: str
+    pid: int
+
+
+@pytest.fixture(scope="session")
+def s3_server():
+    """Start ``moto_server`` (from this interpreter's bin) on a free port; stopped by PID at the end.
+
+    moto checks credentials once ``INITIAL_NO_AUTH_ACTION_COUNT`` requests
+    have been served: the first three create an IAM user allowed ``s3:*`` and
+    its access key, so every later request must be signed with that key.
+    """
+    exe = Path(sys.executable).with_name("moto_server")
+    if not exe.exists():  # a missing test dependency is a failure, not a silent skip
+        pytest.fail(f"no {exe}: pip install 'roilqr-dist[test]' (it brings moto[server])")
+    import boto3
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "INITIAL_NO_AUTH_ACTION_COUNT": "3"}
+    proc = subprocess.Popen([str(exe), "-H", "127.0.0.1", "-p", str(port)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"moto_server did not start on port {port}") from None
+                time.sleep(0.1)
+        endpoint = f"http://127.0.0.1:{port}"
+        iam = boto3.client("iam", endpoint_url=endpoint, region_name="us-east-1", aws_access_key_id="bootstrap", aws_secret_access_key="bootstrap")
+        iam.create_user(UserName="roilqr-test")
+        policy = {"Version": "2012-10-17", "Statement": [{"Effect": "Allow", "Action": "s3:*", "Resource": "*"}]}
+        iam.put_user_policy(UserName="roilqr-test", PolicyName="s3", PolicyDocument=json.dumps(policy))
+        key = iam.create_access_key(UserName="roilqr-test")["AccessKey"]
+        s3 = boto3.client("s3", endpoint_url=endpoint, region_name="us-east-1", aws_access_key_id=key["AccessKeyId"], aws_secret_access_key=key["SecretAccessKey"])
+        s3.create_bucket(Bucket="roilqr-results")
+        yield S3Server(endpoint, "roilqr-results", key["AccessKeyId"], key["SecretAccessKey"], proc.pid)
+    finally:
+        os.kill(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+@pytest.fixture
+def s3_env(s3_server, monkeypatch):
+    """The standard AWS variables pointing at the test server, and a fresh prefix URI for this test."""
+    monkeypatch.setenv("AWS_ENDPOINT_URL", s3_server.endpoint)
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", s3_server.access_key)
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", s3_server.secret_key)
+    monkeypatch.setenv("AWS_REGION", "us-east-1")
+    monkeypatch.setenv("AWS_EC2_METADATA_DISABLED", "true")  # no instance-metadata lookups on this machine
+    monkeypatch.setenv("AWS_CONFIG_FILE", os.devnull)
+    monkeypatch.setenv("AWS_SHARED_CREDENTIALS_FILE", os.devnull)
+    for name in ("AWS_PROFILE", "AWS_SESSION_TOKEN", "AWS_ENDPOINT_URL_S3", "AWS_DEFAULT_REGION"):
+        monkeypatch.delenv(name, raising=False)
+    return S3Prefix(s3_server, f"s3://{s3_server.bucket}/t-{uuid.uuid4().hex[:12]}")
+
+
+@dataclass(frozen=True)
+class S3Prefix:
+    server: S3Server
+    uri: str

@@ -1,0 +1,342 @@
+"""The one filesystem layer for results: a local directory or a prefix in an object store.
+
+Every artifact of a run goes through :class:`RunStore`, built on ``pyarrow.fs``
+(the convention of Ray Train/Tune's ``storage_path``), so ``--output`` can be a
+local path, ``file://...``, ``s3://bucket/prefix`` (AWS, or an S3-compatible
+store such as MinIO or Ceph through the standard ``AWS_ENDPOINT_URL``),
+``gs://bucket/prefix``, or anything ``pyarrow.fs.FileSystem.from_uri`` knows.
+
+Why each write is safe for a concurrent reader:
+
+* local: temporary name in the same directory, fsync, ``os.replace`` (atomic);
+* object store: one object written whole by one ``open_output_stream``; the
+  store publishes it only when the upload completes, so a reader sees the old
+  object or the new one, never a torn one;
+* any other filesystem: temporary name, then ``move`` (a rename there).
+
+Credentials come only from the store's standard chain (for S3: the
+``AWS_ACCESS_KEY_ID``/``AWS_SECRET_ACCESS_KEY``/``AWS_SESSION_TOKEN`` variables,
+``AWS_PROFILE`` and config files, instance roles).  A URI carrying credentials
+is refused, and every message names the URI with any user info and query
+stripped and known secret values masked.
+
+Failures are one line and fast (short timeouts, one attempt): an unknown
+scheme, a malformed URI or a missing bucket is a :class:`ConfigError` (a bad
+argument, exit 2); refused credentials or an unreachable endpoint is a
+:class:`RoilqrError` (the run cannot proceed, exit 1).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+import time
+from dataclasses import dataclass
+from datetime import timedelta
+from pathlib import Path
+from urllib.parse import parse_qsl, urlsplit
+
+import pyarrow.fs as pafs
+
+from roilqr_dist.errors import ConfigError, RoilqrError
+
+SUMMARY = "summary.json"
+# Short and single-attempt: a wrong endpoint must fail in seconds, not after minutes of SDK retries.
+CONNECT_TIMEOUT_S, REQUEST_TIMEOUT_S, MAX_ATTEMPTS = 3.0, 20.0, 2
+# Query options accepted in an s3:// URI (anything else, credentials above all, is refused).
+S3_QUERY = ("region", "endpoint_override", "scheme")
+_SECRET_ENV = ("AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_ACCESS_KEY_ID", "GOOGLE_APPLICATION_CREDENTIALS")
+_TMP = re.compile(r"^\..+\.tmp-\d+")
+
+
+def redact(text: str) -> str:
+    """``text`` with the values of the credential variables masked (a message must never carry one)."""
+    for name in _SECRET_ENV:
+        value = os.environ.get(name)
+        if value and len(value) >= 4:
+            text = text.replace(value, "***")
+    return text
+
+
+def display_uri(uri: str) -> str:
+    """The URI as it may be shown: no user info, no query (where secrets could hide)."""
+    if "://" not in uri:
+        return uri
+    parts = urlsplit(uri)
+    host = parts.hostname or ""
+    if parts.port:
+        host = f"{host}:{parts.port}"
+    return redact(f"{parts.scheme}://{host}{parts.path}")
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return redact(text.splitlines()[0] if text else type(exc).__name__)
+
+
+@dataclass(frozen=True)
+class RunStore:
+    """One results directory: files by plain name under ``root`` of ``fs``."""
+
+    fs: pafs.FileSystem
+    root: str  # the directory's path inside fs
+    display: str  # the URI for messages (no secrets)
+    local_path: Path | None  # the directory on this machine, None on an object store
+    object_store: bool = False
+
+    # ---- naming ----
+    def uri(self, name: str = "") -> str:
+        """Where ``name`` lives, for messages."""
+        if not name:
+            return self.display
+        return str(self.local_path / name) if self.local_path is not None else f"{self.display.rstrip('/')}/{name}"
+
+    def _path(self, name: str) -> str:
+        if not name or "/" in name or name in (".", ".."):
+            raise ValueError(f"a results file name is a plain name, got {name!r}")
+        return f"{self.root.rstrip('/')}/{name}" if self.root else name
+
+    def __str__(self) -> str:
+        return self.display
+
+    # ---- writing ----
+    def write_bytes(self, name: str, data: bytes) -> str:
+        """Write ``name`` whole so that no reader ever sees part of it; returns its URI."""
+        try:
+            if self.local_path is not None:
+                self._write_local(self.local_path / name, data)
+            elif self.object_store:
+                with self.fs.open_output_stream(self._path(name)) as out:
+                    out.write(data)
+            else:
+                tmp = self._path(f".{name}.tmp-{os.getpid()}")
+                with self.fs.open_output_stream(tmp) as out:
+                    out.write(data)
+                self.fs.move(tmp, self._path(name))
+        except OSError as exc:
+            raise RoilqrError(f"cannot write {self.uri(name)}: {_first_line(exc)}") from None
+        return self.uri(name)
+
+    def write_text(self, name: str, text: str) -> str:
+        return self.write_bytes(name, text.encode())
+
+    @staticmethod
+    def _write_local(path: Path, data: bytes) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-{os.getpid()}", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.chmod(tmp, 0o644)  # mkstemp makes it 0600; results are meant to be shared
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    # ---- reading ----
+    def read_bytes(self, name: str) -> bytes:
+        """The whole of ``name``; a missing file is a one-line ConfigError naming it."""
+        try:
+            if self.local_path is not None:
+                return (self.local_path / name).read_bytes()
+            return self._read_whole(self._path(name))
+        except FileNotFoundError:
+            raise ConfigError(f"{self.display} has no {name}") from None
+        except OSError as exc:
+            if not self.exists(name):
+                raise ConfigError(f"{self.display} has no {name}") from None
+            raise RoilqrError(f"cannot read {self.uri(name)}: {_first_line(exc)}") from None
+
+    def _read_whole(self, path: str, attempts: int = 5) -> bytes:
+        """One object, all from one version of it.
+
+        A streamed read is several ranged GETs, and an object replaced between
+        them reads as the head of one version and the tail of another.  One GET
+        of the size just looked up returns bytes of a single version; a size that
+        differs before and after means it was replaced meanwhile, so read again.
+        """
+        for attempt in range(attempts):
+            try:
+                with self.fs.open_input_file(path) as src:
+                    size = src.size()
+                    data = src.read()
+                if len(data) == size and self.fs.get_file_info(path).size == size:
+                    return data
+            except OSError:
+                if attempt == attempts - 1 or self.fs.get_file_info(path).type != pafs.FileType.File:
+                    raise
+            time.sleep(0.05 * (attempt + 1))
+        raise OSError(f"{path} kept changing while it was read")
+
+    def read_text(self, name: str) -> str:
+        return self.read_bytes(name).decode()
+
+    def exists(self, name: str) -> bool:
+        if self.local_path is not None:
+            return (self.local_path / name).is_file()
+        try:
+            return self.fs.get_file_info(self._path(name)).type == pafs.FileType.File
+        except OSError as exc:
+            raise RoilqrError(f"cannot reach {self.uri(name)}: {_first_line(exc)}") from None
+
+    def list(self) -> list[str]:
+        """Names of the files in the directory (not temporaries, not subdirectories), sorted."""
+        try:
+            infos = self.fs.get_file_info(pafs.FileSelector(self.root, allow_not_found=True, recursive=False))
+        except OSError as exc:
+            raise RoilqrError(f"cannot list {self.display}: {_first_line(exc)}") from None
+        names = (info.base_name for info in infos if info.type == pafs.FileType.File)
+        return sorted(n for n in names if not _TMP.match(n))
+
+    def complete(self) -> bool:
+        """A finished run: summary.json is written last, so its presence means every other file is there."""
+        return self.exists(SUMMARY)
+
+    # ---- fetching ----
+    def copy_to(self, dest_dir, partial: bool = False) -> list[Path]:
+        """Copy every file down to the local ``dest_dir``; summary.json last, so the copy is complete when it is there."""
+        if not partial and not self.complete():
+            raise ConfigError(f"{self.display} has no {SUMMARY} yet (the run is not finished); use --partial to copy what is there")
+        names = self.list()
+        if not names:
+            raise ConfigError(f"{self.display} holds no files")
+        dest = Path(dest_dir)
+        try:
+            dest.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"cannot create {str(dest)!r} ({exc.strerror or exc})") from None
+        names.sort(key=lambda n: n == SUMMARY)
+        out = []
+        for name in names:
+            path = dest / name
+            self._write_local(path, self.read_bytes(name))
+            out.append(path)
+        return out
+
+
+def is_local(uri: str) -> bool:
+    return "://" not in str(uri) or str(uri).startswith("file://")
+
+
+def open_dir(uri, create: bool = False) -> RunStore:
+    """The results directory at ``uri`` (path or URI); ``create`` makes it (locally) and checks the bucket.
+
+    Raises ConfigError for a URI that cannot be a results directory and
+    RoilqrError when the store cannot be reached or refuses the credentials.
+    """
+    if isinstance(uri, RunStore):
+        return uri
+    text = os.fspath(uri) if isinstance(uri, os.PathLike) else str(uri)
+    if not text:
+        raise ConfigError("the results location is empty")
+    if "://" not in text:
+        return _local(Path(text), text, create)
+    scheme = text.split("://", 1)[0].lower()
+    parts = urlsplit(text)
+    shown = display_uri(text)
+    if parts.username or parts.password:
+        raise ConfigError(f"{shown}: credentials in the URI are not accepted; use the store's standard credential chain (e.g. AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY)")
+    if scheme == "file":
+        return _local(Path(parts.path), shown, create)
+    if scheme in ("s3", "s3a"):
+        fs, root = _s3(parts, shown)
+        store = RunStore(fs, root, shown, None, object_store=True)
+    elif scheme in ("gs", "gcs") and not parts.query:
+        if not parts.hostname:
+            raise ConfigError(f"{shown}: a GCS URI needs a bucket, gs://BUCKET/PREFIX")
+        # from_uri would give the GCS client its default retry budget of 15 minutes.
+        fs = pafs.GcsFileSystem(retry_time_limit=timedelta(seconds=REQUEST_TIMEOUT_S))
+        store = RunStore(fs, f"{parts.hostname}{parts.path}".rstrip("/"), shown, None, object_store=True)
+    else:
+        try:
+            fs, root = pafs.FileSystem.from_uri(text)
+        except ValueError as exc:  # pyarrow's ArrowInvalid: unknown scheme, malformed URI
+            raise ConfigError(f"{shown}: not a results location ({_first_line(exc)}); use a path, file://, s3://bucket/prefix, gs://bucket/prefix") from None
+        except OSError as exc:
+            raise RoilqrError(f"cannot open {shown}: {_first_line(exc)}") from None
+        if isinstance(fs, pafs.LocalFileSystem):
+            return _local(Path(root), shown, create)
+        store = RunStore(fs, root.rstrip("/"), shown, None, object_store=type(fs).__name__ in ("S3FileSystem", "GcsFileSystem"))
+    _check_remote(store, create)
+    return store
+
+
+def _local(path: Path, shown: str, create: bool) -> RunStore:
+    if create:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"{shown!r} cannot be used as a results directory ({exc.strerror or exc})") from None
+    elif path.exists() and not path.is_dir():
+        raise ConfigError(f"{shown!r} is not a directory")
+    return RunStore(pafs.LocalFileSystem(), str(path.absolute()), shown, path, object_store=False)
+
+
+def _s3(parts, shown: str) -> tuple[pafs.S3FileSystem, str]:
+    """An S3FileSystem from the standard environment, with fast failures; pyarrow does not read AWS_ENDPOINT_URL itself."""
+    bucket = parts.hostname
+    if not bucket:
+        raise ConfigError(f"{shown}: an S3 URI needs a bucket, s3://BUCKET/PREFIX")
+    query = dict(parse_qsl(parts.query))
+    unknown = sorted(set(query) - set(S3_QUERY))
+    if unknown:
+        raise ConfigError(f"{shown}: unsupported URI option(s) {', '.join(unknown)} (allowed: {', '.join(S3_QUERY)}; credentials come from the environment)")
+    kwargs: dict = {
+        "connect_timeout": CONNECT_TIMEOUT_S,
+        "request_timeout": REQUEST_TIMEOUT_S,
+        "retry_strategy": pafs.AwsStandardS3RetryStrategy(max_attempts=MAX_ATTEMPTS),
+    }
+    endpoint = query.get("endpoint_override") or os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+    if endpoint:
+        ep = urlsplit(endpoint if "://" in endpoint else f"{query.get('scheme', 'https')}://{endpoint}")
+        if ep.scheme not in ("http", "https") or not ep.hostname:
+            raise ConfigError(f"AWS_ENDPOINT_URL must be http(s)://HOST[:PORT], got {display_uri(endpoint)!r}")
+        kwargs["endpoint_override"] = ep.netloc.rsplit("@", 1)[-1]
+        kwargs["scheme"] = ep.scheme
+    elif query.get("scheme"):
+        kwargs["scheme"] = query["scheme"]
+    region = query.get("region") or os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION")
+    if not region and endpoint:
+        region = "us-east-1"  # S3-compatible stores ignore it; saves the SDK a metadata-service lookup
+    if not region:
+        try:
+            region = pafs.resolve_s3_region(bucket)
+        except OSError as exc:
+            raise _remote_error(shown, exc) from None
+    kwargs["region"] = region
+    try:
+        fs = pafs.S3FileSystem(**kwargs)
+    except (OSError, ValueError) as exc:
+        raise RoilqrError(f"cannot open {shown}: {_first_line(exc)}") from None
+    return fs, f"{bucket}{parts.path}".rstrip("/")
+
+
+def _remote_error(shown: str, exc: OSError) -> RoilqrError:
+    text = _first_line(exc)
+    if any(k in text for k in ("ACCESS_DENIED", "SIGNATURE_DOES_NOT_MATCH", "INVALID_ACCESS_KEY", "Forbidden", "credentials", "403")):
+        return RoilqrError(f"{shown}: the store refused the credentials ({text}); check AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY, AWS_PROFILE or the instance role")
+    if any(k in text for k in ("NETWORK_CONNECTION", "curlCode", "CURL error", "UNAVAILABLE", "resolve", "connect", "timed out", "Timeout")):
+        return RoilqrError(f"{shown}: cannot reach the store ({text}); check AWS_ENDPOINT_URL and the network")
+    return RoilqrError(f"{shown}: {text}")
+
+
+def _check_remote(store: RunStore, create: bool) -> None:
+    """Fail now, in one line, if the bucket is missing, the credentials are refused or the endpoint is down."""
+    bucket = store.root.split("/", 1)[0]
+    try:
+        bucket_info = store.fs.get_file_info(bucket) if store.object_store else None
+        info = store.fs.get_file_info(store.root) if store.root else None
+    except OSError as exc:
+        raise _remote_error(store.display, exc) from None
+    if bucket_info is not None and bucket_info.type == pafs.FileType.NotFound:
+        raise ConfigError(f"{store.display}: bucket {bucket!r} does not exist (create it first; roilqr never creates buckets)")
+    if info is not None and info.type == pafs.FileType.File:
+        raise ConfigError(f"{store.display} is a file, not a results directory")
+    if create and not store.object_store:
+        try:
+            store.fs.create_dir(store.root, recursive=True)
+        except OSError as exc:
+            raise _remote_error(store.display, exc) from None
