@@ -61,6 +61,11 @@ available_node_types:
         max_workers: 0
         node_config:
             InstanceType: m5.large
+            # `--output s3://...`: the driver runs here and writes the results with the head's
+            # instance role.  Without this line Ray attaches its own ray-autoscaler-v1 profile
+            # (AmazonEC2FullAccess + AmazonS3FullAccess); better a profile allowed only your
+            # results bucket, plus what the autoscaler needs (deploy/README.md, "Results in an object store"):
+            # IamInstanceProfile: {Arn: "arn:aws:iam::123456789012:instance-profile/roilqr-head"}
             BlockDeviceMappings:
                 - DeviceName: /dev/sda1
                   Ebs:

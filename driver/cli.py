@@ -1,4 +1,4 @@
-"""The `roilqr` command line: run, resume, submit, status, logs, plot, evaluate.
+"""The `roilqr` command line: run, resume, submit, status, logs, fetch, plot, evaluate.
 
 Every failure the user can fix (bad config, bad argument, a simulator that
 blows up, no workers left) ends as one line on stderr and a non-zero exit:
@@ -12,8 +12,9 @@ import datetime as _dt
 import logging
 import os
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from roilqr_dist.config import load_toml, parse_set
 from roilqr_dist.errors import ConfigError, RoilqrError
@@ -82,6 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
     submit.add_argument("--wait", action="store_true", help="follow the job's logs and exit with its status")
     submit.add_argument("--working-dir", help="runtime_env working_dir to upload (default: none; the package must be installed there)")
     submit.add_argument("--pip", action="append", default=[], help="runtime_env pip requirement (repeatable)")
+    submit.add_argument(
+        "--send-credentials",
+        action="store_true",
+        help="put this shell's AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY/AWS_SESSION_TOKEN into the job's runtime_env env vars "
+        "(readable by anyone with access to the cluster's Jobs API; default: the cluster uses its own credentials)",
+    )
 
     status = sub.add_parser("status", help="status of a submitted job")
     status.add_argument("job_id")
@@ -91,6 +98,12 @@ def build_parser() -> argparse.ArgumentParser:
     logs.add_argument("job_id")
     logs.add_argument("--address", help="dashboard address, http://HEAD:8265 (default: $RAY_API_SERVER_ADDRESS, or $RAY_ADDRESS if it is an http URL)")
     logs.add_argument("--follow", action="store_true", help="stream until the job ends")
+
+    fetch = sub.add_parser("fetch", help="copy a finished run from a store URI (or a submitted job's --output) to a local directory")
+    fetch.add_argument("source", metavar="URI|JOB", help="s3://BUCKET/PREFIX (any results location), or the id of a job submitted with --output URI")
+    fetch.add_argument("dest", metavar="DEST", help="local directory to copy into")
+    fetch.add_argument("--partial", action="store_true", help="copy a run that has no summary.json yet (unfinished or failed)")
+    fetch.add_argument("--address", help="dashboard address, to look up a JOB (default: $RAY_API_SERVER_ADDRESS)")
 
     plot = sub.add_parser("plot", help="(re)draw the plots of a results directory")
     plot.add_argument("dir")
@@ -154,6 +167,19 @@ def cmd_remote(args: argparse.Namespace) -> int:
     return remote.main(args)
 
 
+def cmd_fetch(args: argparse.Namespace) -> int:
+    from . import storage
+
+    source = args.source
+    if "://" not in source and not Path(source).exists():  # not a location: the id of a submitted job
+        from . import remote
+
+        source = remote.output_of(args, source)
+    copied = storage.open_dir(source).copy_to(args.dest, partial=args.partial)
+    print(f"{len(copied)} files from {storage.display_uri(source)} in {args.dest}")
+    return 0
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     artifacts.replot(Path(args.dir))
     return 0
@@ -172,7 +198,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "submit": cmd_remote, "status": cmd_remote, "logs": cmd_remote, "plot": cmd_plot, "evaluate": cmd_evaluate}
+COMMANDS = {"run": cmd_run, "submit": cmd_remote, "status": cmd_remote, "logs": cmd_remote, "fetch": cmd_fetch, "plot": cmd_plot, "evaluate": cmd_evaluate}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

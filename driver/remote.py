@@ -1,9 +1,14 @@
-"""Remote jobs through the Ray Jobs API: `roilqr submit`, `status`, `logs`.
+"""Remote jobs through the Ray Jobs API: `roilqr submit`, `status`, `logs` (and the job lookup of `fetch`).
 
 A submitted job runs the same `roilqr run` on the cluster with `--address
 auto`.  Token authentication stays on: Ray's client reads the token from
 RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH or ~/.ray/auth_token; a missing or wrong
 token, or an unreachable dashboard, becomes one clear line instead of a hang.
+
+With ``--output s3://...`` the job writes its results to a store, so the
+submitter can `roilqr fetch` them; the job's metadata records the URI (never a
+secret) and its runtime_env carries the store's endpoint and region, and the
+submitter's credentials only with ``--send-credentials``.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ from urllib.parse import urlparse
 from roilqr_dist.config import load_toml
 from roilqr_dist.errors import ConfigError, RoilqrError, first_line
 from roilqr_dist.problems import PROBLEMS
+
+from . import storage
 
 # Seconds to wait for the dashboard's TCP port before declaring it unreachable.
 CONNECT_TIMEOUT = 10.0
@@ -83,8 +90,12 @@ def entrypoint(args: argparse.Namespace) -> str:
     ignored = [flag for flag, default in (("backend", "ray"), ("num_cpus", None)) if getattr(args, flag) != default]
     if ignored:
         print(f"roilqr: warning: {', '.join('--' + f.replace('_', '-') for f in ignored)} ignored by submit: the job runs on the cluster's Ray pool", file=sys.stderr)
-    if args.output and not args.output.startswith("/"):
+    if args.output and "://" in args.output:
+        storage.check_uri(args.output)  # a typo fails here, not after the job has started
+    elif args.output and not args.output.startswith("/"):
         print(f"roilqr: warning: --output {args.output} is relative to the job's working directory on the cluster", file=sys.stderr)
+    elif args.output:
+        print(f"roilqr: warning: --output {args.output} is on the cluster's disk; use a store URI (s3://BUCKET/PREFIX) to fetch the results from here", file=sys.stderr)
     for flag in ("preset", "basis", "seed", "workers", "max_workers", "output"):
         value = getattr(args, flag)
         if value is not None:
@@ -92,6 +103,44 @@ def entrypoint(args: argparse.Namespace) -> str:
     if args.quiet:
         words.append("--quiet")
     return shlex.join(words)
+
+
+# Store settings a job needs to find the same store; not secrets, so they always travel.
+STORE_ENV = ("AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_REGION", "AWS_DEFAULT_REGION")
+# Sent only with --send-credentials (they are then visible in the job's runtime_env to whoever can read the Jobs API).
+CREDENTIAL_ENV = ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN")
+OUTPUT_KEY = "roilqr_output"  # job metadata: where the results go (a URI or a path, never a secret)
+
+
+def runtime_env(args: argparse.Namespace) -> dict:
+    """The job's runtime_env: store endpoint/region always, credentials only when the user opts in."""
+    env_vars = {"RAY_USAGE_STATS_ENABLED": "0"}
+    names = STORE_ENV + (CREDENTIAL_ENV if getattr(args, "send_credentials", False) else ())
+    env_vars.update({name: os.environ[name] for name in names if os.environ.get(name)})
+    if getattr(args, "send_credentials", False) and not any(os.environ.get(n) for n in CREDENTIAL_ENV[:2]):
+        raise ConfigError("--send-credentials: AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY are not set here")
+    out: dict = {"env_vars": env_vars}
+    if args.working_dir:
+        out["working_dir"] = args.working_dir
+    if args.pip:
+        out["pip"] = list(args.pip)
+    return out
+
+
+def job_metadata(args: argparse.Namespace) -> dict[str, str]:
+    """What `roilqr status` shows and `roilqr fetch JOB` follows: the output location, without user info or query."""
+    return {OUTPUT_KEY: storage.display_uri(args.output)} if args.output else {}
+
+
+def output_of(args: argparse.Namespace, job_id: str) -> str:
+    """The output location recorded with a submitted job (for `roilqr fetch JOB`)."""
+    info = _guarded(client(args).get_job_info, job_id)
+    output = (info.metadata or {}).get(OUTPUT_KEY)
+    if not output:
+        raise ConfigError(f"job {job_id} was submitted without --output; its results are on the cluster's disk")
+    if "://" not in output:
+        raise ConfigError(f"job {job_id} wrote its results to {output} on the cluster's disk, not to a store")
+    return output
 
 
 def _guarded(call, *a, **kw):
@@ -123,14 +172,12 @@ def follow(jobs, job_id: str, poll: float = 1.0) -> str:
 def main(args: argparse.Namespace) -> int:
     if args.command == "submit":
         command = entrypoint(args)
-        runtime_env: dict = {"env_vars": {"RAY_USAGE_STATS_ENABLED": "0"}}
-        if args.working_dir:
-            runtime_env["working_dir"] = args.working_dir
-        if args.pip:
-            runtime_env["pip"] = list(args.pip)
+        env = runtime_env(args)
         jobs = client(args)
-        job_id = _guarded(jobs.submit_job, entrypoint=command, runtime_env=runtime_env)
+        job_id = _guarded(jobs.submit_job, entrypoint=command, runtime_env=env, metadata=job_metadata(args))
         print(job_id, flush=True)
+        if args.output:
+            print(f"roilqr: results go to {storage.display_uri(args.output)}", file=sys.stderr)
         if not args.wait:
             return 0
         status = follow(jobs, job_id)
@@ -140,6 +187,8 @@ def main(args: argparse.Namespace) -> int:
     if args.command == "status":
         info = _guarded(jobs.get_job_info, args.job_id)
         print(f"{args.job_id} {info.status.value}" + (f": {info.message}" if info.message else ""))
+        output = (info.metadata or {}).get(OUTPUT_KEY)
+        print(f"output: {output}" if output else "output: default (runs/ in the job's working directory on the cluster)")
         return 0
     if args.command == "logs":
         if args.follow:

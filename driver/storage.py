@@ -221,6 +221,25 @@ def is_local(uri: str) -> bool:
     return "://" not in str(uri) or str(uri).startswith("file://")
 
 
+# Schemes pyarrow.fs.FileSystem.from_uri knows (checked without touching the network by check_uri).
+KNOWN_SCHEMES = ("file", "s3", "s3a", "gs", "gcs", "hdfs", "viewfs", "abfs", "abfss", "az")
+
+
+def check_uri(uri: str) -> str:
+    """Reject, without any network call, a URI that can never be a results location (for `submit`)."""
+    if "://" not in uri:
+        return uri
+    parts = urlsplit(uri)
+    shown = display_uri(uri)
+    if parts.scheme.lower() not in KNOWN_SCHEMES:
+        raise ConfigError(f"{shown}: unknown storage scheme {parts.scheme!r} (use a path, file://, s3://BUCKET/PREFIX, gs://BUCKET/PREFIX, or {', '.join(KNOWN_SCHEMES[4:])})")
+    if parts.username or parts.password:
+        raise ConfigError(f"{shown}: credentials in the URI are not accepted; use the store's standard credential chain")
+    if parts.scheme.lower() in ("s3", "s3a", "gs", "gcs") and not parts.hostname:
+        raise ConfigError(f"{shown}: a store URI needs a bucket, {parts.scheme}://BUCKET/PREFIX")
+    return uri
+
+
 def open_dir(uri, create: bool = False) -> RunStore:
     """The results directory at ``uri`` (path or URI); ``create`` makes it (locally) and checks the bucket.
 

@@ -59,6 +59,15 @@ spec:
           - name: ray-head
             image: roilqr-dist:0.1.0
             imagePullPolicy: IfNotPresent
+            # Object-store credentials for `--output s3://...` (the driver runs on the head and writes every
+            # artifact): the keys of the Secret roilqr-store become env vars, e.g.
+            #   kubectl create secret generic roilqr-store --from-literal=AWS_ACCESS_KEY_ID=... \
+            #       --from-literal=AWS_SECRET_ACCESS_KEY=... [--from-literal=AWS_ENDPOINT_URL=http://minio.minio:9000]
+            # optional: without the Secret the pod starts as before (IRSA / Workload Identity work without it).
+            envFrom:
+              - secretRef:
+                  name: roilqr-store
+                  optional: true
             env:
               - name: RAY_AUTH_MODE
                 value: token

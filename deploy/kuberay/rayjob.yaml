@@ -6,9 +6,11 @@
 #   kubectl get rayjob roilqr-allen-cahn -w                   # JOB STATUS: RUNNING -> SUCCEEDED
 #   kubectl logs -f job/roilqr-allen-cahn                     # the run's progress (the submitter follows the logs)
 #
-# The results directory (--output) is on the head pod, which goes away with the
-# cluster: mount a PersistentVolumeClaim there (or copy the results out in the
-# entrypoint) to keep them.  The summary is in the logs either way.
+# The results go to an object store (--output s3://BUCKET/PREFIX), so they outlive
+# the cluster; the head reads the store's credentials from the optional Secret
+# roilqr-store (see the head's envFrom).  Get them with
+#   roilqr fetch s3://my-bucket/roilqr/allen-cahn ./allen-cahn
+# A local --output would be on the head pod and go away with the cluster.
 #
 # Security as in raycluster.yaml: RAY_AUTH_MODE=token and the token from the
 # Secret roilqr-ray-auth in every container (head, workers, autoscaler, submitter);
@@ -20,7 +22,7 @@ metadata:
   labels:
     app.kubernetes.io/name: roilqr
 spec:
-  entrypoint: roilqr run allen_cahn --address auto --set N=128 --max-workers 32 --output /tmp/roilqr-run
+  entrypoint: roilqr run allen_cahn --address auto --set N=128 --max-workers 32 --output s3://my-bucket/roilqr/allen-cahn
   # Extra Python packages or your own model (see deploy/README.md, "runtime_env"):
   # runtimeEnvYAML: |
   #   pip: ["my-pde-models==1.2"]
@@ -88,6 +90,15 @@ spec:
             - name: ray-head
               image: roilqr-dist:0.1.0
               imagePullPolicy: IfNotPresent
+              # Object-store credentials for `--output s3://...` (the driver runs on the head and writes every
+              # artifact): the keys of the Secret roilqr-store become env vars, e.g.
+              #   kubectl create secret generic roilqr-store --from-literal=AWS_ACCESS_KEY_ID=... \
+              #       --from-literal=AWS_SECRET_ACCESS_KEY=... [--from-literal=AWS_ENDPOINT_URL=http://minio.minio:9000]
+              # optional: without the Secret the pod starts as before (IRSA / Workload Identity work without it).
+              envFrom:
+                - secretRef:
+                    name: roilqr-store
+                    optional: true
               env:
                 - name: RAY_AUTH_MODE
                   value: token
