@@ -100,6 +100,10 @@ class RunStore:
     def __str__(self) -> str:
         return self.display
 
+    def __truediv__(self, name: str) -> StoreFile:
+        """``store / "summary.json"``: a file of this directory, usable where a Path was."""
+        return StoreFile(self, name)
+
     # ---- writing ----
     def write_bytes(self, name: str, data: bytes) -> str:
         """Write ``name`` whole so that no reader ever sees part of it; returns its URI."""
@@ -217,8 +221,57 @@ class RunStore:
         return out
 
 
-def is_local(uri: str) -> bool:
-    return "://" not in str(uri) or str(uri).startswith("file://")
+@dataclass(frozen=True)
+class StoreFile:
+    """One file of a :class:`RunStore`, with the few Path-like members the readers and writers use."""
+
+    store: RunStore
+    name: str
+
+    @property
+    def parent(self) -> RunStore:
+        return self.store
+
+    @property
+    def stem(self) -> str:
+        return self.name.rsplit(".", 1)[0]
+
+    @property
+    def suffix(self) -> str:
+        return f".{self.name.rsplit('.', 1)[1]}" if "." in self.name else ""
+
+    def exists(self) -> bool:
+        return self.store.exists(self.name)
+
+    def read_bytes(self) -> bytes:
+        return self.store.read_bytes(self.name)
+
+    def read_text(self) -> str:
+        return self.store.read_text(self.name)
+
+    def write_bytes(self, data: bytes) -> StoreFile:
+        self.store.write_bytes(self.name, data)
+        return self
+
+    def write_text(self, text: str) -> StoreFile:
+        return self.write_bytes(text.encode())
+
+    def __str__(self) -> str:
+        return self.store.uri(self.name)
+
+    def __fspath__(self) -> str:
+        """Only a local file has a path here (so numpy, open() and friends work on it)."""
+        if self.store.local_path is None:
+            raise TypeError(f"{self} is in an object store, not a local file")
+        return str(self.store.local_path / self.name)
+
+
+def as_file(path) -> StoreFile:
+    """A StoreFile for a local path or a StoreFile (the writers and readers of driver.formats take either)."""
+    if isinstance(path, StoreFile):
+        return path
+    path = Path(path)
+    return StoreFile(open_dir(path.parent), path.name)
 
 
 # Schemes pyarrow.fs.FileSystem.from_uri knows (checked without touching the network by check_uri).

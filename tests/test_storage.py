@@ -233,3 +233,17 @@ def test_plain_names_only(tmp_path):
     with pytest.raises(ValueError):
         store._path("../escape")
     assert Path(store.root) == tmp_path.absolute()
+
+
+def test_store_file_stands_in_for_a_path(tmp_path, s3_env):
+    local = storage.open_dir(tmp_path, create=True) / "policy.npz"
+    local.write_bytes(b"abc")
+    assert os.fspath(local) == str(tmp_path / "policy.npz") and Path(local).read_bytes() == b"abc"
+    assert storage.as_file(tmp_path / "policy.npz").read_bytes() == b"abc"
+    remote = storage.open_dir(s3_env.uri, create=True) / "state.png"
+    assert not remote.exists()
+    remote.write_bytes(b"\x89PNG")
+    assert remote.exists() and remote.read_bytes() == b"\x89PNG" and remote.stem == "state" and remote.suffix == ".png"
+    assert str(remote) == f"{s3_env.uri}/state.png"
+    with pytest.raises(TypeError, match="object store"):
+        os.fspath(remote)
