@@ -85,7 +85,7 @@ class Head:
 
     def script(self, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
         return subprocess.run(
-            ["bash", str(SCRIPT), *args], env=self.env, cwd=self.base, capture_output=True, text=True, timeout=timeout
+            ["bash", str(SCRIPT), *args], check=False, env=self.env, cwd=self.base, capture_output=True, text=True, timeout=timeout
         )
 
     def client_env(self) -> dict[str, str]:
@@ -175,7 +175,7 @@ CLIENT = textwrap.dedent(
 
 def _client(env: dict[str, str], *args: str, timeout: float = 60) -> dict:
     out = subprocess.run(
-        [sys.executable, "-c", CLIENT, *args], env=env, capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-c", CLIENT, *args], check=False, env=env, capture_output=True, text=True, timeout=timeout
     )
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -195,7 +195,7 @@ def test_jobs_api_with_the_token_and_a_job_runs(head):
 
 
 def _roilqr(env: dict[str, str], *args: str, timeout: float = 180) -> subprocess.CompletedProcess:
-    return subprocess.run([str(BIN / "roilqr"), *args], env=env, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([str(BIN / "roilqr"), *args], check=False, env=env, capture_output=True, text=True, timeout=timeout)
 
 
 def test_submit_burgers_job_end_to_end(head, tmp_path):
@@ -216,6 +216,35 @@ def test_submit_burgers_job_end_to_end(head, tmp_path):
     assert status.returncode == 0 and "SUCCEEDED" in status.stdout, status.stdout + status.stderr
     logs = _roilqr(env, "logs", job_id, "--address", head.dashboard, timeout=60)
     assert logs.returncode == 0 and "converged" in logs.stdout, logs.stdout[-2000:] + logs.stderr
+
+
+def test_submit_to_a_store_then_fetch(head, s3_env, tmp_path):
+    """`roilqr submit burgers --output s3://...` on the head, `status` names the URI, `fetch JOB` copies it down:
+    the summary.json of a local run with the same seed (wall times and the run info excluded)."""
+    env = head.client_env()  # carries the AWS_* variables of s3_env; the head itself has no credentials
+    done = _roilqr(env, "submit", "burgers", "--address", head.dashboard, "--wait", "--send-credentials", "--output", s3_env.uri)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    job_id = done.stdout.splitlines()[0].strip()
+    status = _roilqr(env, "status", job_id, "--address", head.dashboard, timeout=60)
+    assert status.returncode == 0 and f"output: {s3_env.uri}" in status.stdout, status.stdout + status.stderr
+    assert s3_env.server.secret_key not in status.stdout + status.stderr + done.stdout + done.stderr
+    dest = tmp_path / "fetched"
+    fetched = _roilqr(env, "fetch", job_id, str(dest), "--address", head.dashboard, timeout=60)
+    assert fetched.returncode == 0, fetched.stderr
+    local = _roilqr(env, "run", "burgers", "--backend", "serial", "--quiet", "--output", str(tmp_path / "local"), timeout=180)
+    assert local.returncode == 0, local.stderr
+    volatile = ("seconds", "seconds_by_phase", "run")  # wall times, and the run info (backend, address, workers)
+
+    def stable(path: Path) -> dict:
+        doc = json.loads(path.read_text())
+        doc = {k: v for k, v in doc.items() if k not in volatile}
+        doc["records"] = [{k: v for k, v in r.items() if k != "seconds"} for r in doc["records"]]
+        return doc
+
+    remote, here = stable(dest / "summary.json"), stable(tmp_path / "local" / "summary.json")
+    assert remote == here
+    assert json.loads((dest / "summary.json").read_text())["run"]["address"] == "auto"  # it really ran on the head
+    assert {"checkpoint.json", "iterations.parquet", "trajectory.parquet", "policy.npz"} <= {p.name for p in dest.iterdir()}
 
 
 def test_submit_with_a_wrong_token_is_one_clear_line(head):

@@ -8,8 +8,19 @@ status, one line, no secret, no summary.json left).
 from __future__ import annotations
 
 import argparse
+import io
 import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
 
+import numpy as np
+import pyarrow.fs as pafs
+import pyarrow.parquet as pq
 import pytest
 
 from driver import remote, storage
@@ -80,3 +91,169 @@ def test_fetch_a_missing_bucket_is_one_line(s3_env, tmp_path, capsys):
     assert main(["fetch", "s3://no-such-bucket-here/run", str(tmp_path / "d")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "does not exist" in err and s3_env.server.secret_key not in err
+
+
+# ---- runs to the store -------------------------------------------------------
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ["allen_cahn", "--set", "N=16", "--set", "max_iter=4", "--backend", "serial", "--quiet"]
+# Fields that legitimately differ between two runs of the same seed: wall-clock times and the run info.
+VOLATILE_SUMMARY = ("seconds", "seconds_by_phase", "run")
+VOLATILE_RECORD = ("seconds",)
+
+
+def _raw(server) -> pafs.S3FileSystem:
+    """pyarrow alone, with the test server's key: the independent reader."""
+    return pafs.S3FileSystem(access_key=server.access_key, secret_key=server.secret_key, endpoint_override=server.endpoint.split("://", 1)[1], scheme="http", region="us-east-1")
+
+
+def _raw_bytes(fs: pafs.S3FileSystem, key: str) -> bytes:
+    with fs.open_input_file(key) as src:
+        return src.read()
+
+
+def _raw_names(fs: pafs.S3FileSystem, prefix: str) -> list[str]:
+    return sorted(i.base_name for i in fs.get_file_info(pafs.FileSelector(prefix, allow_not_found=True)) if i.type == pafs.FileType.File)
+
+
+def _stable(doc: dict) -> dict:
+    out = {k: v for k, v in doc.items() if k not in VOLATILE_SUMMARY}
+    if "records" in out:
+        out["records"] = [{k: v for k, v in r.items() if k not in VOLATILE_RECORD} for r in out["records"]]
+    return out
+
+
+def _cli(*argv: str, env: dict | None = None, timeout: float = 240) -> subprocess.CompletedProcess:
+    full = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0", **(env or {}))
+    return subprocess.run([sys.executable, "-m", "driver", *argv], check=False, capture_output=True, text=True, timeout=timeout, env=full, cwd=ROOT)
+
+
+def test_run_to_s3_writes_every_artifact_equal_to_a_local_run(s3_env, tmp_path):
+    local = tmp_path / "local"
+    assert main(["run", *SMALL, "--output", str(local)]) == 0
+    assert main(["run", *SMALL, "--output", s3_env.uri]) == 0
+    fs, prefix = _raw(s3_env.server), s3_env.uri.removeprefix("s3://")
+    names = _raw_names(fs, prefix)
+    assert names == sorted(p.name for p in local.iterdir())
+    assert {"summary.json", "checkpoint.json", "iterations.parquet", "trajectory.parquet", "policy.npz", "convergence.png", "state.png", "controls.png"} <= set(names)
+    for name in ("summary.json", "checkpoint.json"):
+        assert _stable(json.loads(_raw_bytes(fs, f"{prefix}/{name}"))) == _stable(json.loads((local / name).read_text())), name
+    iterations = pq.read_table(f"{prefix}/iterations.parquet", filesystem=fs)
+    reference = pq.read_table(local / "iterations.parquet")
+    assert iterations.schema == reference.schema and iterations.schema.metadata == reference.schema.metadata
+    for column in (c for c in reference.column_names if not c.startswith("seconds_")):
+        assert iterations.column(column).equals(reference.column(column)), column
+    assert pq.read_table(f"{prefix}/trajectory.parquet", filesystem=fs).equals(pq.read_table(local / "trajectory.parquet"), check_metadata=True)
+    with np.load(io.BytesIO(_raw_bytes(fs, f"{prefix}/policy.npz")), allow_pickle=False) as a, np.load(local / "policy.npz", allow_pickle=False) as b:
+        assert sorted(a.files) == sorted(b.files)
+        for key in b.files:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    for png in (n for n in names if n.endswith(".png")):
+        assert _raw_bytes(fs, f"{prefix}/{png}").startswith(b"\x89PNG\r\n\x1a\n"), png
+    assert not any(n.startswith(".") for n in names)  # no temporaries in the store
+
+
+def test_resume_from_the_store_after_killing_the_driver(s3_env, tmp_path):
+    """SIGKILL the driver mid-run writing to S3, resume from the store: the final cost of an uninterrupted run."""
+    args = ["allen_cahn", "--set", "N=48", "--set", "tol=0", "--set", "max_iter=12", "--backend", "serial", "--quiet"]
+    assert main(["run", *args, "--output", str(tmp_path / "full")]) == 0
+    store = storage.open_dir(s3_env.uri)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
+    proc = subprocess.Popen([sys.executable, "-m", "driver", "run", *args, "--output", s3_env.uri], env=env, cwd=ROOT)
+    deadline = time.time() + 120
+    try:
+        while time.time() < deadline:
+            if store.exists("checkpoint.json") and json.loads(store.read_text("checkpoint.json"))["iteration"] >= 3:
+                break
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    state = json.loads(store.read_text("checkpoint.json"))
+    assert 3 <= state["iteration"] < 12, "the driver was not killed mid-run"
+    assert not store.exists("summary.json")
+    resumed = _cli("run", "--resume", s3_env.uri, "--backend", "serial", "--quiet")
+    assert resumed.returncode == 0, resumed.stderr
+    a = json.loads((tmp_path / "full" / "summary.json").read_text())
+    b = json.loads(store.read_text("summary.json"))
+    assert b["run"]["resumed"] is True
+    assert [r["cost"] for r in a["records"]] == [r["cost"] for r in b["records"]]
+    assert a["final_cost"] == b["final_cost"] and a["initial_cost"] == b["initial_cost"]
+    np.testing.assert_array_equal(np.array(json.loads((tmp_path / "full" / "checkpoint.json").read_text())["controls"]), np.array(json.loads(store.read_text("checkpoint.json"))["controls"]))
+
+
+def test_plot_evaluate_and_load_on_the_uri(s3_env, tmp_path):
+    from driver import api
+
+    local = tmp_path / "local"
+    assert main(["run", *SMALL, "--output", str(local)]) == 0
+    assert main(["run", *SMALL, "--output", s3_env.uri]) == 0
+    fs, prefix = _raw(s3_env.server), s3_env.uri.removeprefix("s3://")
+    fs.delete_file(f"{prefix}/state.png")
+    assert main(["plot", s3_env.uri]) == 0
+    assert _raw_bytes(fs, f"{prefix}/state.png").startswith(b"\x89PNG")  # redrawn from the store's files alone
+    evaluate = ["--backend", "serial", "--episodes", "3", "--noise", "0.02", "--seed", "5"]
+    assert main(["evaluate", str(local), *evaluate]) == 0
+    assert main(["evaluate", s3_env.uri, *evaluate]) == 0
+    got = pq.read_table(f"{prefix}/evaluation.parquet", filesystem=fs)
+    want = pq.read_table(local / "evaluation.parquet")
+    for column in want.column_names:
+        assert got.column(column).equals(want.column(column)), column
+    assert _raw_bytes(fs, f"{prefix}/evaluation.png").startswith(b"\x89PNG")
+    remote, here = api.load(s3_env.uri), api.load(local)
+    assert remote.final_cost == here.final_cost
+    np.testing.assert_array_equal(remote.controls, here.controls)
+    np.testing.assert_array_equal(remote.states, here.states)
+
+
+def test_fetch_copies_a_finished_run(s3_env, tmp_path):
+    assert main(["run", *SMALL, "--output", s3_env.uri]) == 0
+    dest = tmp_path / "down"
+    assert main(["fetch", s3_env.uri, str(dest)]) == 0
+    fs, prefix = _raw(s3_env.server), s3_env.uri.removeprefix("s3://")
+    assert sorted(p.name for p in dest.iterdir()) == _raw_names(fs, prefix)
+    for p in dest.iterdir():
+        assert p.read_bytes() == _raw_bytes(fs, f"{prefix}/{p.name}"), p.name
+
+
+# ---- bad inputs through the CLI: exit status, one line, no secret, no summary.json, fast -----
+
+
+def _bad_run(uri: str, code: int, env: dict | None = None, secrets: tuple[str, ...] = ()) -> str:
+    started = time.monotonic()
+    done = _cli("run", *SMALL, "--output", uri, env=env, timeout=120)
+    elapsed = time.monotonic() - started
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == code, done.stderr
+    assert len(lines) == 1 and lines[0].startswith("roilqr: error:"), done.stderr
+    assert "Traceback" not in done.stderr + done.stdout
+    for secret in secrets:
+        assert secret not in done.stderr + done.stdout
+    # A fresh interpreter importing numpy/scipy/pyarrow takes a few seconds of this on a loaded 2-core machine.
+    assert elapsed < 30, f"{elapsed:.1f} s"
+    return lines[0]
+
+
+def test_cli_unknown_scheme_exit_2():
+    assert "nosuch://bucket/run: not a results location" in _bad_run("nosuch://bucket/run", 2)
+
+
+def test_cli_missing_bucket_exit_2(s3_env):
+    assert "does not exist" in _bad_run("s3://no-such-bucket-x/run", 2, secrets=(s3_env.server.secret_key,))
+
+
+def test_cli_refused_credentials_exit_1_and_nothing_written(s3_env):
+    wrong = "WrongSecretValue0123456789abcdefghijklmn"
+    line = _bad_run(s3_env.uri, 1, env={"AWS_SECRET_ACCESS_KEY": wrong}, secrets=(wrong, s3_env.server.secret_key))
+    assert "refused the credentials" in line and s3_env.uri in line
+    assert _raw_names(_raw(s3_env.server), s3_env.uri.removeprefix("s3://")) == []
+
+
+def test_cli_unreachable_endpoint_exit_1(s3_env):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    line = _bad_run(s3_env.uri, 1, env={"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}"}, secrets=(s3_env.server.secret_key,))
+    assert "cannot reach the store" in line
