@@ -11,7 +11,8 @@ cluster for the call and shuts it down at the end, exactly as ``roilqr run``
 does, so repeated calls in a notebook leave no Ray processes behind; when this
 process is already connected to Ray (``ray.init`` by the user), the call uses
 that connection and leaves it open.  ``output=None`` keeps everything in
-memory; a directory gets the same files as the CLI writes (``summary.json``
+memory; a directory or a store URI (``s3://BUCKET/PREFIX``, see
+:mod:`driver.storage`) gets the same files as the CLI writes (``summary.json``
 last, so its presence means the run completed) and a checkpoint after every
 iteration, which ``resume=`` continues from bit-exactly.
 """
@@ -20,9 +21,10 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -31,9 +33,15 @@ from roilqr_dist.custom import SEPARATOR
 from roilqr_dist.errors import ConfigError
 from roilqr_dist.policy import FeedbackPolicy
 from roilqr_dist.rollouts import Gains
-from roilqr_dist.solver import IterationRecord, LoopState, SolveResult, initial_controls, solve
+from roilqr_dist.solver import (
+    IterationRecord,
+    LoopState,
+    SolveResult,
+    initial_controls,
+    solve,
+)
 
-from . import artifacts, checkpoint
+from . import artifacts, checkpoint, storage
 from . import formats as f
 from .evaluate import Evaluation, evaluate_dir, evaluate_policy
 from .progress import Progress
@@ -49,7 +57,7 @@ class RunResult:
     result: SolveResult
     config: RunConfig
     policy: FeedbackPolicy
-    output: Path | None  # results directory (None: nothing was written)
+    output: Path | str | None  # results directory, or the store URI it went to (None: nothing was written)
     backend: str  # "serial" or "ray"
     address: str | None  # "embedded", a cluster address, or None for serial
     workers: int  # rollout workers alive at the end (1 for serial)
@@ -126,7 +134,7 @@ def _problem_name(problem: Any, backend: str) -> tuple[str, dict[str, Any]]:
 def resolve_run(
     problem: Any,
     *,
-    set: Mapping[str, Any] | None = None,  # noqa: A002 - the CLI's --set, by name
+    set: Mapping[str, Any] | None = None,
     config: str | Path | Mapping[str, Any] | None = None,
     preset: str | None = None,
     basis: str | None = None,
@@ -185,14 +193,11 @@ def _check_count(name: str, value: Any) -> None:
         raise ConfigError(f"{name} must be an integer >= 1 or None, got {value!r}")
 
 
-def _prepare_output(output: str | Path) -> tuple[Path, bool]:
-    out_dir = Path(output)
-    created = not out_dir.exists()
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"output {str(out_dir)!r} cannot be used as a results directory ({exc.strerror or exc})") from None
-    return out_dir, created
+def _prepare_output(output: str | Path) -> tuple[storage.RunStore, bool]:
+    """The results location, made (locally) or checked (bucket, credentials, endpoint) before any cluster starts."""
+    local = "://" not in str(output) or str(output).startswith("file://")
+    created = local and not Path(str(output).removeprefix("file://")).exists()
+    return storage.open_dir(output, create=True), created
 
 
 # ---- the calls -----------------------------------------------------------------
@@ -201,7 +206,7 @@ def _prepare_output(output: str | Path) -> tuple[Path, bool]:
 def run(
     problem: Any = None,
     *,
-    set: Mapping[str, Any] | None = None,  # noqa: A002
+    set: Mapping[str, Any] | None = None,
     config: str | Path | Mapping[str, Any] | None = None,
     preset: str | None = None,
     basis: str | None = None,
@@ -228,8 +233,8 @@ def run(
         backend: ``"ray"`` (worker pool) or ``"serial"`` (this process).
         address: None for an embedded local cluster, or ``"auto"`` / ``"HOST:PORT"``.
         workers, max_workers, num_cpus: pool size, its growth bound, the embedded cluster's CPUs.
-        output: results directory (None: write nothing).
-        resume: a results directory whose checkpoint to continue (``problem`` may be omitted).
+        output: results directory or store URI (``s3://BUCKET/PREFIX``, ``gs://...``; None: write nothing).
+        resume: a results directory or URI whose checkpoint to continue (``problem`` may be omitted).
         progress: print one line per iteration.
         on_iteration: called with each :class:`IterationRecord`.
     """
@@ -240,7 +245,7 @@ def run(
         _check_count(name, value)
     resume_state: LoopState | None = None
     if resume is not None:
-        run_config, resume_state = checkpoint.load(Path(resume))
+        run_config, resume_state = checkpoint.load(resume)
         if isinstance(problem, str) and problem != run_config.problem:
             raise ConfigError(f"resume: {resume} holds a {run_config.problem} run, not {problem}")
         output = resume if output is None else output
@@ -257,8 +262,9 @@ def run(
     try:
         rollouts, close, where = _open_backend(backend, run_config, model, address, num_cpus, workers, max_workers)
     except BaseException:
-        if created and out_dir.is_dir() and not any(out_dir.iterdir()):
-            out_dir.rmdir()  # leave no empty results directory behind a run that never started
+        path = out_dir.local_path if out_dir is not None else None
+        if created and path is not None and path.is_dir() and not any(path.iterdir()):
+            path.rmdir()  # leave no empty results directory behind a run that never started
         raise
     try:
         reporter.start(None if resume_state is None else resume_state.initial_cost, backend, rollouts.workers_alive())
@@ -282,14 +288,13 @@ def run(
         info["wall_seconds"] = time.perf_counter() - wall
         write_results(out_dir, run_config, result, info)  # summary.json last: the run is complete
     reporter.finish(result.final_cost, result.initial_cost, result.iterations, result.stop_reason, result.seconds, out_dir)
-    return RunResult(result, run_config, policy, out_dir, backend, where, workers_final, time.perf_counter() - wall)
+    output_location = None if out_dir is None else (out_dir.local_path or out_dir.display)
+    return RunResult(result, run_config, policy, output_location, backend, where, workers_final, time.perf_counter() - wall)
 
 
 def load(run_dir: str | Path) -> RunResult:
-    """Read a results directory back: config, records, final trajectory and controls, policy."""
-    directory = Path(run_dir)
-    if not directory.is_dir():
-        raise ConfigError(f"no results directory {str(directory)!r}")
+    """Read a results directory (a path or a store URI such as s3://BUCKET/PREFIX) back: config, records, trajectory, policy."""
+    directory = storage.open_run(run_dir)
     summary = f.read_json(directory / f.SUMMARY_FILE, f"{directory} has no {f.SUMMARY_FILE} (not a finished run of `roilqr run`?)")
     try:
         run_config = from_dict(summary["config"])
@@ -315,7 +320,7 @@ def load(run_dir: str | Path) -> RunResult:
     )
     run = summary.get("run", {})
     return RunResult(
-        result, run_config, policy, directory, str(run.get("backend", "")), run.get("address"), int(run.get("workers", 0) or 0), float(run.get("wall_seconds", 0.0))
+        result, run_config, policy, directory.local_path or directory.display, str(run.get("backend", "")), run.get("address"), int(run.get("workers", 0) or 0), float(run.get("wall_seconds", 0.0))
     )
 
 
@@ -335,12 +340,12 @@ def evaluate(
     A results directory (or a RunResult that has one) gets ``evaluation.parquet``
     and ``evaluation.png``; an in-memory RunResult is evaluated without files.
     """
-    kwargs = dict(noise=noise, episodes=episodes, seed=seed, backend=backend, address=address, workers=workers, num_cpus=num_cpus)
+    kwargs = {"noise": noise, "episodes": episodes, "seed": seed, "backend": backend, "address": address, "workers": workers, "num_cpus": num_cpus}
     if isinstance(run, RunResult):
         if run.output is not None:
             return evaluate_dir(run.output, **kwargs)
         return evaluate_policy(run.config, run.policy, run.final_cost, **kwargs)
-    return evaluate_dir(Path(run), **kwargs)
+    return evaluate_dir(run, **kwargs)
 
 
-__all__ = ["RunResult", "run", "load", "evaluate", "resolve_run"]
+__all__ = ["RunResult", "evaluate", "load", "resolve_run", "run"]

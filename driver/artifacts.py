@@ -23,11 +23,12 @@ import numpy as np
 import pyarrow as pa
 
 from roilqr_dist.cost import stage_costs
-from roilqr_dist.errors import ConfigError, RoilqrError
+from roilqr_dist.errors import RoilqrError
 from roilqr_dist.policy import FeedbackPolicy
 from roilqr_dist.solver import PHASES
 
 from . import formats as f
+from . import storage
 
 log = logging.getLogger(__name__)
 
@@ -154,8 +155,7 @@ def policy_from_result(run_config, problem, result) -> tuple[FeedbackPolicy, str
 
 def write_all(out_dir, run_config, problem, result, policy: FeedbackPolicy | None = None, note: str | None = None) -> dict[str, Path]:
     """Write iterations.parquet, trajectory.parquet, policy.npz and the plots into ``out_dir``."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = storage.open_dir(out_dir, create=True)
     written = {
         "iterations": f.write_parquet(iterations_table(run_config, result), out_dir / f.ITERATIONS_FILE),
         "trajectory": f.write_parquet(trajectory_table(run_config, problem, result), out_dir / f.TRAJECTORY_FILE),
@@ -173,7 +173,7 @@ def write_all(out_dir, run_config, problem, result, policy: FeedbackPolicy | Non
     try:
         for path in plots.draw_all(load(out_dir), out_dir):
             written[path.stem] = path
-    except Exception as exc:  # a plot must never cost the run its results
+    except Exception as exc:  # noqa: BLE001 - a plot must never cost the run its results
         log.warning("plots failed (%s: %s); the data files are written, retry with `roilqr plot %s`", type(exc).__name__, exc, out_dir)
     return written
 
@@ -202,7 +202,7 @@ class RunFiles:
 
 
 def load(directory) -> RunFiles:
-    directory = Path(directory)
+    directory = storage.open_run(directory)
     it_table, it_meta = f.read_table(directory / f.ITERATIONS_FILE, f.ITERATIONS_FORMAT)
     tr_table, tr_meta = f.read_table(directory / f.TRAJECTORY_FILE, f.TRAJECTORY_FORMAT)
     n_x, n_u = int(tr_meta["n_x"]), int(tr_meta["n_u"])
@@ -235,9 +235,7 @@ def load(directory) -> RunFiles:
 
 def replot(directory) -> list[Path]:
     """`roilqr plot DIR`: redraw every plot from the files in DIR."""
-    directory = Path(directory)
-    if not directory.is_dir():
-        raise ConfigError(f"no results directory {str(directory)!r}")
+    directory = storage.open_run(directory)
     files = load(directory)
     try:
         from . import plots

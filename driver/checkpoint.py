@@ -19,6 +19,7 @@ from roilqr_dist.errors import ConfigError
 from roilqr_dist.solver import IterationRecord, LoopState
 
 from .formats import CHECKPOINT_FILE, CHECKPOINT_FORMAT, read_json, write_json
+from .storage import open_dir, open_run
 
 
 def save(out_dir: Path, run_config: RunConfig, state: LoopState) -> Path:
@@ -34,11 +35,11 @@ def save(out_dir: Path, run_config: RunConfig, state: LoopState) -> Path:
         "simulations": state.simulations,
         "rollout_calls": state.rollout_calls,
     }
-    return write_json(Path(out_dir) / CHECKPOINT_FILE, payload, indent=1)
+    return write_json(open_dir(out_dir) / CHECKPOINT_FILE, payload, indent=1)
 
 
 def load(out_dir: Path) -> tuple[RunConfig, LoopState]:
-    path = Path(out_dir) / CHECKPOINT_FILE
+    path = open_run(out_dir) / CHECKPOINT_FILE
     payload = read_json(path, f"no {CHECKPOINT_FILE} in {str(out_dir)!r}", "--resume: ")
     if payload.get("format") != CHECKPOINT_FORMAT:
         raise ConfigError(f"--resume: {path} has format {payload.get('format')!r}, expected {CHECKPOINT_FORMAT}")

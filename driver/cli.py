@@ -181,7 +181,7 @@ def cmd_fetch(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    artifacts.replot(Path(args.dir))
+    artifacts.replot(args.dir)
     return 0
 
 

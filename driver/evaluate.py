@@ -28,12 +28,12 @@ from roilqr_dist.errors import ConfigError, RoilqrError, first_line
 from roilqr_dist.policy import FeedbackPolicy, evaluate_chunk, evaluate_episodes
 
 from . import formats as f
+from .storage import open_run
 
 
 def load_run(directory: Path) -> tuple[RunConfig, dict[str, Any], FeedbackPolicy]:
     """The run config (from summary.json), the summary and the policy of a results directory."""
-    if not directory.is_dir():
-        raise ConfigError(f"no results directory {str(directory)!r}")
+    directory = open_run(directory)
     summary_path = directory / f.SUMMARY_FILE
     summary = f.read_json(summary_path, f"{directory} has no {f.SUMMARY_FILE} (is it a results directory of `roilqr run`?)")
     if "config" not in summary:
@@ -195,7 +195,7 @@ def evaluate_policy(
 
 def evaluate_dir(directory: Path, **options: Any) -> Evaluation:
     """Evaluate the policy saved in ``directory``; writes evaluation.parquet (and .png with matplotlib) there."""
-    directory = Path(directory)
+    directory = open_run(directory)
     _check(options.get("noise", 0.01), options.get("episodes", 32), options.get("backend", "ray"))
     run_config, summary, policy = load_run(directory)
     nominal = float(summary.get("final_cost", math.nan))

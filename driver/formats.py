@@ -3,16 +3,18 @@
 Every artifact a run leaves (``summary.json``, ``checkpoint.json``,
 ``iterations.parquet``, ``trajectory.parquet``, ``policy.npz``, the plots,
 ``evaluation.parquet``) is named here, and every byte of them goes through
-:func:`write_bytes`: written to a temporary name, flushed to disk and renamed,
-so a reader never sees half a file and a killed driver never leaves one.
-Readers turn a missing or damaged file into one :class:`ConfigError` line.
+:func:`write_bytes` into the results location of :mod:`driver.storage`: a local
+directory (temporary name, fsync, rename) or an object store (one object
+written whole), so a reader never sees half a file and a killed driver never
+leaves one.  A ``path`` here is a local Path or a ``store / name``
+(:class:`~driver.storage.StoreFile`).  Readers turn a missing or damaged file
+into one :class:`ConfigError` line.
 The schemas are documented in docs/results.md.
 """
 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +24,8 @@ import pyarrow.parquet as pq
 
 from roilqr_dist.errors import ConfigError
 from roilqr_dist.policy import FeedbackPolicy
+
+from .storage import StoreFile, as_file
 
 SUMMARY_FILE = "summary.json"
 CHECKPOINT_FILE = "checkpoint.json"
@@ -41,16 +45,9 @@ EVALUATION_FORMAT = "roilqr-evaluation/1"
 # ---- writing -----------------------------------------------------------------
 
 
-def write_bytes(path: Path, data: bytes) -> Path:
-    """The one writer: temp file, fsync, rename over ``path`` (atomic on a POSIX filesystem)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    return path
+def write_bytes(path: Path | StoreFile, data: bytes) -> StoreFile:
+    """The one writer, through :mod:`driver.storage`: local temp file, fsync, rename; in a store one whole object."""
+    return as_file(path).write_bytes(data)
 
 
 def write_text(path: Path, text: str) -> Path:
@@ -88,21 +85,24 @@ def _json_default(value: Any) -> Any:
 
 def read_json(path: Path, missing: str, prefix: str = "") -> dict[str, Any]:
     """Parse a JSON file, turning a missing or corrupt file into a one-line ConfigError."""
+    file = as_file(path)
     try:
-        return json.loads(Path(path).read_text())
-    except FileNotFoundError:
+        return json.loads(file.read_text())
+    except ConfigError:  # the storage layer's "has no FILE"
+        if file.exists():
+            raise
         raise ConfigError(f"{prefix}{missing}") from None
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{prefix}{path} is not valid JSON ({exc})") from None
 
 
 def read_table(path: Path, fmt: str) -> tuple[pa.Table, dict[str, str]]:
     """A Parquet file of format ``fmt`` and its schema metadata (decoded to str)."""
-    path = Path(path)
+    path = as_file(path)
     if not path.exists():
         raise ConfigError(f"{path.parent} has no {path.name} (is it a results directory of `roilqr run`?)")
     try:
-        table = pq.read_table(path)
+        table = pq.read_table(pa.BufferReader(path.read_bytes()))
     except (OSError, pa.ArrowInvalid) as exc:
         raise ConfigError(f"cannot read {path} ({exc})") from None
     meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
@@ -112,13 +112,11 @@ def read_table(path: Path, fmt: str) -> tuple[pa.Table, dict[str, str]]:
 
 
 def read_policy(path: Path) -> FeedbackPolicy:
-    path = Path(path)
+    path = as_file(path)
     try:
         data = path.read_bytes()
-    except FileNotFoundError:
+    except ConfigError:
         raise ConfigError(f"no policy file {str(path)!r}") from None
-    except OSError as exc:
-        raise ConfigError(f"cannot read policy {str(path)!r} ({exc.strerror or exc})") from None
     return FeedbackPolicy.from_bytes(data, str(path))
 
 

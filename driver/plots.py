@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import io
 import logging
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import matplotlib
 import numpy as np
@@ -25,6 +26,7 @@ from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
 from .formats import write_bytes
+from .storage import open_dir
 
 log = logging.getLogger(__name__)
 
@@ -104,7 +106,7 @@ def convergence(files, path: Path) -> Path:
 
 
 def _times(horizon: int, count: int) -> list[int]:
-    return sorted(set(int(round(v)) for v in np.linspace(0, horizon, count)))
+    return sorted({round(v) for v in np.linspace(0, horizon, count)})
 
 
 def _field_norm(arrays: list[np.ndarray]) -> tuple[Normalize, str]:
@@ -213,7 +215,7 @@ def controls(files, path: Path) -> Path:
 
 
 def draw_all(files, out_dir) -> list[Path]:
-    out_dir = Path(out_dir)
+    out_dir = open_dir(out_dir, create=True)
     paths = [convergence(files, out_dir / "convergence.png"), state(files, out_dir / "state.png")]
     mode_path = modes(files, out_dir / "modes.png")
     if mode_path is not None:

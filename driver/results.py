@@ -11,6 +11,7 @@ from roilqr_dist.config import RunConfig
 from roilqr_dist.solver import PHASES, SolveResult
 
 from .formats import SUMMARY_FILE, SUMMARY_FORMAT, write_json
+from .storage import open_dir
 
 
 def versions() -> dict[str, str]:
@@ -58,8 +59,6 @@ def summary(run_config: RunConfig, result: SolveResult, run_info: dict[str, Any]
 
 def write_results(out_dir: Path, run_config: RunConfig, result: SolveResult, run_info: dict[str, Any]) -> dict[str, Any]:
     """Write summary.json (and the files documented in the README) into ``out_dir``."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     data = summary(run_config, result, run_info)
-    write_json(out_dir / SUMMARY_FILE, data)
+    write_json(open_dir(out_dir, create=True) / SUMMARY_FILE, data)
     return data

@@ -336,6 +336,14 @@ def open_dir(uri, create: bool = False) -> RunStore:
     return store
 
 
+def open_run(uri) -> RunStore:
+    """An existing results directory to read (plot, evaluate, load, resume): a missing local one is a ConfigError."""
+    store = open_dir(uri)
+    if store.local_path is not None and not store.local_path.is_dir():
+        raise ConfigError(f"no results directory {store.display!r}")
+    return store
+
+
 def _local(path: Path, shown: str, create: bool) -> RunStore:
     if create:
         try:
