@@ -19,7 +19,7 @@ from roilqr_dist.errors import ConfigError
 from roilqr_dist.solver import IterationRecord, LoopState
 
 from .formats import CHECKPOINT_FILE, CHECKPOINT_FORMAT, read_json, write_json
-from .storage import open_dir, open_run
+from .storage import open_dir
 
 
 def save(out_dir: Path, run_config: RunConfig, state: LoopState) -> Path:
@@ -39,7 +39,7 @@ def save(out_dir: Path, run_config: RunConfig, state: LoopState) -> Path:
 
 
 def load(out_dir: Path) -> tuple[RunConfig, LoopState]:
-    path = open_run(out_dir) / CHECKPOINT_FILE
+    path = open_dir(out_dir) / CHECKPOINT_FILE
     payload = read_json(path, f"no {CHECKPOINT_FILE} in {str(out_dir)!r}", "--resume: ")
     if payload.get("format") != CHECKPOINT_FORMAT:
         raise ConfigError(f"--resume: {path} has format {payload.get('format')!r}, expected {CHECKPOINT_FORMAT}")
