@@ -366,6 +366,9 @@ def _s3(parts, shown: str) -> tuple[pafs.S3FileSystem, str]:
         raise ConfigError(f"{shown}: unsupported URI option(s) {', '.join(unknown)} (allowed: {', '.join(S3_QUERY)}; credentials come from the environment)")
     kwargs: dict = {
         "connect_timeout": CONNECT_TIMEOUT_S,
+        # One PutObject per file instead of a three-request multipart upload (the bucket is checked up front,
+        # so nothing is lost by the open reporting failures only at close).
+        "allow_delayed_open": True,
         "request_timeout": REQUEST_TIMEOUT_S,
         "retry_strategy": pafs.AwsStandardS3RetryStrategy(max_attempts=MAX_ATTEMPTS),
     }
