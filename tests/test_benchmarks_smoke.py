@@ -22,13 +22,13 @@ ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "benchmarks"
 sys.path.insert(0, str(BENCH))
 
-from reference_kernels import REFERENCE  # noqa: E402
+from reference_kernels import REFERENCE
 
 
 def run_script(name: str, out: Path, *extra: str, env: dict | None = None, timeout: float = 120) -> dict:
     proc = subprocess.run(
         [sys.executable, str(BENCH / name), "--smoke", "--out", str(out), *extra],
-        capture_output=True, text=True, timeout=timeout, cwd=ROOT, env={**os.environ, **(env or {})},
+        check=False, capture_output=True, text=True, timeout=timeout, cwd=ROOT, env={**os.environ, **(env or {})},
     )
     assert proc.returncode == 0, f"{name} exited {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
     stem = name.removesuffix(".py")
@@ -125,3 +125,14 @@ def test_kernels_bit_identical_to_original_across_blocks(name, overrides, rows):
     assert np.array_equal(got, want)
     for i in (0, rows // 2, rows - 1):  # first block, a middle one, the partial last one
         assert np.array_equal(problem.step(states[i : i + 1], controls[i : i + 1])[0], got[i])
+
+
+def test_store_overhead_smoke(tmp_path):
+    data = run_script("store_overhead.py", tmp_path, timeout=240)
+    for where in ("local", "s3"):
+        s = data["summary"][where]
+        assert s["writes"] >= 6 and s["bytes"] > 0 and s["files"] >= 5, where
+        assert s["wall_seconds"]["median"] > 0 and s["write_seconds"]["median"] > 0
+    local, s3 = data["summary"]["local"], data["summary"]["s3"]
+    assert (local["writes"], local["files"]) == (s3["writes"], s3["files"])  # the same run writes the same files
+    assert data["settings"]["store"] == "moto_server on loopback"
