@@ -257,3 +257,15 @@ def test_cli_unreachable_endpoint_exit_1(s3_env):
         port = s.getsockname()[1]
     line = _bad_run(s3_env.uri, 1, env={"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}"}, secrets=(s3_env.server.secret_key,))
     assert "cannot reach the store" in line
+
+
+def test_api_run_output_uri_then_load_and_evaluate(s3_env):
+    from driver import api
+
+    result = api.run("allen_cahn", set={"N": 12, "max_iter": 2}, backend="serial", output=s3_env.uri, progress=False)
+    assert result.output == s3_env.uri  # a URI stays a URI (no local Path made of it)
+    back = api.load(s3_env.uri)
+    assert back.output == s3_env.uri and back.final_cost == result.final_cost and back.records == result.records
+    np.testing.assert_array_equal(back.policy.feedback, result.policy.feedback)
+    api.evaluate(result, backend="serial", episodes=2, noise=0.01)
+    assert storage.open_dir(s3_env.uri).exists("evaluation.parquet")
