@@ -64,10 +64,12 @@ def display_uri(uri: str) -> str:
     if "://" not in uri:
         return uri
     parts = urlsplit(uri)
-    host = parts.hostname or ""
-    if parts.port:
-        host = f"{host}:{parts.port}"
-    return redact(f"{parts.scheme}://{host}{parts.path}")
+    return redact(f"{parts.scheme}://{_bucket(parts)}{parts.path}")
+
+
+def _bucket(parts) -> str:
+    """The URI's authority without user info: the bucket, case kept (``hostname`` would lower-case it)."""
+    return parts.netloc.rsplit("@", 1)[-1]
 
 
 def _first_line(exc: BaseException) -> str:
@@ -288,7 +290,7 @@ def check_uri(uri: str) -> str:
         raise ConfigError(f"{shown}: unknown storage scheme {parts.scheme!r} (use a path, file://, s3://BUCKET/PREFIX, gs://BUCKET/PREFIX, or {', '.join(KNOWN_SCHEMES[4:])})")
     if parts.username or parts.password:
         raise ConfigError(f"{shown}: credentials in the URI are not accepted; use the store's standard credential chain")
-    if parts.scheme.lower() in ("s3", "s3a", "gs", "gcs") and not parts.hostname:
+    if parts.scheme.lower() in ("s3", "s3a", "gs", "gcs") and not _bucket(parts):
         raise ConfigError(f"{shown}: a store URI needs a bucket, {parts.scheme}://BUCKET/PREFIX")
     return uri
 
@@ -317,11 +319,11 @@ def open_dir(uri, create: bool = False) -> RunStore:
         fs, root = _s3(parts, shown)
         store = RunStore(fs, root, shown, None, object_store=True)
     elif scheme in ("gs", "gcs") and not parts.query:
-        if not parts.hostname:
+        if not _bucket(parts):
             raise ConfigError(f"{shown}: a GCS URI needs a bucket, gs://BUCKET/PREFIX")
         # from_uri would give the GCS client its default retry budget of 15 minutes.
         fs = pafs.GcsFileSystem(retry_time_limit=timedelta(seconds=REQUEST_TIMEOUT_S))
-        store = RunStore(fs, f"{parts.hostname}{parts.path}".rstrip("/"), shown, None, object_store=True)
+        store = RunStore(fs, f"{_bucket(parts)}{parts.path}".rstrip("/"), shown, None, object_store=True)
     else:
         try:
             fs, root = pafs.FileSystem.from_uri(text)
@@ -357,7 +359,7 @@ def _local(path: Path, shown: str, create: bool) -> RunStore:
 
 def _s3(parts, shown: str) -> tuple[pafs.S3FileSystem, str]:
     """An S3FileSystem from the standard environment, with fast failures; pyarrow does not read AWS_ENDPOINT_URL itself."""
-    bucket = parts.hostname
+    bucket = _bucket(parts)
     if not bucket:
         raise ConfigError(f"{shown}: an S3 URI needs a bucket, s3://BUCKET/PREFIX")
     query = dict(parse_qsl(parts.query))

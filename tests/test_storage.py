@@ -247,3 +247,7 @@ def test_store_file_stands_in_for_a_path(tmp_path, s3_env):
     assert str(remote) == f"{s3_env.uri}/state.png"
     with pytest.raises(TypeError, match="object store"):
         os.fspath(remote)
+
+
+def test_bucket_names_keep_their_case():
+    assert storage.display_uri("s3://Legacy-Bucket/Run") == "s3://Legacy-Bucket/Run"
