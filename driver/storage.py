@@ -197,14 +197,10 @@ class RunStore:
         names = (info.base_name for info in infos if info.type == pafs.FileType.File)
         return sorted(n for n in names if not _TMP.match(n))
 
-    def complete(self) -> bool:
-        """A finished run: summary.json is written last, so its presence means every other file is there."""
-        return self.exists(SUMMARY)
-
     # ---- fetching ----
     def copy_to(self, dest_dir, partial: bool = False) -> list[Path]:
         """Copy every file down to the local ``dest_dir``; summary.json last, so the copy is complete when it is there."""
-        if not partial and not self.complete():
+        if not partial and not self.exists(SUMMARY):  # written last: its presence means the run is complete
             raise ConfigError(f"{self.display} has no {SUMMARY} yet (the run is not finished); use --partial to copy what is there")
         names = self.list()
         if not names:
@@ -237,10 +233,6 @@ class StoreFile:
     @property
     def stem(self) -> str:
         return self.name.rsplit(".", 1)[0]
-
-    @property
-    def suffix(self) -> str:
-        return f".{self.name.rsplit('.', 1)[1]}" if "." in self.name else ""
 
     def exists(self) -> bool:
         return self.store.exists(self.name)
