@@ -65,7 +65,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-cpus", type=_positive_int, help="CPUs of the embedded local cluster (default: this machine's)")
     p.add_argument("--workers", type=_positive_int, help="rollout workers (default: the cluster's CPUs)")
     p.add_argument("--max-workers", type=_positive_int, help="upper bound when the pool grows with the cluster")
-    p.add_argument("--output", metavar="DIR", help="results directory (default: runs/<time>-<problem>)")
+    p.add_argument("--output", metavar="DIR|URI", help="results directory or store URI: s3://BUCKET/PREFIX, gs://..., file://... (default: runs/<time>-<problem>)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="solve a problem (locally, or on a cluster with --address)")
     add_run_options(run)
-    run.add_argument("--resume", metavar="DIR", help="continue the run whose checkpoint is in DIR")
+    run.add_argument("--resume", metavar="DIR|URI", help="continue the run whose checkpoint is in DIR (or a store URI)")
 
     submit = sub.add_parser("submit", help="submit a run to a remote cluster through the Ray Jobs API")
     add_run_options(submit)
@@ -106,10 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
     fetch.add_argument("--address", help="dashboard address, to look up a JOB (default: $RAY_API_SERVER_ADDRESS)")
 
     plot = sub.add_parser("plot", help="(re)draw the plots of a results directory")
-    plot.add_argument("dir")
+    plot.add_argument("dir", metavar="DIR|URI")
 
     evaluate = sub.add_parser("evaluate", help="closed-loop evaluation of a saved policy under process noise")
-    evaluate.add_argument("dir")
+    evaluate.add_argument("dir", metavar="DIR|URI")
     evaluate.add_argument("--noise", type=float, default=0.01, help="std of the state noise added each step")
     evaluate.add_argument("--episodes", type=_positive_int, default=32)
     evaluate.add_argument("--workers", type=_positive_int)
