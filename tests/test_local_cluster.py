@@ -218,6 +218,8 @@ def test_submit_burgers_job_end_to_end(head, tmp_path):
     assert logs.returncode == 0 and "converged" in logs.stdout, logs.stdout[-2000:] + logs.stderr
 
 
+@pytest.mark.ray
+@pytest.mark.slow
 def test_submit_to_a_store_then_fetch(head, s3_env, tmp_path):
     """`roilqr submit burgers --output s3://...` on the head, `status` names the URI, `fetch JOB` copies it down:
     the summary.json of a local run with the same seed (wall times and the run info excluded)."""

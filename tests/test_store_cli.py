@@ -153,6 +153,7 @@ def test_run_to_s3_writes_every_artifact_equal_to_a_local_run(s3_env, tmp_path):
     assert not any(n.startswith(".") for n in names)  # no temporaries in the store
 
 
+@pytest.mark.slow
 def test_resume_from_the_store_after_killing_the_driver(s3_env, tmp_path):
     """SIGKILL the driver mid-run writing to S3, resume from the store: the final cost of an uninterrupted run."""
     args = ["allen_cahn", "--set", "N=48", "--set", "tol=0", "--set", "max_iter=12", "--backend", "serial", "--quiet"]
