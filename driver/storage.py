@@ -42,8 +42,10 @@ import pyarrow.fs as pafs
 from roilqr_dist.errors import ConfigError, RoilqrError
 
 SUMMARY = "summary.json"
-# Short and single-attempt: a wrong endpoint must fail in seconds, not after minutes of SDK retries.
-CONNECT_TIMEOUT_S, REQUEST_TIMEOUT_S, MAX_ATTEMPTS = 3.0, 20.0, 2
+# (connect timeout s, seconds without a byte before a request fails, attempts).  The check before a run is
+# short and single-attempt, so a wrong endpoint fails in seconds, not after minutes of SDK retries; the
+# writes of a running job retry a little, so a transient hiccup does not cost it its results.
+PROBE_LIMITS, WORK_LIMITS = (2.0, 3.0, 1), (3.0, 10.0, 3)
 # Query options accepted in an s3:// URI (anything else, credentials above all, is refused).
 S3_QUERY = ("region", "endpoint_override", "scheme")
 _SECRET_ENV = ("AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_ACCESS_KEY_ID", "GOOGLE_APPLICATION_CREDENTIALS")
@@ -307,14 +309,15 @@ def open_dir(uri, create: bool = False) -> RunStore:
         raise ConfigError(f"{shown}: credentials in the URI are not accepted; use the store's standard credential chain (e.g. AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY)")
     if scheme == "file":
         return _local(Path(parts.path), shown, create)
+    probe = None
     if scheme in ("s3", "s3a"):
-        fs, root = _s3(parts, shown)
+        fs, probe, root = _s3(parts, shown)
         store = RunStore(fs, root, shown, None, object_store=True)
     elif scheme in ("gs", "gcs") and not parts.query:
         if not _bucket(parts):
             raise ConfigError(f"{shown}: a GCS URI needs a bucket, gs://BUCKET/PREFIX")
         # from_uri would give the GCS client its default retry budget of 15 minutes.
-        fs = pafs.GcsFileSystem(retry_time_limit=timedelta(seconds=REQUEST_TIMEOUT_S))
+        fs = pafs.GcsFileSystem(retry_time_limit=timedelta(seconds=WORK_LIMITS[1]))
         store = RunStore(fs, f"{_bucket(parts)}{parts.path}".rstrip("/"), shown, None, object_store=True)
     else:
         try:
@@ -326,7 +329,7 @@ def open_dir(uri, create: bool = False) -> RunStore:
         if isinstance(fs, pafs.LocalFileSystem):
             return _local(Path(root), shown, create)
         store = RunStore(fs, root.rstrip("/"), shown, None, object_store=type(fs).__name__ in ("S3FileSystem", "GcsFileSystem"))
-    _check_remote(store, create)
+    _check_remote(store, create, probe)
     return store
 
 
@@ -349,8 +352,8 @@ def _local(path: Path, shown: str, create: bool) -> RunStore:
     return RunStore(pafs.LocalFileSystem(), str(path.absolute()), shown, path, object_store=False)
 
 
-def _s3(parts, shown: str) -> tuple[pafs.S3FileSystem, str]:
-    """An S3FileSystem from the standard environment, with fast failures; pyarrow does not read AWS_ENDPOINT_URL itself."""
+def _s3(parts, shown: str) -> tuple[pafs.S3FileSystem, pafs.S3FileSystem, str]:
+    """S3FileSystems (for the work, for the check) from the standard environment; pyarrow does not read AWS_ENDPOINT_URL itself."""
     bucket = _bucket(parts)
     if not bucket:
         raise ConfigError(f"{shown}: an S3 URI needs a bucket, s3://BUCKET/PREFIX")
@@ -359,12 +362,9 @@ def _s3(parts, shown: str) -> tuple[pafs.S3FileSystem, str]:
     if unknown:
         raise ConfigError(f"{shown}: unsupported URI option(s) {', '.join(unknown)} (allowed: {', '.join(S3_QUERY)}; credentials come from the environment)")
     kwargs: dict = {
-        "connect_timeout": CONNECT_TIMEOUT_S,
         # One PutObject per file instead of a three-request multipart upload (the bucket is checked up front,
         # so nothing is lost by the open reporting failures only at close).
         "allow_delayed_open": True,
-        "request_timeout": REQUEST_TIMEOUT_S,
-        "retry_strategy": pafs.AwsStandardS3RetryStrategy(max_attempts=MAX_ATTEMPTS),
     }
     endpoint = query.get("endpoint_override") or os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
     if endpoint:
@@ -384,11 +384,16 @@ def _s3(parts, shown: str) -> tuple[pafs.S3FileSystem, str]:
         except OSError as exc:
             raise _remote_error(shown, exc) from None
     kwargs["region"] = region
+
+    def make(limits: tuple[float, float, int]) -> pafs.S3FileSystem:
+        connect, request, attempts = limits
+        retry = pafs.AwsStandardS3RetryStrategy(max_attempts=attempts)
+        return pafs.S3FileSystem(connect_timeout=connect, request_timeout=request, retry_strategy=retry, **kwargs)
+
     try:
-        fs = pafs.S3FileSystem(**kwargs)
+        return make(WORK_LIMITS), make(PROBE_LIMITS), f"{bucket}{parts.path}".rstrip("/")
     except (OSError, ValueError) as exc:
         raise RoilqrError(f"cannot open {shown}: {_first_line(exc)}") from None
-    return fs, f"{bucket}{parts.path}".rstrip("/")
 
 
 def _remote_error(shown: str, exc: OSError) -> RoilqrError:
@@ -400,12 +405,13 @@ def _remote_error(shown: str, exc: OSError) -> RoilqrError:
     return RoilqrError(f"{shown}: {text}")
 
 
-def _check_remote(store: RunStore, create: bool) -> None:
+def _check_remote(store: RunStore, create: bool, probe: pafs.FileSystem | None = None) -> None:
     """Fail now, in one line, if the bucket is missing, the credentials are refused or the endpoint is down."""
     bucket = store.root.split("/", 1)[0]
+    fs = probe or store.fs
     try:
-        bucket_info = store.fs.get_file_info(bucket) if store.object_store else None
-        info = store.fs.get_file_info(store.root) if store.root else None
+        bucket_info = fs.get_file_info(bucket) if store.object_store else None
+        info = fs.get_file_info(store.root) if store.root else None
     except OSError as exc:
         raise _remote_error(store.display, exc) from None
     if bucket_info is not None and bucket_info.type == pafs.FileType.NotFound:

@@ -251,3 +251,35 @@ def test_store_file_stands_in_for_a_path(tmp_path, s3_env):
 
 def test_bucket_names_keep_their_case():
     assert storage.display_uri("s3://Legacy-Bucket/Run") == "s3://Legacy-Bucket/Run"
+
+
+def test_an_endpoint_that_never_answers_fails_in_seconds(s3_env, monkeypatch):
+    """A server that accepts connections and sends nothing: the check's 3 s without a byte, one attempt."""
+    import socket
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(8)
+    held: list[socket.socket] = []
+    stop = threading.Event()
+
+    def accept() -> None:
+        server.settimeout(0.2)
+        while not stop.is_set():
+            try:
+                held.append(server.accept()[0])  # never answered
+            except OSError:
+                continue
+
+    thread = threading.Thread(target=accept)
+    thread.start()
+    try:
+        monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{server.getsockname()[1]}")
+        message = _fails(s3_env.uri, RoilqrError, secrets=(s3_env.server.secret_key,))
+        assert "cannot reach the store" in message
+    finally:
+        stop.set()
+        thread.join()
+        for conn in held:
+            conn.close()
+        server.close()
