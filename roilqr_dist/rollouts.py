@@ -136,7 +136,13 @@ def forward(problem: Problem, controls: np.ndarray) -> np.ndarray:
 
 
 def perturbation_rollouts(problem: Problem, nominal: Nominal, spec: PerturbSpec, time_steps: Sequence[int]) -> pa.RecordBatch:
-    """One-step antithetic rollouts at each t in ``time_steps``, returned as reduced snapshots."""
+    """One-step antithetic rollouts at each t in ``time_steps``, returned as reduced snapshots.
+
+    These are the one place controls are not clamped to actuator limits:
+    ubar_t +/- d_u (d_u ~ N(0, sigma^2)) steps outside the box by a few sigma
+    when ubar_t sits on a limit, because the central difference needs both
+    sides.  A model used with limits must accept such controls.
+    """
     p, n_u, n = nominal.p, problem.n_u, spec.n_pairs
     per_group = max(1, MAX_BATCH_ENTRIES // (2 * n * problem.n_x))
     t_col, pair_col, da_col, du_col, dy_col = [], [], [], [], []

@@ -15,7 +15,7 @@ from roilqr_dist.rollouts import Nominal, PerturbSpec
 class Linear(Problem):
     name = "linear_nan"
 
-    def __init__(self, u_max=np.inf, seed=0):
+    def __init__(self, blow_up_above=np.inf, seed=0):  # not `u_max`: that name declares actuator limits
         rng = np.random.default_rng(seed)
         self.n_x, self.n_u, self.horizon = 4, 2, 6
         self.a = np.eye(4) + 0.1 * rng.standard_normal((4, 4))
@@ -23,11 +23,11 @@ class Linear(Problem):
         self.x0 = rng.standard_normal(4)
         self.goal = rng.standard_normal(4)
         self.cost = QuadraticCost(1.0, 10.0, 0.1, 1.0)
-        self.u_max = u_max
+        self.blow_up_above = blow_up_above
 
     def step(self, states, controls):
         out = states @ self.a.T + controls @ self.b.T
-        big = np.any(np.abs(controls) > self.u_max, axis=1)
+        big = np.any(np.abs(controls) > self.blow_up_above, axis=1)
         out[big] = np.nan  # the simulator "blows up" for large controls
         return out
 
@@ -49,11 +49,11 @@ def test_nan_candidates_cost_inf_and_are_never_chosen():
     opt = solve(free, SolverConfig(basis="identity", init="zeros"), SerialBackend(free))
     u_opt = np.max(np.abs(opt.controls))
     # NaN above 1.5 max|u*|: from u = 0 the steps 4 and 2 overshoot, step 1 does not
-    prob = Linear(u_max=1.5 * u_opt)
+    prob = Linear(blow_up_above=1.5 * u_opt)
     backend = RecordingBackend(prob)
     res = solve(prob, SolverConfig(basis="identity", init="zeros"), backend)
     steps, costs, controls = backend.calls[0]
-    blown = np.any(np.abs(controls) > prob.u_max, axis=(1, 2))
+    blown = np.any(np.abs(controls) > prob.blow_up_above, axis=(1, 2))
     assert blown[steps == 4.0].all() and blown[steps == 2.0].all()
     assert np.all(np.isinf(costs[blown])) and np.all(costs[blown] > 0)
     assert np.all(np.isfinite(costs[~blown]))
@@ -62,12 +62,12 @@ def test_nan_candidates_cost_inf_and_are_never_chosen():
     assert res.final_cost == pytest.approx(opt.final_cost, rel=1e-8)
     costs_seen = [res.initial_cost] + [r.cost for r in res.records]
     assert all(b <= a for a, b in zip(costs_seen, costs_seen[1:]))
-    assert np.all(np.abs(res.controls) <= prob.u_max)
+    assert np.all(np.abs(res.controls) <= prob.blow_up_above)
 
 
 def test_all_candidates_nan_stops_without_exception():
     """Every step blows up: the iteration records step 0, keeps the nominal and stops."""
-    prob = Linear(u_max=1e-3)
+    prob = Linear(blow_up_above=1e-3)
     backend = RecordingBackend(prob)
     res = solve(prob, SolverConfig(basis="identity", init="zeros", sigma=1e-5), backend)
     assert len(backend.calls) >= 1
