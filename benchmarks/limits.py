@@ -16,6 +16,7 @@ PYTHONPATH: it uses no API that limits added).
 
     python benchmarks/limits.py              # the three cases, both guesses
     python benchmarks/limits.py --quick      # burgers only -> benchmarks/results/quick/
+    python benchmarks/limits.py --smoke      # burgers T = 5, 3 iterations: that the script runs
     PYTHONPATH=/path/to/other/checkout python benchmarks/limits.py --hex
 """
 
@@ -57,7 +58,7 @@ def roilqr(problem_name: str, overrides: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def lbfgs_bounded(problem_name: str, overrides: dict[str, Any]) -> dict[str, Any]:
+def lbfgs_bounded(problem_name: str, overrides: dict[str, Any], max_iter: int = 2000) -> dict[str, Any]:
     from roilqr_dist.lbfgs import lbfgs_reference
     from roilqr_dist.solver import initial_controls, run_limits
 
@@ -65,7 +66,7 @@ def lbfgs_bounded(problem_name: str, overrides: dict[str, Any]) -> dict[str, Any
     problem = run.build_problem()
     limits = run_limits(problem, run.solver)
     started = time.perf_counter()
-    ref = lbfgs_reference(problem, initial_controls(problem, run.solver), limits=limits)
+    ref = lbfgs_reference(problem, initial_controls(problem, run.solver), max_iter=max_iter, limits=limits)
     return {
         "cost": ref.cost,
         "iterations": ref.iterations,
@@ -87,8 +88,9 @@ def best_of(fns: dict[str, Any], repeats: int) -> dict[str, dict[str, Any]]:
     return best
 
 
-def run_case(key: str, init: str, repeats: int) -> dict[str, Any]:
+def run_case(key: str, init: str, repeats: int, extra: dict[str, Any] | None = None, lbfgs_max_iter: int = 2000) -> dict[str, Any]:
     name, bounded, unbounded = CASES[key]
+    bounded, unbounded = {**bounded, **(extra or {})}, {**unbounded, **(extra or {})}
     timed = best_of(
         {
             "bounded": lambda: roilqr(name, dict(bounded, init=init)),
@@ -96,7 +98,7 @@ def run_case(key: str, init: str, repeats: int) -> dict[str, Any]:
         },
         repeats,
     )
-    ref = lbfgs_bounded(name, dict(bounded, init=init))
+    ref = lbfgs_bounded(name, dict(bounded, init=init), lbfgs_max_iter)
     b, u = timed["bounded"], timed["unbounded"]
     row = {"case": key, "problem": name, "limits": bounded, "init": init, "roilqr": b, "unbounded": u, "lbfgs": ref}
     row["gap"] = (b["cost"] - ref["cost"]) / ref["cost"]
@@ -142,10 +144,10 @@ def markdown(data: dict[str, Any]) -> str:
         [
             "# Actuator limits: box-constrained RO-ILQR vs L-BFGS-B with the same bounds",
             c.machine_line(data["machine"]),
-            "Serial backend, seed 0, RO-ILQR defaults; L-BFGS-B: `lbfgs_reference(limits=...)` (finite-difference gradients, gtol 1e-10) "
-            "from the same projected initial guess. gap = (RO-ILQR - L-BFGS-B) / L-BFGS-B. RO-ILQR times are the best of "
-            f"{data['settings']['repeats']} interleaved runs, bounded and unbounded side by side in one process. "
             (
+                "Serial backend, seed 0, RO-ILQR defaults; L-BFGS-B: `lbfgs_reference(limits=...)` (finite-difference gradients, gtol 1e-10) "
+                "from the same projected initial guess. gap = (RO-ILQR - L-BFGS-B) / L-BFGS-B. RO-ILQR times are the best of "
+                f"{data['settings']['repeats']} interleaved runs, bounded and unbounded side by side in one process. "
                 "heat_plate's unbounded run lifts the model's own u_min = 0 with u_min = -inf. "
                 "The backward-pass column is the solver's own phase timer (it holds the box QPs)."
             ),
@@ -173,27 +175,33 @@ def print_hex(keys) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="burgers only; results go to benchmarks/results/quick/")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true", help="burgers only; results go to benchmarks/results/quick/")
+    mode.add_argument("--smoke", action="store_true", help="burgers at T = 5 with 3 iterations, 1 repeat (checks that the script runs)")
     parser.add_argument("--hex", action="store_true", help="only print the unbounded final costs as float.hex")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--cases", nargs="+", choices=list(CASES), default=None)
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
-    keys = args.cases or (QUICK if args.quick else tuple(CASES))
+    keys = args.cases or (QUICK if args.quick or args.smoke else tuple(CASES))
+    extra, lbfgs_max_iter = ({"T": 5, "max_iter": 3}, 5) if args.smoke else ({}, 2000)
+    if args.smoke:
+        args.repeats = 1
     if args.hex:
         print_hex(keys)
         return 0
-    if args.quick and args.out == c.DEFAULT_OUT:
+    if (args.quick or args.smoke) and args.out == c.DEFAULT_OUT:
         args.out = c.DEFAULT_OUT / "quick"
     data: dict[str, Any] = {
         "benchmark": "limits",
         "machine": c.machine(),
-        "settings": {"mode": "quick" if args.quick else "full", "repeats": args.repeats, "cases": {k: CASES[k] for k in keys}},
-        "results": [run_case(key, init, args.repeats) for key in keys for init in INITS],
+        "settings": {"mode": "smoke" if args.smoke else "quick" if args.quick else "full", "repeats": args.repeats, "cases": {k: CASES[k] for k in keys}},
+        "results": [run_case(key, init, args.repeats, extra, lbfgs_max_iter) for key in keys for init in INITS],
     }
     paths = c.write_results(args.out, "limits", data, markdown(data))
     print(f"wrote {paths[0]} and {paths[1]}")
-    ok = all(abs(r["gap"]) <= 1e-3 and r["roilqr"]["inside"] and r["lbfgs"]["inside"] for r in data["results"])
+    inside = all(r["roilqr"]["inside"] and r["lbfgs"]["inside"] for r in data["results"])
+    ok = inside and (args.smoke or all(abs(r["gap"]) <= 1e-3 for r in data["results"]))
     return 0 if ok else 1
 
 

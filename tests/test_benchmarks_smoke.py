@@ -125,3 +125,11 @@ def test_kernels_bit_identical_to_original_across_blocks(name, overrides, rows):
     assert np.array_equal(got, want)
     for i in (0, rows // 2, rows - 1):  # first block, a middle one, the partial last one
         assert np.array_equal(problem.step(states[i : i + 1], controls[i : i + 1])[0], got[i])
+
+
+def test_limits_smoke(tmp_path):
+    data = run_script("limits.py", tmp_path)
+    assert [r["init"] for r in data["results"]] == ["random", "zeros"]
+    for r in data["results"]:
+        assert r["roilqr"]["inside"] and r["lbfgs"]["inside"]  # every control within the limits
+        assert r["roilqr"]["clamped"] <= r["roilqr"]["controls"]
