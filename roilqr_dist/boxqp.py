@@ -31,6 +31,7 @@ SMALL_IMPROVEMENT = "relative improvement below tolerance"
 NO_DESCENT = "search direction is not a descent direction"
 STEP_TOO_SMALL = "line search step below the minimum"
 MAX_ITERATIONS = "maximum number of iterations"
+INSIDE = "the unconstrained minimiser lies in the box"
 
 
 @dataclass(frozen=True)
@@ -91,10 +92,19 @@ def box_qp(
 
     ``x0`` is the warm start (projected into the box; default: the midpoint of
     finite bounds, 0 where a side is unbounded).  Bounds may be -inf / inf.
+    When H is positive definite and its Newton point -H^{-1} g lies in the box,
+    that point is the answer (every control free) and no iteration runs: the
+    common case at time steps where no limit is active.
     """
     n = g.shape[0]
     lower = np.broadcast_to(np.asarray(lower, dtype=float), (n,))
     upper = np.broadcast_to(np.asarray(upper, dtype=float), (n,))
+    all_free = np.ones(n, dtype=bool)
+    full = cholesky_free(h, all_free)
+    if full is not None:
+        newton = -chol_solve(full, g)
+        if np.all((newton >= lower) & (newton <= upper)):
+            return BoxQPResult(newton, all_free, full, 0, INSIDE)
     if x0 is None:
         x0 = np.zeros(n)
         both = np.isfinite(lower) & np.isfinite(upper)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.optimize import lsq_linear
 
-from roilqr_dist.boxqp import ALL_CLAMPED, NOT_POSITIVE_DEFINITE, box_qp
+from roilqr_dist.boxqp import ALL_CLAMPED, INSIDE, NOT_POSITIVE_DEFINITE, box_qp
 
 
 def spd(rng, n, cond=50.0):
@@ -81,7 +81,13 @@ def test_unbounded_box_gives_the_newton_step():
     h, g = spd(rng, 5), rng.standard_normal(5)
     res = box_qp(h, g, np.full(5, -np.inf), np.full(5, np.inf), rng.standard_normal(5))
     np.testing.assert_allclose(res.x, -np.linalg.solve(h, g), rtol=1e-12, atol=1e-12)
-    assert res.free.all()
+    assert res.free.all() and res.status == INSIDE
+    # finite but inactive bounds: the same point, and the same bits whatever the warm start
+    newton = res.x
+    lo, hi = newton - 1.0, newton + 1.0
+    for x0 in (None, lo, hi):
+        inner = box_qp(h, g, lo, hi, x0)
+        assert inner.status == INSIDE and np.array_equal(inner.x, newton)
 
 
 def test_all_clamped_and_indefinite():

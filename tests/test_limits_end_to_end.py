@@ -19,6 +19,7 @@ import pytest
 from driver import api, checkpoint
 from driver import formats as f
 from driver.cli import main
+from driver.evaluate import evaluate_policy
 from roilqr_dist import SerialBackend, resolve, solve
 from roilqr_dist.lbfgs import lbfgs_reference
 from roilqr_dist.solver import initial_controls, run_limits
@@ -28,13 +29,6 @@ BOUNDED = {
     "allen_cahn": {"N": 20, "u_min": -4, "u_max": 4},
 }
 REL = 1e-3
-
-
-def solve_serial(name, **overrides):
-    run = resolve(name, {**BOUNDED[name], **overrides})
-    problem = run.build_problem()
-    with SerialBackend(problem) as backend:
-        return run, problem, solve(problem, run.solver, backend)
 
 
 @pytest.fixture(scope="module")
@@ -55,14 +49,19 @@ def bounded_optimum():
 @pytest.mark.slow
 @pytest.mark.parametrize("init", ["random", "zeros"])
 @pytest.mark.parametrize("name", list(BOUNDED))
-def test_bounded_roilqr_reaches_the_bounded_lbfgs_optimum(bounded_optimum, name, init):
-    run, problem, res = solve_serial(name, init=init)
-    limits = run_limits(problem, run.solver)
+def test_bounded_roilqr_reaches_the_bounded_lbfgs_optimum(bounded_optimum, name, init, tmp_path):
+    out = tmp_path / "run"
+    ran = api.run(name, set={**BOUNDED[name], "init": init}, backend="serial", output=out, progress=False)
+    res = ran.result
+    limits = res.limits
     costs = [res.initial_cost] + [r.cost for r in res.records]
     assert all(b <= a for a, b in itertools.pairwise(costs))
     gap = (res.final_cost - bounded_optimum[name]) / bounded_optimum[name]
     assert -REL <= gap <= REL, f"{name}/{init}: RO-ILQR {res.final_cost!r} vs bounded L-BFGS-B {bounded_optimum[name]!r} (gap {gap:.3e})"
     assert limits.contains(res.controls) and res.records[-1].clamped == limits.at_limit(res.controls) > 0
+    files, _ = saved_controls(out)
+    for file, u in files.items():  # every control in every saved file, exactly within the limits
+        assert limits.contains(u), file
     # and the limits matter: unbounded, the same problem ends below the bounded optimum
     free = resolve(name, {k: v for k, v in BOUNDED[name].items() if k not in ("u_min", "u_max")} | {"init": init})
     free_problem = free.build_problem()
@@ -111,6 +110,7 @@ def test_every_saved_and_replayed_control_is_inside_the_limits(tmp_path, capsys)
         assert np.all((replay.controls >= lower) & (replay.controls <= upper))
     noiseless = policy.rollout(problem, 0.0, 1, loop="closed")
     np.testing.assert_array_equal(noiseless.controls[0], files["policy.npz u_bar"])  # the nominal, exactly
+    assert (out / "controls.png").stat().st_size > 0  # drawn with the limits
     # `roilqr evaluate` on it works (serial)
     assert main(["evaluate", str(out), "--episodes", "4", "--noise", "0.02", "--backend", "serial"]) == 0
 
@@ -161,6 +161,13 @@ def test_ray_pool_with_limits_is_bit_identical_to_serial(workers):
     assert [r.clamped for r in result.records] == [r.clamped for r in reference.records]
     assert np.array_equal(result.controls, reference.controls) and np.array_equal(result.gains.feedback, reference.gains.feedback)
     assert reference.records[-1].clamped > 0
+    # the saved law evaluated on Ray tasks: same costs as in this process, every control clamped
+    from driver.artifacts import policy_from_result
+
+    policy, _ = policy_from_result(run, problem, result)
+    on_ray = evaluate_policy(run, policy, result.final_cost, noise=0.05, episodes=4, backend="ray", workers=workers)
+    here = evaluate_policy(run, policy, result.final_cost, noise=0.05, episodes=4, backend="serial")
+    assert np.array_equal(on_ray.closed_loop, here.closed_loop) and np.array_equal(on_ray.open_loop, here.open_loop)
 
 
 @pytest.mark.parametrize(
