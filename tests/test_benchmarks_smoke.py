@@ -136,3 +136,11 @@ def test_store_overhead_smoke(tmp_path):
     local, s3 = data["summary"]["local"], data["summary"]["s3"]
     assert (local["writes"], local["files"]) == (s3["writes"], s3["files"])  # the same run writes the same files
     assert data["settings"]["store"] == "moto_server on loopback"
+
+
+def test_limits_smoke(tmp_path):
+    data = run_script("limits.py", tmp_path)
+    assert [r["init"] for r in data["results"]] == ["random", "zeros"]
+    for r in data["results"]:
+        assert r["roilqr"]["inside"] and r["lbfgs"]["inside"]  # every control within the limits
+        assert r["roilqr"]["clamped"] <= r["roilqr"]["controls"]
