@@ -151,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         "write_ms_per_file_local": 1e3 * summary["local"]["write_seconds"]["median"] / max(summary["local"]["writes"], 1),
     }
     store_kind = "moto_server on loopback" if server is not None else storage.display_uri(base)
-    data = {"settings": {"problem": "allen_cahn", "sets": sets, "repeats": args.repeats, "store": store_kind, "backend": "serial"}, "machine": info, "runs": rows, "summary": summary, "overhead": overhead}
+    settings = {"problem": "allen_cahn", "sets": sets, "repeats": args.repeats, "store": store_kind, "backend": "serial"}
+    data = {"settings": settings, "machine": info, "runs": rows, "summary": summary, "overhead": overhead}
     s, o = summary, overhead
     md = "\n".join(
         [
@@ -162,7 +163,10 @@ def main(argv: list[str] | None = None) -> int:
             c.table(
                 ["output", "run wall (median)", "run wall (best)", "time in writes (median)", "writes", "MB written", "files"],
                 [
-                    [w, c.fmt_seconds(s[w]["wall_seconds"]["median"]), c.fmt_seconds(s[w]["wall_seconds"]["best"]), c.fmt_seconds(s[w]["write_seconds"]["median"]), s[w]["writes"], f"{s[w]['bytes'] / 1e6:.2f}", s[w]["files"]]
+                    [
+                        w, c.fmt_seconds(s[w]["wall_seconds"]["median"]), c.fmt_seconds(s[w]["wall_seconds"]["best"]),
+                        c.fmt_seconds(s[w]["write_seconds"]["median"]), s[w]["writes"], f"{s[w]['bytes'] / 1e6:.2f}", s[w]["files"],
+                    ]
                     for w in ("local", "s3")
                 ],
             ),

@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "benchmarks"
 sys.path.insert(0, str(BENCH))
 
-from reference_kernels import REFERENCE
+from reference_kernels import REFERENCE  # noqa: E402 - from benchmarks/, on the path just above
 
 
 def run_script(name: str, out: Path, *extra: str, env: dict | None = None, timeout: float = 120) -> dict:
