@@ -4,8 +4,8 @@ Each episode runs the full-order simulator from x0 with N(0, sigma^2) noise
 added to every state entry after every step.  The closed loop applies
 u_bar_t + K_t Phi^T (x_t - x_bar_t); the open loop applies u_bar_t; both see the
 same draws (keyed by (seed, episode), see roilqr_dist.policy), so the numbers
-are the same for any number of workers.  Episodes run in chunks as Ray tasks
-(one per worker) or in this process with ``--backend serial``.
+are the same for any number of workers.  Episodes run as work units on the rollout
+pool (workers.pool) or in this process with ``--backend serial``.
 
 Writes DIR/evaluation.parquet (``roilqr-evaluation/1``: episode,
 cost_closed_loop, cost_open_loop) and DIR/evaluation.png, and prints mean +/- std
@@ -24,8 +24,8 @@ import numpy as np
 import pyarrow as pa
 
 from roilqr_dist.config import RunConfig, from_dict
-from roilqr_dist.errors import ConfigError, RoilqrError, first_line
-from roilqr_dist.policy import FeedbackPolicy, evaluate_chunk, evaluate_episodes
+from roilqr_dist.errors import ConfigError
+from roilqr_dist.policy import FeedbackPolicy, evaluate_episodes
 
 from . import formats as f
 
@@ -41,11 +41,6 @@ def load_run(directory: Path) -> tuple[RunConfig, dict[str, Any], FeedbackPolicy
     return from_dict(summary["config"]), summary, f.read_policy(directory / f.POLICY_FILE)
 
 
-def _chunks(episodes: int, parts: int) -> list[list[int]]:
-    parts = max(1, min(parts, episodes))
-    return [chunk.tolist() for chunk in np.array_split(np.arange(episodes), parts)]
-
-
 def run_serial(problem, policy: FeedbackPolicy, noise: float, seed: int, episodes: int) -> tuple[np.ndarray, np.ndarray]:
     return evaluate_episodes(problem, policy, noise, seed, range(episodes))
 
@@ -53,35 +48,16 @@ def run_serial(problem, policy: FeedbackPolicy, noise: float, seed: int, episode
 def run_ray(
     run_config: RunConfig, policy: FeedbackPolicy, noise: float, seed: int, episodes: int, address: str | None, num_cpus: int | None, workers: int | None
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Episodes in chunks, one Ray task per worker, each rebuilding the problem from the run-config dict."""
-    import ray
-    from ray.exceptions import RayError, RayTaskError
-
+    """Episodes as work units on the rollout pool (same faults-as-data, hand-out and sizing as a solve)."""
     from workers.cluster import connect
+    from workers.pool import WorkerPool
 
     shutdown = connect(address, num_cpus)
     try:
-        workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-        task = ray.remote(num_cpus=1, max_retries=2)(evaluate_chunk)
-        arrays = ray.put(policy.to_arrays())
-        config = run_config.to_dict()
-        chunks = _chunks(episodes, workers)
-        refs = [task.remote(config, arrays, noise, seed, chunk) for chunk in chunks]
-        try:
-            results = ray.get(refs)
-        except RayTaskError as exc:
-            cause = getattr(exc, "cause", None)
-            if isinstance(cause, RoilqrError):
-                raise type(cause)(str(cause)) from None
-            raise RoilqrError(f"an evaluation task failed: {type(cause or exc).__name__}: {first_line(cause or exc)}") from None
-        except RayError as exc:
-            raise RoilqrError(f"evaluation on Ray failed: {first_line(exc)}") from None
+        with WorkerPool(run_config.to_dict(), num_workers=workers) as pool:
+            return pool.evaluate(policy.to_arrays(), noise, seed, episodes)
     finally:
         shutdown()
-    closed = np.concatenate([r[0] for r in results])
-    opened = np.concatenate([r[1] for r in results])
-    return closed, opened, len(chunks)
-
 
 
 def evaluation_table(problem_name: str, closed: np.ndarray, opened: np.ndarray, noise: float, seed: int, nominal_cost: float, feedback: bool) -> pa.Table:

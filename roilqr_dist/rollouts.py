@@ -96,9 +96,16 @@ def stream(seed: int, *key: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=key)))
 
 
-def draw_perturbations(spec: PerturbSpec, t: int, p: int, n_u: int) -> tuple[np.ndarray, np.ndarray]:
+def draw_perturbations(spec: PerturbSpec, t: int, p: int, n_u: int, pairs: range | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(d_alpha [n, p], d_u [n, n_u]) of step t; ``pairs`` takes a slice of the step's draws.
+
+    The whole step's block is drawn and sliced, so pair j gets the same numbers
+    whichever block it travels in.
+    """
     rng = stream(spec.seed, PERTURB_STREAM, spec.iteration, t)
     draws = rng.standard_normal((spec.n_pairs, p + n_u)) * spec.sigma
+    if pairs is not None:
+        draws = draws[pairs.start : pairs.stop]
     return draws[:, :p], draws[:, p:]
 
 
@@ -133,36 +140,52 @@ def forward(problem: Problem, controls: np.ndarray) -> np.ndarray:
     return states
 
 
-def perturbation_rollouts(problem: Problem, nominal: Nominal, spec: PerturbSpec, time_steps: Sequence[int]) -> pa.RecordBatch:
-    """One-step antithetic rollouts at each t in ``time_steps``, returned as reduced snapshots."""
-    p, n_u, n = nominal.p, problem.n_u, spec.n_pairs
-    per_group = max(1, MAX_BATCH_ENTRIES // (2 * n * problem.n_x))
+Block = tuple[int, int, int]  # (t, first pair, end pair): a slice of the antithetic pairs of step t
+
+
+def _blocks(time_steps: Sequence[int | Block], n_pairs: int) -> list[Block]:
+    return [(int(s), 0, n_pairs) if np.ndim(s) == 0 else (int(s[0]), int(s[1]), int(s[2])) for s in time_steps]
+
+
+def perturbation_rollouts(problem: Problem, nominal: Nominal, spec: PerturbSpec, time_steps: Sequence[int | Block]) -> pa.RecordBatch:
+    """One-step antithetic rollouts, returned as reduced snapshots.
+
+    ``time_steps`` lists time steps t (all pairs of t) or blocks (t, first, end) (pairs
+    first..end-1 of t), so a phase can be cut below a time step.  The projection
+    is done row by row, so a row's snapshot is the same in any block.
+    """
+    p, n_u = nominal.p, problem.n_u
+    per_call = max(1, MAX_BATCH_ENTRIES // (2 * problem.n_x))  # pairs per simulator call
     t_col, pair_col, da_col, du_col, dy_col = [], [], [], [], []
-    time_steps = list(time_steps)
-    for start in range(0, len(time_steps), per_group):
-        group = time_steps[start : start + per_group]
-        x_in = np.empty((len(group), 2, n, problem.n_x))
-        u_in = np.empty((len(group), 2, n, n_u))
-        draws = []
-        for g, t in enumerate(group):
-            d_alpha, d_u = draw_perturbations(spec, t, p, n_u)
+    blocks = _blocks(time_steps, spec.n_pairs)
+    start = 0
+    while start < len(blocks):
+        group, rows = [], 0
+        while start < len(blocks) and (not group or rows + blocks[start][2] - blocks[start][1] <= per_call):
+            group.append(blocks[start])
+            rows += blocks[start][2] - blocks[start][1]
+            start += 1
+        x_in = np.empty((2, rows, problem.n_x))
+        u_in = np.empty((2, rows, n_u))
+        row = 0
+        for t, first, end in group:
+            d_alpha, d_u = draw_perturbations(spec, t, p, n_u, range(first, end))
             dx = nominal.lift(d_alpha)
-            np.add(nominal.states[t], dx, out=x_in[g, 0])
-            np.subtract(nominal.states[t], dx, out=x_in[g, 1])
-            np.add(nominal.controls[t], d_u, out=u_in[g, 0])
-            np.subtract(nominal.controls[t], d_u, out=u_in[g, 1])
-            draws.append((d_alpha, d_u))
-        rows = len(group) * 2 * n
-        what = f"perturbation rollouts at t = {group[0]}..{group[-1]}"
-        out = _step(problem, x_in.reshape(rows, -1), u_in.reshape(rows, n_u), what)
-        out = _checked(problem, out, what, rows).reshape(len(group), 2, n, problem.n_x)
-        for g, t in enumerate(group):
-            diff = (out[g, 0] - out[g, 1]) * 0.5
-            t_col.append(np.full(n, t, dtype=np.int32))
-            pair_col.append(np.arange(n, dtype=np.int32))
-            da_col.append(draws[g][0])
-            du_col.append(draws[g][1])
-            dy_col.append(nominal.project(diff))
+            sl = slice(row, row + end - first)
+            np.add(nominal.states[t], dx, out=x_in[0, sl])
+            np.subtract(nominal.states[t], dx, out=x_in[1, sl])
+            np.add(nominal.controls[t], d_u, out=u_in[0, sl])
+            np.subtract(nominal.controls[t], d_u, out=u_in[1, sl])
+            t_col.append(np.full(end - first, t, dtype=np.int32))
+            pair_col.append(np.arange(first, end, dtype=np.int32))
+            da_col.append(d_alpha)
+            du_col.append(d_u)
+            row += end - first
+        what = f"perturbation rollouts at t = {group[0][0]}..{group[-1][0]}"
+        out = _step(problem, x_in.reshape(2 * rows, -1), u_in.reshape(2 * rows, n_u), what)
+        out = _checked(problem, out, what, 2 * rows).reshape(2, rows, problem.n_x)
+        diff = (out[0] - out[1]) * 0.5
+        dy_col.append(np.concatenate([nominal.project(diff[i : i + 1]) for i in range(rows)]) if rows else np.empty((0, p)))
     return snapshots_to_arrow(p, n_u, t_col, pair_col, da_col, du_col, dy_col)
 
 

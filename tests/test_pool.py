@@ -47,20 +47,19 @@ def assert_same_run(result, reference):
     assert result.final_cost == reference.final_cost
 
 
-def kill_during_perturb(pool, times=1, wid=None):
-    """SIGKILL a worker process right after a perturb phase was dispatched, ``times`` times."""
-    killed = []
+class KillDuringPerturb:
+    """An ``on_dispatch`` callback: SIGKILL a worker right after a perturb unit was sent to it, ``times`` times."""
 
-    def hook(phase, dispatched):
-        if phase != "perturb" or len(killed) >= times:
+    def __init__(self, times=1, wid=None):
+        self.times, self.wid, self.killed = times, wid, []
+
+    def __call__(self, phase, dispatched):
+        if phase != "perturb" or len(self.killed) >= self.times:
             return
-        victims = [d for d in dispatched if wid is None or d["wid"] == wid]
+        victims = [d for d in dispatched if (self.wid is None or d["wid"] == self.wid) and d["pid"] not in {k["pid"] for k in self.killed}]
         if victims:
             os.kill(victims[0]["pid"], signal.SIGKILL)
-            killed.append(victims[0])
-
-    pool._after_dispatch = hook
-    return killed
+            self.killed.append(victims[0])
 
 
 def test_perturb_is_arrow_in_the_snapshot_schema_and_equals_serial():
@@ -83,7 +82,7 @@ def test_perturb_is_arrow_in_the_snapshot_schema_and_equals_serial():
         info = pool.workers()
         assert len(info) == pool.workers_alive() == 2
         assert all(isinstance(w["pid"], int) and w["node_id"] for w in info)
-        actors = [w.actor for w in pool._workers]
+        actors = [s.actor for s in pool.slots.live]
     import time
 
     import ray
@@ -125,9 +124,10 @@ def test_large_nominal_through_the_object_store():
 
 
 def test_worker_killed_during_perturb_reruns_its_chunk():
-    rc, pool = pooled(SLOW, num_workers=2)
+    hook = KillDuringPerturb()
+    rc, pool = pooled(SLOW, num_workers=2, on_dispatch=hook)
     with pool:
-        killed = kill_during_perturb(pool)
+        killed = hook.killed
         result = solve(pool.problem, rc.solver, pool)
         assert len(killed) == 1
         assert pool.failures == 1 and pool.reruns >= 1 and pool.dropped == 0
@@ -137,9 +137,10 @@ def test_worker_killed_during_perturb_reruns_its_chunk():
 
 
 def test_worker_that_keeps_failing_is_dropped(caplog):
-    rc, pool = pooled(SLOW, num_workers=2, max_failures_per_worker=1)
-    with pool, caplog.at_level(logging.WARNING, logger="workers.pool"):
-        killed = kill_during_perturb(pool, times=2, wid=0)  # the worker, then its replacement
+    hook = KillDuringPerturb(times=2, wid=0)  # the worker, then its replacement
+    rc, pool = pooled(SLOW, num_workers=2, max_failures_per_worker=1, on_dispatch=hook)
+    with pool, caplog.at_level(logging.WARNING, logger="workers.slots"):
+        killed = hook.killed
         result = solve(pool.problem, rc.solver, pool)
         assert len(killed) == 2 and killed[0]["pid"] != killed[1]["pid"]
         assert pool.failures == 2 and pool.dropped == 1
@@ -151,9 +152,8 @@ def test_worker_that_keeps_failing_is_dropped(caplog):
 def test_no_workers_left():
     from workers.pool import NoWorkersLeft
 
-    rc, pool = pooled(SLOW, num_workers=1, max_failures_per_worker=0)
+    rc, pool = pooled(SLOW, num_workers=1, max_failures_per_worker=0, on_dispatch=KillDuringPerturb())
     with pool:
-        kill_during_perturb(pool)
         with pytest.raises(NoWorkersLeft, match="no rollout workers left") as err:
             solve(pool.problem, rc.solver, pool)
     assert isinstance(err.value, RoilqrError)

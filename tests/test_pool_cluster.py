@@ -105,19 +105,20 @@ def _main() -> None:
         # (b) Shrink: 3 nodes, one (not the head) is killed while its worker runs a perturb chunk.
         rc, problem, ref = reference(SHRINK)
         head_id = cluster.head_node.node_id
-        with WorkerPool(rc.to_dict()) as pool:
+        removed = []
+
+        def remove_node(phase, dispatched):
+            if removed or phase != "perturb":
+                return
+            victim = next((d for d in dispatched if d["node_id"] != head_id), None)
+            if victim is None:
+                return
+            node = next(n for n in cluster.worker_nodes if n.node_id == victim["node_id"])
+            cluster.remove_node(node, allow_graceful=False)
+            removed.append(phase)
+
+        with WorkerPool(rc.to_dict(), on_dispatch=remove_node) as pool:
             assert pool.workers_alive() == 3, pool.workers()
-            removed = []
-
-            def remove_node(phase, dispatched):
-                if removed or phase != "perturb":
-                    return
-                victim = next(d for d in dispatched if d["node_id"] != head_id)
-                node = next(n for n in cluster.worker_nodes if n.node_id == victim["node_id"])
-                cluster.remove_node(node, allow_graceful=False)
-                removed.append(phase)
-
-            pool._after_dispatch = remove_node
             result = solve(problem, rc.solver, pool)
             out["shrink"] = {
                 **compare(result, ref),

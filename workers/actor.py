@@ -2,7 +2,7 @@
 
 A worker is built from plain data (``RunConfig.to_dict()``), so the pool can
 create one on any node of a cluster.  Its surface is narrow and typed; each
-call is one chunk of a phase and returns reduced data only (the snapshot
+call is one work unit of a phase and returns reduced data only (the snapshot
 RecordBatch, or costs and controls of the line search), never the full state
 trajectories of the perturbation rollouts.
 
@@ -27,7 +27,8 @@ import pyarrow as pa
 import ray
 
 from roilqr_dist import config
-from roilqr_dist.rollouts import Gains, Nominal, PerturbSpec, closed_loop_candidates, forward, perturbation_rollouts, reuse_candidate
+from roilqr_dist.policy import evaluate_episodes
+from roilqr_dist.rollouts import Block, Gains, Nominal, PerturbSpec, closed_loop_candidates, forward, perturbation_rollouts, reuse_candidate
 
 
 class RolloutWorkerImpl:
@@ -54,8 +55,8 @@ class RolloutWorkerImpl:
         cached = reuse_candidate(self._last_candidates, controls)
         return forward(self.problem, controls) if cached is None else cached
 
-    def perturb(self, nominal: Nominal, spec: PerturbSpec, steps: Sequence[int]) -> pa.RecordBatch:
-        """Reduced snapshots of the antithetic rollouts at the time steps ``steps``."""
+    def perturb(self, nominal: Nominal, spec: PerturbSpec, steps: Sequence[int | Block]) -> pa.RecordBatch:
+        """Reduced snapshots of the antithetic rollouts at time steps t or blocks (t, first pair, end pair)."""
         return perturbation_rollouts(self.problem, nominal, spec, list(steps))
 
     def candidates(self, nominal: Nominal, gains: Gains, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -63,6 +64,10 @@ class RolloutWorkerImpl:
         costs, controls, states = closed_loop_candidates(self.problem, nominal, gains, np.asarray(steps, dtype=float), return_states=True)
         self._last_candidates = (controls, states)
         return costs, controls
+
+    def evaluate(self, policy_arrays: Mapping[str, Any], noise: float, seed: int, episodes: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Closed- and open-loop costs of the noisy ``episodes`` (see roilqr_dist.policy.evaluate_episodes)."""
+        return evaluate_episodes(self.problem, policy_arrays, noise, seed, list(episodes))
 
 
 # One CPU each; Ray neither restarts the actor nor retries its calls: the pool

@@ -1,0 +1,419 @@
+"""A generic manager of Ray actor slots: start, hand out work units, fault, respawn, follow the cluster.
+
+It knows nothing of RO-ILQR (in the spirit of RLlib's ``FaultTolerantActorManager``):
+an actor is made by a factory, must answer ``ping() -> {"pid", "node_id"}``, and
+runs :class:`Unit` s, ``getattr(actor, unit.method).remote(*unit.args)``.
+
+- **Outcomes as data.** Every call's outcome is a :class:`CallResult` (ok or
+  error); a worker fault (:data:`WORKER_FAULTS`) re-queues the unit on another
+  worker, an error of ours (``RoilqrError`` raised in the actor) is re-raised in
+  the driver as the same one-line error.
+- **Dynamic hand-out.** The next unit goes to whichever worker is free
+  (``ray.wait`` on every call in flight), so a slow node does not hold a phase back.
+- **Stragglers.** A unit running longer than ``straggler_factor`` x the median
+  per-row time of its phase's finished units (x its rows) + ``straggler_floor_s``
+  is also sent to an idle worker; the first result wins (the bits are the same).
+- **Hung workers.** A call running longer than ``worker_timeout_s`` means its
+  worker is hung (stopped, deadlocked, swapping): it is killed with ``ray.kill``,
+  replaced, and its unit re-run; one warning names it.  Every ``ray.wait`` has a
+  deadline, so no run waits forever on one process.
+- **Sharing a cluster.** :meth:`start` starts the workers that fit in the CPUs
+  free now (waiting ``placement_wait_s`` at most for CPUs held by others); when
+  none fit it starts one worker that reserves no CPU, so a job always makes
+  progress.  :meth:`reconcile` (between iterations) grows the pool towards its
+  target as CPUs free up and drops workers whose node left.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import ray
+from ray.exceptions import ObjectLostError
+
+from .calls import DEFAULT_WORKER_TIMEOUT_S, NoWorkersLeft, PhaseStats, Unit, fetch
+
+logger = logging.getLogger(__name__)
+
+@dataclass(eq=False)
+class Slot:
+    wid: int  # a replacement keeps the id (and the failure count) of the worker it replaces
+    actor: Any = None
+    failures: int = 0
+    pid: int | None = None
+    node_id: str | None = None
+
+    def describe(self) -> str:
+        where = f"pid {self.pid}" if self.pid is not None else "not started"
+        node = f", node {self.node_id[:12]}" if self.node_id else ""
+        return f"worker {self.wid} ({where}{node})"
+
+    def info(self) -> dict:
+        return {"wid": self.wid, "pid": self.pid, "node_id": self.node_id, "failures": self.failures}
+
+
+class ActorSlots:
+    """Up to ``target`` actors made by ``factory(num_cpus)``, running units with faults handled.
+
+    ``on_dispatch(phase, [{"unit", "wid", "pid", "node_id", "duplicate"}, ...])`` is
+    called after each round of dispatches, before any result is awaited (tests use
+    it to kill or stop a worker that is running a unit).
+    """
+
+    def __init__(
+        self,
+        factory: Callable[[float], Any],
+        target: int | None,
+        *,
+        max_workers: int | None = None,
+        max_failures: int = 3,
+        worker_cpus: float = 1.0,
+        spawn_timeout_s: float = 60.0,
+        placement_wait_s: float = 3.0,
+        worker_timeout_s: float = DEFAULT_WORKER_TIMEOUT_S,
+        straggler_factor: float = 3.0,
+        straggler_floor_s: float = 0.5,
+        on_dispatch: Callable[[str, list[dict]], None] | None = None,
+    ) -> None:
+        self.factory, self.requested, self.max_workers = factory, target, max_workers
+        self.max_failures, self.worker_cpus = max_failures, float(worker_cpus)
+        self.spawn_timeout_s, self.placement_wait_s = float(spawn_timeout_s), float(placement_wait_s)
+        self.worker_timeout_s = float(worker_timeout_s)
+        self.straggler_factor, self.straggler_floor_s = float(straggler_factor), float(straggler_floor_s)
+        self.on_dispatch = on_dispatch
+        self.live: list[Slot] = []  # answered ping, idle between phases
+        self._vacant: list[Slot] = []  # slots whose worker died and was not replaced yet
+        self._pending: dict[ray.ObjectRef, tuple[Slot, float]] = {}  # starting: ping ref -> (slot, deadline)
+        self._orphans: dict[ray.ObjectRef, tuple[Slot, float]] = {}  # losing duplicates still running: ref -> (slot, t0)
+        self._next_wid = 0
+        self.closed = False
+        self.failures = self.dropped = self.reruns = self.hung = 0
+        self.overhead_s = 0.0  # measured round trip of an empty call
+
+    # ------------------------------------------------------------------ sizing
+
+    def _cpus(self, key: str) -> float:
+        return float(getattr(ray, key)().get("CPU", 0.0))
+
+    def capacity(self) -> int:
+        return int(math.floor(self._cpus("cluster_resources") / self.worker_cpus + 1e-9))
+
+    def free_slots(self) -> int:
+        return int(math.floor(self._cpus("available_resources") / self.worker_cpus + 1e-9))
+
+    def target(self) -> int:
+        base = self.requested if self.requested is not None else max(1, self.capacity())
+        return max(0, min(base, self.max_workers or base) - self.dropped)
+
+    # ------------------------------------------------------------------ workers
+
+    def _spawn(self, slot: Slot | None = None, cpus: float | None = None) -> None:
+        """A new actor in ``slot`` (a vacant one, or a new id); it joins ``live`` when it answers its ping."""
+        if slot is None:
+            slot = self._vacant.pop(0) if self._vacant else Slot(self._next_wid)
+            if slot.wid == self._next_wid:
+                self._next_wid += 1
+        slot.actor, slot.pid, slot.node_id = self.factory(self.worker_cpus if cpus is None else cpus), None, None
+        self._pending[slot.actor.ping.remote()] = (slot, time.monotonic() + self.spawn_timeout_s)
+
+    def _settle(self, ref: ray.ObjectRef) -> Slot | None:
+        slot, _ = self._pending.pop(ref)
+        out = fetch(ref)
+        if not out.ok:
+            self._fault(slot, replace=False)
+            return None
+        slot.pid, slot.node_id = out.value["pid"], out.value["node_id"]
+        self.live.append(slot)
+        return slot
+
+    def _wait_pending(self, until: float, enough: int) -> None:
+        """Settle starting workers until ``enough`` are live or ``until`` (monotonic) passes."""
+        while self._pending and len(self.live) < enough:
+            self._expire()
+            timeout = max(0.0, min([until, *(d for _, d in self._pending.values())]) - time.monotonic())
+            ready, _ = ray.wait(list(self._pending), num_returns=1, timeout=timeout)
+            if ready:
+                self._settle(ready[0])
+            elif time.monotonic() >= until:
+                break
+
+    def _expire(self) -> None:
+        now = time.monotonic()
+        for ref, (slot, deadline) in list(self._pending.items()):
+            if deadline <= now:
+                del self._pending[ref]
+                logger.warning("%s did not start within %g s; giving it up", slot.describe(), self.spawn_timeout_s)
+                self._kill(slot)
+                self._vacant.append(slot)
+
+    def _anchor(self) -> None:
+        """No CPU free: one worker that reserves none, so that this job makes progress on a shared cluster."""
+        logger.info("no CPU free for a rollout worker; starting one that reserves no CPU until CPUs free up")
+        self._spawn(cpus=0.0)
+
+    def start(self) -> None:
+        """Start what fits now (at least one worker), within seconds rather than the spawn timeout."""
+        target = self.target()
+        if target < 1:
+            raise NoWorkersLeft(f"the Ray cluster offers no CPU for a worker ({self.worker_cpus:g} CPU each)")
+        until = time.monotonic() + self.placement_wait_s
+        while self.free_slots() < 1 and time.monotonic() < until:
+            time.sleep(0.1)
+        n = min(target, self.free_slots())
+        for _ in range(n):
+            self._spawn()
+        if n == 0:
+            self._anchor()
+        # The first worker; if none answers in seconds (another job took the CPUs), add an anchor.
+        self._wait_pending(time.monotonic() + (self.spawn_timeout_s if n == 0 else self.placement_wait_s + 5.0), 1)
+        if not self.live and n:
+            self._anchor()
+            self._wait_pending(time.monotonic() + self.spawn_timeout_s, 1)
+        self._wait_pending(time.monotonic() + 2.0, n)  # the others, briefly; late ones join mid-phase
+        if not self.live:
+            raise NoWorkersLeft(f"no worker started within {self.spawn_timeout_s:g} s")
+        self.live.sort(key=lambda s: s.wid)
+        rounds = [time.perf_counter()]
+        for _ in range(5):
+            ray.get(self.live[0].actor.ping.remote())
+            rounds.append(time.perf_counter())
+        self.overhead_s = float(np.median(np.diff(rounds)))
+
+    def reconcile(self, grow_wait_s: float = 10.0) -> None:
+        """Between phases: drop workers whose node left, settle starting ones, grow towards the target."""
+        if self.closed:
+            raise RuntimeError("the worker pool is closed")
+        alive = {n["NodeID"] for n in ray.nodes() if n.get("Alive")}
+        for slot in list(self.live):
+            if slot.node_id is not None and slot.node_id not in alive:
+                logger.info("%s: its node left the cluster; dropping it", slot.describe())
+                self.live.remove(slot)
+                self._kill(slot)
+                self._vacant.append(slot)
+        self._collect_orphans()
+        self._wait_pending(time.monotonic(), len(self.live) + len(self._pending))  # settle what answered already
+        self._expire()
+        target = self.target()
+        for ref, (slot, _) in list(self._pending.items())[max(0, target - len(self.live)) :]:
+            del self._pending[ref]
+            self._kill(slot)
+            self._vacant.append(slot)
+        while len(self.live) > target:
+            self._kill(self.live.pop())  # the cluster shrank or max_workers: retire the newest
+        missing = min(target - len(self.live) - len(self._pending), self.free_slots())
+        before = len(self.live)
+        for _ in range(max(0, missing)):
+            self._spawn()
+        if not self.live and not self._pending and target > 0:
+            self._anchor()
+        if self._pending:  # workers that had a CPU start in seconds; the rest join mid-phase
+            self._wait_pending(time.monotonic() + grow_wait_s, before + max(0, missing) or 1)
+        self.live.sort(key=lambda s: s.wid)
+        if len(self.live) > before:
+            logger.info("rollout pool grew from %d to %d workers", before, len(self.live))
+        del self._vacant[max(0, target - len(self.live) - len(self._pending)) :]
+        if not self.live and not self._pending:
+            raise self.no_workers_left("the start of an iteration")
+
+    def _collect_orphans(self) -> None:
+        if self._orphans:
+            ready, _ = ray.wait(list(self._orphans), num_returns=len(self._orphans), timeout=0)
+            for ref in ready:
+                del self._orphans[ref]
+
+    def _kill(self, slot: Slot) -> None:
+        try:
+            ray.kill(slot.actor, no_restart=True)
+        except Exception:  # already gone
+            pass
+
+    def _fault(self, slot: Slot, replace: bool = True) -> None:
+        """Worker ``slot`` failed: count it, and replace it, keep its slot vacant, or drop it."""
+        if slot in self.live:
+            self.live.remove(slot)
+        self._kill(slot)
+        self.failures += 1
+        slot.failures += 1
+        if slot.failures > self.max_failures:
+            self.dropped += 1
+            logger.warning(
+                "rollout %s failed %d times (more than max_failures_per_worker = %d); dropping it, %d worker(s) left",
+                slot.describe(), slot.failures, self.max_failures, len(self.live) + len(self._pending),
+            )
+            return
+        # Replace it now only where a CPU shows free (right after a death the view may lag).
+        if replace and len(self.live) + len(self._pending) < self.target() and self.free_slots() >= 1:
+            self._spawn(slot)
+        else:
+            self._vacant.append(slot)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        for slot in [*self.live, *(s for s, _ in self._pending.values()), *(s for s, _ in self._orphans.values())]:
+            self._kill(slot)
+        self.live, self._vacant, self._pending, self._orphans = [], [], {}, {}
+
+    def no_workers_left(self, when: str) -> NoWorkersLeft:
+        return NoWorkersLeft(
+            f"no rollout workers left during {when}: {self.failures} worker failure(s), "
+            f"{self.dropped} worker(s) dropped after more than max_failures_per_worker = {self.max_failures} "
+            f"failures, and the cluster has room for {self.capacity()} worker(s) of {self.worker_cpus:g} CPU"
+        )
+
+    # ------------------------------------------------------------------ running units
+
+    def run(
+        self,
+        phase: str,
+        units: list[Unit],
+        bind: Callable[[tuple], tuple] | None = None,
+        on_lost: Callable[[ObjectLostError], bool] | None = None,
+    ) -> tuple[list[Any], list[int], PhaseStats]:
+        """Run every unit once; (results in unit order, worker id of each, stats).
+
+        ``bind(args)`` turns a unit's args into the call's args at dispatch time
+        (e.g. to pass the current ref of a shared object); ``on_lost(error)`` says
+        whether a lost object was a shared one that has been published again (the
+        unit re-runs on the same worker without counting a fault).
+        """
+        if self.closed:
+            raise RuntimeError("the worker pool is closed")
+        started = time.monotonic()
+        n = len(units)
+        results: list[Any] = [None] * n
+        owners = [-1] * n
+        done = [False] * n
+        queue = deque(range(n))
+        running: dict[ray.ObjectRef, tuple[int, Slot, float]] = {}
+        dup: set[int] = set()
+        busy_slots = {id(s) for s, _ in self._orphans.values()}
+        idle = [s for s in self.live if id(s) not in busy_slots]
+        durations: list[tuple[int, float]] = []
+        busy, duplicates, hung, last_resort, republish = 0.0, 0, 0, True, 2
+
+        def submit(u: int, slot: Slot, duplicate: bool) -> dict:
+            args = bind(units[u].args) if bind else units[u].args
+            running[getattr(slot.actor, units[u].method).remote(*args)] = (u, slot, time.monotonic())
+            return {"unit": u, "wid": slot.wid, "pid": slot.pid, "node_id": slot.node_id, "duplicate": duplicate}
+
+        def dispatch() -> list[dict]:
+            sent = []
+            while queue and idle:
+                u = queue.popleft()
+                if done[u]:
+                    continue
+                slot = next((s for s in idle if s.wid == units[u].prefer), idle[0])
+                idle.remove(slot)
+                sent.append(submit(u, slot, False))
+            return sent
+
+        def per_row() -> float:
+            return float(np.median([d / max(r, 1) for r, d in durations])) if durations else math.inf
+
+        while not all(done):
+            sent = dispatch()
+            if not queue and idle and durations:  # stragglers: a copy on an idle worker
+                limit = self.straggler_factor * per_row()
+                now = time.monotonic()
+                for u, slot, t0 in sorted(running.values(), key=lambda v: v[2]):
+                    if idle and not done[u] and u not in dup and now - t0 > limit * units[u].rows + self.straggler_floor_s:
+                        dup.add(u)
+                        duplicates += 1
+                        logger.info("%s unit %d on %s is straggling (%.2f s); sending a copy to another worker", phase, u, slot.describe(), now - t0)
+                        target = idle.pop(0)
+                        sent.append(submit(u, target, True))
+            if sent and self.on_dispatch is not None:
+                self.on_dispatch(phase, sent)
+            if not running and not self._pending and not self._orphans:
+                if not (last_resort and (self._vacant or self.target() > len(self.live))):
+                    raise self.no_workers_left(phase)
+                last_resort = False  # nobody left to run the units: one replacement even if no CPU shows free
+                self._spawn(self._vacant.pop(0) if self._vacant else None, cpus=None if self.free_slots() >= 1 else 0.0)
+            now = time.monotonic()
+            wake = [t0 + self.worker_timeout_s for _, _, t0 in running.values()]
+            wake += [t0 + self.worker_timeout_s for _, t0 in self._orphans.values()]
+            wake += [d for _, d in self._pending.values()]
+            if durations and idle and not queue:
+                limit = self.straggler_factor * per_row()
+                wake += [t0 + limit * units[u].rows + self.straggler_floor_s for u, _, t0 in running.values() if u not in dup]
+            refs = [*running, *self._pending, *self._orphans]
+            timeout = max(0.01, min(wake) - now) if wake else None
+            ready, _ = ray.wait(refs, num_returns=1, timeout=timeout)
+            now = time.monotonic()
+            if not ready:
+                self._expire()
+                for ref, (u, slot, t0) in list(running.items()):
+                    if now - t0 > self.worker_timeout_s:
+                        del running[ref]
+                        hung += 1
+                        self._hung(slot, phase, now - t0)
+                        if not done[u]:
+                            queue.appendleft(u)
+                            self.reruns += 1
+                for ref, (slot, t0) in list(self._orphans.items()):
+                    if now - t0 > self.worker_timeout_s:
+                        del self._orphans[ref]
+                        hung += 1
+                        self._hung(slot, "a previous phase", now - t0)
+                continue
+            ref = ready[0]
+            if ref in self._pending:
+                slot = self._settle(ref)
+                if slot is not None:
+                    logger.info("%s joined the pool", slot.describe())
+                    idle.append(slot)
+                continue
+            if ref in self._orphans:
+                slot, _ = self._orphans.pop(ref)
+                out = fetch(ref)
+                if out.ok:
+                    idle.append(slot)
+                else:
+                    self._fault(slot)
+                continue
+            u, slot, t0 = running.pop(ref)
+            out = fetch(ref)
+            if out.ok:
+                busy += now - t0
+                if not done[u]:
+                    results[u], owners[u], done[u] = out.value, slot.wid, True
+                    durations.append((units[u].rows, now - t0))
+                idle.append(slot)
+            elif isinstance(out.error, ObjectLostError) and on_lost is not None and republish > 0 and on_lost(out.error):
+                republish -= 1
+                logger.info("a shared object was lost during %s; published it again", phase)
+                queue.appendleft(u)
+                self.reruns += 1
+                idle.append(slot)
+            else:
+                logger.info("%s failed during %s (%s); its unit will run again", slot.describe(), phase, type(out.error).__name__)
+                if not done[u]:
+                    queue.appendleft(u)
+                    self.reruns += 1
+                self._fault(slot)
+        for ref, (u, slot, t0) in running.items():  # losing copies: their workers are busy until they finish
+            busy += time.monotonic() - t0
+            self._orphans[ref] = (slot, t0)
+        self.hung += hung
+        wall = time.monotonic() - started
+        workers = len({id(s) for s in self.live}) or 1
+        return results, owners, PhaseStats(n, workers, wall, busy, duplicates, hung, tuple(durations))
+
+    def _hung(self, slot: Slot, phase: str, seconds: float) -> None:
+        logger.warning(
+            "%s is hung: a call of %s ran %.1f s > worker_timeout_s = %g; killing and replacing it",
+            slot.describe(), phase, seconds, self.worker_timeout_s,
+        )
+        self._fault(slot)
+
+
+__all__ = ["ActorSlots", "Slot"]
