@@ -40,6 +40,10 @@ class RolloutBackend(ABC):
     def workers_alive(self) -> int:
         return 1
 
+    def phase_stats(self) -> dict[str, dict]:
+        """Per phase of the current iteration, what a distributed backend measured (units, utilisation); {} here."""
+        return {}
+
     def close(self) -> None:
         """Release whatever the backend holds."""
 

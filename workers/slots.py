@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import signal
 import time
 from collections import deque
 from collections.abc import Callable
@@ -57,6 +59,12 @@ class Slot:
 
     def info(self) -> dict:
         return {"wid": self.wid, "pid": self.pid, "node_id": self.node_id, "failures": self.failures}
+
+
+def _on_this_host(node_id: str) -> bool:
+    """Whether node ``node_id`` runs on this machine (same address as this driver's node)."""
+    here = ray.util.get_node_ip_address()
+    return any(n["NodeID"] == node_id and n.get("NodeManagerAddress") == here for n in ray.nodes())
 
 
 class ActorSlots:
@@ -198,6 +206,7 @@ class ActorSlots:
                 self._kill(slot)
                 self._vacant.append(slot)
         self._collect_orphans()
+        self.hung += self._hung_orphans()
         self._wait_pending(time.monotonic(), len(self.live) + len(self._pending))  # settle what answered already
         self._expire()
         target = self.target()
@@ -248,8 +257,9 @@ class ActorSlots:
                 slot.describe(), slot.failures, self.max_failures, len(self.live) + len(self._pending),
             )
             return
-        # Replace it now only where a CPU shows free (right after a death the view may lag).
-        if replace and len(self.live) + len(self._pending) < self.target() and self.free_slots() >= 1:
+        # Replace it at once: its CPU frees as soon as Ray sees the process gone (or, if its
+        # node died, the replacement waits for a CPU until spawn_timeout_s, then its slot is vacant).
+        if replace and len(self.live) + len(self._pending) < self.target():
             self._spawn(slot)
         else:
             self._vacant.append(slot)
@@ -349,21 +359,17 @@ class ActorSlots:
             timeout = max(0.01, min(wake) - now) if wake else None
             ready, _ = ray.wait(refs, num_returns=1, timeout=timeout)
             now = time.monotonic()
+            for ref, (u, slot, t0) in list(running.items()):
+                if ref not in ready and now - t0 > self.worker_timeout_s:
+                    del running[ref]
+                    hung += 1
+                    self._hung(slot, phase, now - t0)
+                    if not done[u]:
+                        queue.appendleft(u)
+                        self.reruns += 1
+            hung += self._hung_orphans(exclude=ready)
             if not ready:
                 self._expire()
-                for ref, (u, slot, t0) in list(running.items()):
-                    if now - t0 > self.worker_timeout_s:
-                        del running[ref]
-                        hung += 1
-                        self._hung(slot, phase, now - t0)
-                        if not done[u]:
-                            queue.appendleft(u)
-                            self.reruns += 1
-                for ref, (slot, t0) in list(self._orphans.items()):
-                    if now - t0 > self.worker_timeout_s:
-                        del self._orphans[ref]
-                        hung += 1
-                        self._hung(slot, "a previous phase", now - t0)
                 continue
             ref = ready[0]
             if ref in self._pending:
@@ -408,11 +414,27 @@ class ActorSlots:
         workers = len({id(s) for s in self.live}) or 1
         return results, owners, PhaseStats(n, workers, wall, busy, duplicates, hung, tuple(durations))
 
+    def _hung_orphans(self, exclude=()) -> int:
+        now, found = time.monotonic(), 0
+        for ref, (slot, t0) in list(self._orphans.items()):
+            if ref not in exclude and now - t0 > self.worker_timeout_s:
+                del self._orphans[ref]
+                found += 1
+                self._hung(slot, "a previous phase", now - t0)
+        return found
+
     def _hung(self, slot: Slot, phase: str, seconds: float) -> None:
         logger.warning(
             "%s is hung: a call of %s ran %.1f s > worker_timeout_s = %g; killing and replacing it",
             slot.describe(), phase, seconds, self.worker_timeout_s,
         )
+        # ray.kill asks the process to exit first and only SIGKILLs it ~5 s later; a stopped
+        # process holds its CPU until then.  Where it runs on this host, SIGKILL it now.
+        if slot.pid is not None and slot.node_id is not None and _on_this_host(slot.node_id):
+            try:
+                os.kill(slot.pid, signal.SIGKILL)
+            except OSError:
+                pass
         self._fault(slot)
 
 

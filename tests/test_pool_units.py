@@ -1,0 +1,155 @@
+"""Work units below a time step, the cost model, and hung workers (SIGSTOP).
+
+The first tests need no Ray: a phase cut into (t, pair-block) units gives the
+same bits as the whole phase in one call, and the cost model's unit counts obey
+its stated bounds.  The rest run the pool on the session's 2-CPU cluster.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from roilqr_dist import SerialBackend, resolve, solve
+from roilqr_dist.rollouts import Nominal, PerturbSpec, forward, perturbation_rollouts
+from roilqr_dist.solver import initial_controls
+from workers.costmodel import CostModel, split
+
+AC = {"N": 24, "T": 10, "max_iter": 3}
+
+
+def _nominal(problem, rc, p=5):
+    controls = initial_controls(problem, rc.solver)
+    states = forward(problem, controls)
+    modes = np.linalg.qr(np.random.default_rng(7).standard_normal((problem.n_x, p)))[0]
+    return Nominal(states, controls, modes)
+
+
+def test_pair_blocks_cover_the_rows_in_order():
+    from workers.pool import pair_blocks
+
+    n_pairs = 7
+    for parts in (1, 3, 16, 70):
+        blocks = [b for r in split(10 * n_pairs, parts) for b in pair_blocks(r, n_pairs)]
+        rows = [(t, j) for t, first, end in blocks for j in range(first, end)]
+        assert rows == [(t, j) for t in range(10) for j in range(n_pairs)]
+        assert all(0 <= first < end <= n_pairs for _, first, end in blocks)
+
+
+@pytest.mark.parametrize("parts", [2, 3, 16, 70])
+def test_any_split_below_a_time_step_gives_the_same_bits(parts):
+    from workers.pool import pair_blocks
+
+    rc = resolve("allen_cahn", AC)
+    problem = rc.build_problem()
+    nominal = _nominal(problem, rc)
+    spec = PerturbSpec(seed=5, iteration=2, n_pairs=7, sigma=1e-4)
+    whole = perturbation_rollouts(problem, nominal, spec, range(problem.horizon))
+    pieces = [perturbation_rollouts(problem, nominal, spec, pair_blocks(r, spec.n_pairs)) for r in split(problem.horizon * 7, parts)]
+    assert pa.Table.from_batches(pieces).combine_chunks().to_batches()[0].equals(whole)
+    # The old call (whole steps) and blocks of whole steps agree too.
+    assert perturbation_rollouts(problem, nominal, spec, [(t, 0, 7) for t in range(problem.horizon)]).equals(whole)
+
+
+def test_cost_model_bounds():
+    model = CostModel(overhead_s=1e-3)
+    # Unknown per-row time: a few units per worker, never more than the granules.
+    assert model.units("perturb", 100, 4, 100) == 16
+    assert model.units("perturb", 100, 4, 10) == 10
+    assert model.units("perturb", 100, 1, 100) == 1
+    # Cheap rows: overhead caps the units, but every worker still gets one.
+    model.observe("perturb", [(10, 10 * 1e-5 + 1e-3)] * 5)
+    assert model.row_s["perturb"] == pytest.approx(1e-5)
+    assert model.units("perturb", 100, 8, 100) == 8  # 0.05 * 100 * 1e-5 / 1e-3 < 8
+    # Expensive rows: 4 units per worker; overhead share <= 5 % of the work.
+    model.observe("perturb", [(10, 10 * 1e-2 + 1e-3)])
+    for w in (2, 4, 16, 64):
+        u = model.units("perturb", 4000, w, 4000)
+        assert w <= u <= 4 * w
+        assert u * model.overhead_s <= 0.05 * 4000 * model.row_s["perturb"]
+    # Prediction: perfect split plus one call per round.
+    assert model.predict("perturb", 400, 4, 400, row_s=0.01) == pytest.approx(4 * (1e-3 + 25 * 0.01))
+
+
+# ---------------------------------------------------------------------- on Ray
+
+
+def _serial(overrides, problem="allen_cahn"):
+    rc = resolve(problem, overrides)
+    prob = rc.build_problem()
+    return solve(prob, rc.solver, SerialBackend(prob))
+
+
+def _assert_same(result, ref):
+    assert result.final_cost == ref.final_cost
+    assert [r.cost for r in result.records] == [r.cost for r in ref.records]
+    assert np.array_equal(result.controls, ref.controls)
+    assert np.array_equal(result.states, ref.states)
+
+
+@pytest.mark.ray
+@pytest.mark.parametrize("num_workers, worker_cpus", [(1, 1.0), (2, 1.0), (3, 0.5)])
+def test_allen_cahn_bit_identical_for_1_2_3_workers(ray_cluster, num_workers, worker_cpus):
+    from workers.pool import WorkerPool
+
+    rc = resolve("allen_cahn", AC)
+    with WorkerPool(rc.to_dict(), num_workers=num_workers, worker_cpus=worker_cpus) as pool:
+        result = solve(pool.problem, rc.solver, pool)
+        stats = pool.phase_stats()
+    _assert_same(result, _serial(AC))
+    assert [r.workers for r in result.records] == [num_workers] * AC["max_iter"]
+    assert stats["perturb"]["units"] >= num_workers and 0 < stats["perturb"]["utilisation"] <= 1.0 + 1e-9
+
+
+@pytest.mark.ray
+@pytest.mark.slow
+def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cluster, caplog):
+    """SIGSTOP one worker while it runs a perturbation unit: same result, replaced, bounded extra time."""
+    import logging
+
+    from workers.pool import WorkerPool
+
+    overrides = {"N": 48, "T": 10, "max_iter": 10, "K": 100, "tol": 0.0}
+    rc = resolve("allen_cahn", overrides)
+    ref = _serial(overrides)
+    timeout = 2.0
+
+    started = time.monotonic()
+    with WorkerPool(rc.to_dict(), num_workers=2, worker_timeout_s=timeout) as pool:
+        t0 = time.monotonic()
+        solve(pool.problem, rc.solver, pool)
+        undisturbed = time.monotonic() - t0
+    assert time.monotonic() - started < 60
+
+    stopped: list[dict] = []
+
+    def stop_one(phase, dispatched):
+        if phase == "perturb" and not stopped and len(dispatched) >= 2:
+            os.kill(dispatched[0]["pid"], signal.SIGSTOP)
+            stopped.append(dispatched[0])
+
+    try:
+        with WorkerPool(rc.to_dict(), num_workers=2, worker_timeout_s=timeout, on_dispatch=stop_one) as pool, caplog.at_level(logging.WARNING, logger="workers.slots"):
+            t0 = time.monotonic()
+            result = solve(pool.problem, rc.solver, pool)
+            disturbed = time.monotonic() - t0
+            assert stopped, "no perturbation round reached two workers"
+            assert pool.hung == 1 and pool.failures == 1, (pool.hung, pool.failures, disturbed, undisturbed)
+            assert stopped[0]["pid"] not in {w["pid"] for w in pool.workers()}
+            assert pool.workers_alive() == 2, (disturbed, undisturbed)  # replaced
+    finally:
+        for s in stopped:  # never leave a stopped process behind
+            try:
+                os.kill(s["pid"], signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    _assert_same(result, ref)
+    hung_lines = [r.getMessage() for r in caplog.records if "is hung" in r.getMessage()]
+    assert len(hung_lines) == 1 and f"worker {stopped[0]['wid']} (pid {stopped[0]['pid']}" in hung_lines[0]
+    # Documented bound: the worker timeout plus a few seconds (the replacement's start).
+    assert disturbed - undisturbed <= timeout + 8.0, (disturbed, undisturbed)
