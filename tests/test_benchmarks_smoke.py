@@ -88,15 +88,19 @@ def test_large_problem_smoke(tmp_path):
     assert all(m < 32 * 32 for m in result["modes"])
 
 
+@pytest.mark.ray
 def test_scaling_smoke(tmp_path):
-    pytest.importorskip("ray")
     env = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "disabled"}  # a throwaway embedded cluster, as in conftest.py
-    data = run_script("scaling.py", tmp_path, "--max-workers", "2", env=env, timeout=180)
-    backends = [(r["backend"], r["workers"]) for r in data["results"]]
-    assert backends == [("serial", 0), ("ray", 1), ("ray", 2)]
+    data = run_script("scaling.py", tmp_path, "--max-workers", "2", env=env, timeout=240)
+    assert [case["case"] for case in data["results"]] == ["allen_cahn-256", "allen_cahn-512", "burgers"]
     assert data["all_bit_identical"]
-    for r in data["results"]:
-        assert r["seconds_per_iteration"] > 0 and r["iterations"] == 1
+    for case in data["results"]:
+        assert [(r["backend"], r["workers"]) for r in case["rows"]] == [("serial", 0), ("ray", 1), ("ray", 2)]
+        for r in case["rows"]:
+            assert r["seconds_per_iteration"] > 0 and r["predicted_seconds_per_iteration"] > 0
+        assert [p["workers"] for p in case["predicted"]] == [1, 2, 4, 8, 16, 32, 64]
+        times = [p["seconds_per_iteration"] for p in case["predicted"]]
+        assert min(times) > 0 and times[-1] <= times[0]
 
 
 @pytest.mark.parametrize(

@@ -20,6 +20,7 @@ import pytest
 GROW = {"T": 5, "max_iter": 3}
 # Chunks of ~100 ms or more, so that the node goes while its worker is busy.
 SHRINK = {"T": 3, "max_iter": 2, "K": 5000}
+MANY = {"N": 24, "T": 10, "max_iter": 3}
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +29,7 @@ def scenarios():
     env.pop("RAY_ADDRESS", None)
     with tempfile.TemporaryDirectory(prefix="rqc-", dir="/tmp") as temp_dir:  # short: unix socket paths
         env["RAY_TMPDIR"] = temp_dir
-        proc = subprocess.run([sys.executable, __file__], env=env, capture_output=True, text=True, timeout=240)
+        proc = subprocess.run([sys.executable, __file__], env=env, capture_output=True, text=True, timeout=420)
     lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
     assert proc.returncode == 0 and lines, f"cluster script failed (rc {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
     return json.loads(lines[-1])
@@ -45,9 +46,17 @@ def test_node_added_mid_run_grows_the_pool_with_the_same_result(scenarios):
 def test_node_removed_mid_run_reruns_its_chunks_with_the_same_result(scenarios):
     shrink = scenarios["shrink"]
     assert shrink["removed_during"] == "perturb"
-    assert shrink["failures"] >= 1 and shrink["reruns"] >= 1
+    assert shrink["failures"] >= 1
+    assert shrink["reruns"] >= 1 or shrink["duplicates"] >= 1  # re-run, or a straggler copy had won already
     assert shrink["workers"][-1] == 2 and shrink["alive_at_end"] == 2
     assert shrink["same_costs"] and shrink["same_controls"]
+
+
+def test_sixteen_workers_on_four_nodes_are_bit_identical_and_all_get_perturbation_units(scenarios):
+    many = scenarios["many"]
+    assert many["same_final_cost"] and many["same_costs"] and many["same_controls"] and many["same_states"]
+    assert max(many["received_per_iteration"]) == 16, many["received_per_iteration"]
+    assert many["nodes_used"] == 4 and many["perturb_units"] >= 16
 
 
 # ---------------------------------------------------------------------- the subprocess
@@ -125,7 +134,38 @@ def _main() -> None:
                 "removed_during": removed[0] if removed else None,
                 "failures": pool.failures,
                 "reruns": pool.reruns,
+                "duplicates": pool.duplicates,
                 "alive_at_end": pool.workers_alive(),
+            }
+
+        # (c) Many: 4 nodes of 1 CPU, 16 workers of 0.25 CPU, allen_cahn (T = 10).
+        while len(cluster.worker_nodes) + 1 < 4:  # the node removed in (b) is gone from worker_nodes
+            cluster.add_node(**node_args)
+        cluster.wait_for_nodes()
+        deadline = time.monotonic() + 60  # the resource view catches up; (b)'s workers release their CPUs
+        while ray.cluster_resources().get("CPU", 0) < 4 or ray.available_resources().get("CPU", 0) < 4:
+            assert time.monotonic() < deadline, (ray.cluster_resources(), ray.available_resources())
+            time.sleep(0.2)
+        rc = resolve("allen_cahn", MANY)
+        prob = rc.build_problem()
+        ref = solve(prob, rc.solver, SerialBackend(prob))
+        received: list[set] = [set()]
+
+        def note(phase, dispatched):
+            if phase == "perturb":
+                received[-1].update(d["wid"] for d in dispatched)
+
+        with WorkerPool(rc.to_dict(), num_workers=16, worker_cpus=0.25, on_dispatch=note) as pool:
+            out["many_first_workers"] = pool.workers_alive()
+            pool.wait_for_workers(120)
+            result = solve(prob, rc.solver, pool, on_iteration=lambda record, state: received.append(set()))
+            out["many"] = {
+                **compare(result, ref),
+                "same_states": bool(np.array_equal(result.states, ref.states)),
+                "same_final_cost": result.final_cost == ref.final_cost,
+                "received_per_iteration": [len(r) for r in received[:-1]],
+                "nodes_used": len({w["node_id"] for w in pool.workers()}),
+                "perturb_units": pool.phase_stats().get("perturb", {}).get("units"),
             }
     finally:
         ray.shutdown()

@@ -134,7 +134,8 @@ def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cl
             stopped.append(dispatched[0])
 
     try:
-        with WorkerPool(rc.to_dict(), num_workers=2, worker_timeout_s=timeout, on_dispatch=stop_one) as pool, caplog.at_level(logging.WARNING, logger="workers.slots"):
+        pool = WorkerPool(rc.to_dict(), num_workers=2, worker_timeout_s=timeout, on_dispatch=stop_one)
+        with pool, caplog.at_level(logging.WARNING, logger="workers.slots"):
             t0 = time.monotonic()
             result = solve(pool.problem, rc.solver, pool)
             disturbed = time.monotonic() - t0

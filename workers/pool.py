@@ -139,6 +139,16 @@ class WorkerPool(RolloutBackend):
     dropped = property(lambda self: self.slots.dropped)
     reruns = property(lambda self: self.slots.reruns)
     hung = property(lambda self: self.slots.hung)
+    duplicates = property(lambda self: self.slots.duplicates)
+    first_worker_seconds = property(lambda self: self.slots.first_worker_s)  # how long the start waited for its first worker
+
+    def wait_for_workers(self, timeout_s: float = 60.0) -> int:
+        """Block until the pool has its target number of workers (or ``timeout_s``); the number live.
+
+        A pool starts with what fits at once and grows between iterations; benchmarks
+        and tests that need a full pool from the first iteration call this.
+        """
+        return self.slots.wait_full(timeout_s)
 
     # ------------------------------------------------------------------ RolloutBackend
 

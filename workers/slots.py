@@ -102,8 +102,10 @@ class ActorSlots:
         self._orphans: dict[ray.ObjectRef, tuple[Slot, float]] = {}  # losing duplicates still running: ref -> (slot, t0)
         self._next_wid = 0
         self.closed = False
-        self.failures = self.dropped = self.reruns = self.hung = 0
+        self.failures = self.dropped = self.reruns = self.hung = self.duplicates = 0
         self.overhead_s = 0.0  # measured round trip of an empty call
+        self.first_worker_s = float("nan")  # how long start() waited for its first worker
+        self._first_live_at = 0.0
 
     # ------------------------------------------------------------------ sizing
 
@@ -139,6 +141,7 @@ class ActorSlots:
             return None
         slot.pid, slot.node_id = out.value["pid"], out.value["node_id"]
         self.live.append(slot)
+        self._first_live_at = self._first_live_at or time.monotonic()
         return slot
 
     def _wait_pending(self, until: float, enough: int) -> None:
@@ -168,6 +171,7 @@ class ActorSlots:
 
     def start(self) -> None:
         """Start what fits now (at least one worker), within seconds rather than the spawn timeout."""
+        began = time.monotonic()
         target = self.target()
         if target < 1:
             raise NoWorkersLeft(f"the Ray cluster offers no CPU for a worker ({self.worker_cpus:g} CPU each)")
@@ -187,6 +191,7 @@ class ActorSlots:
         self._wait_pending(time.monotonic() + 2.0, n)  # the others, briefly; late ones join mid-phase
         if not self.live:
             raise NoWorkersLeft(f"no worker started within {self.spawn_timeout_s:g} s")
+        self.first_worker_s = self._first_live_at - began
         self.live.sort(key=lambda s: s.wid)
         rounds = [time.perf_counter()]
         for _ in range(5):
@@ -230,6 +235,17 @@ class ActorSlots:
         del self._vacant[max(0, target - len(self.live) - len(self._pending)) :]
         if not self.live and not self._pending:
             raise self.no_workers_left("the start of an iteration")
+
+    def wait_full(self, timeout_s: float) -> int:
+        """Wait up to ``timeout_s`` for the target's workers (starting any that fit); the number live."""
+        deadline = time.monotonic() + timeout_s
+        while len(self.live) < self.target() and time.monotonic() < deadline:
+            missing = min(self.target() - len(self.live) - len(self._pending), self.free_slots())
+            for _ in range(max(0, missing)):
+                self._spawn()
+            self._wait_pending(min(deadline, time.monotonic() + 0.5), self.target())
+        self.live.sort(key=lambda s: s.wid)
+        return len(self.live)
 
     def _collect_orphans(self) -> None:
         if self._orphans:
@@ -410,6 +426,7 @@ class ActorSlots:
             busy += time.monotonic() - t0
             self._orphans[ref] = (slot, t0)
         self.hung += hung
+        self.duplicates += duplicates
         wall = time.monotonic() - started
         workers = len({id(s) for s in self.live}) or 1
         return results, owners, PhaseStats(n, workers, wall, busy, duplicates, hung, tuple(durations))

@@ -1,0 +1,139 @@
+"""Where the wall time of a cold ``roilqr run burgers`` goes, beside a bare ``ray.init`` + 2 trivial actors.
+
+Each measurement is a fresh Python process (cold: nothing imported, no Ray
+running), all in one run of this script, alternating, so that the machine's
+load hits both alike:
+
+* **bare** -- ``import ray; ray.init(num_cpus=2)``, two actors answering a ping,
+  ``ray.shutdown()``: the floor any embedded-Ray run pays;
+* **cli** -- ``python -m driver run burgers`` (the real command, process wall);
+* **steps** -- the CLI's own steps timed one by one in one process (imports,
+  ``workers.cluster.connect``, ``WorkerPool`` start, solve, close + shutdown,
+  results and plots), so the difference to *bare* can be attributed.
+
+    python benchmarks/startup.py              # 3 rounds; writes benchmarks/results/startup.{json,md}
+    python benchmarks/startup.py --rounds 1 --out /tmp/x
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+import _common as c
+
+BARE = r"""
+import json, os, time
+t0 = time.perf_counter()
+import ray
+t1 = time.perf_counter()
+ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _temp_dir=os.environ["RAY_TMPDIR"])
+t2 = time.perf_counter()
+@ray.remote(num_cpus=1)
+class A:
+    def ping(self):
+        return os.getpid()
+actors = [A.remote() for _ in range(2)]
+ray.get([a.ping.remote() for a in actors])
+t3 = time.perf_counter()
+ray.shutdown()
+t4 = time.perf_counter()
+print(json.dumps({"import": t1 - t0, "init": t2 - t1, "actors": t3 - t2, "shutdown": t4 - t3}))
+"""
+
+STEPS = r"""
+import json, sys, time
+t = [time.perf_counter()]
+from driver import artifacts, cli
+from roilqr_dist import resolve, solve
+from workers.cluster import connect
+from workers.pool import WorkerPool
+t.append(time.perf_counter())
+rc = resolve("burgers", {})
+problem = rc.build_problem()
+shutdown = connect(None, None)
+t.append(time.perf_counter())
+pool = WorkerPool(rc.to_dict())
+t.append(time.perf_counter())
+result = solve(problem, rc.solver, pool)
+t.append(time.perf_counter())
+pool.close()
+shutdown()
+t.append(time.perf_counter())
+cli.write_results(__import__("pathlib").Path(sys.argv[1]), rc, result, {"backend": "ray"})
+artifacts.write_all(__import__("pathlib").Path(sys.argv[1]), rc, problem, result)
+t.append(time.perf_counter())
+names = ["import", "connect", "pool_start", "solve", "shutdown", "results_and_plots"]
+print(json.dumps({n: b - a for n, a, b in zip(names, t[:-1], t[1:])}))
+"""
+
+
+def _env(tmp: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
+    env.update(RAY_USAGE_STATS_ENABLED="0", RAY_TMPDIR=tmp, PYTHONPATH=os.pathsep.join(filter(None, [str(c.ROOT), os.environ.get("PYTHONPATH")])))
+    return env
+
+
+def _timed(argv: list[str], tmp: str) -> tuple[float, dict[str, float]]:
+    started = time.perf_counter()
+    proc = subprocess.run(argv, env=_env(tmp), cwd=str(c.ROOT), capture_output=True, text=True, timeout=300)
+    wall = time.perf_counter() - started
+    if proc.returncode != 0:
+        raise SystemExit(f"{argv[:4]} failed (rc {proc.returncode}):\n{proc.stderr[-3000:]}")
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+    return wall, (json.loads(lines[-1]) if lines else {})
+
+
+def measure(rounds: int) -> dict[str, Any]:
+    runs: dict[str, list[dict[str, float]]] = {"bare": [], "cli": [], "steps": []}
+    for _ in range(rounds):
+        with tempfile.TemporaryDirectory(prefix="rqs-", dir="/tmp") as tmp:
+            wall, parts = _timed([sys.executable, "-c", BARE], tmp)
+            runs["bare"].append({"wall": wall, **parts})
+            wall, _ = _timed([sys.executable, "-m", "driver", "run", "burgers", "--quiet", "--output", os.path.join(tmp, "cli")], tmp)
+            runs["cli"].append({"wall": wall})
+            wall, parts = _timed([sys.executable, "-c", STEPS, os.path.join(tmp, "steps")], tmp)
+            runs["steps"].append({"wall": wall, **parts})
+    return {k: {key: statistics.median(r[key] for r in v) for key in v[0]} for k, v in runs.items()}
+
+
+def markdown(data: dict[str, Any]) -> str:
+    m = data["median"]
+    rows = [["bare ray.init + 2 actors", c.fmt(m["bare"]["wall"]), ", ".join(f"{k} {c.fmt(v)}" for k, v in m["bare"].items() if k != "wall")]]
+    rows.append(["`roilqr run burgers` (CLI)", c.fmt(m["cli"]["wall"]), "-"])
+    rows.append(["CLI steps in one process", c.fmt(m["steps"]["wall"]), ", ".join(f"{k} {c.fmt(v)}" for k, v in m["steps"].items() if k != "wall")])
+    return "\n\n".join(
+        [
+            "# Cold start of the embedded cluster",
+            c.machine_line(data["machine"]),
+            f"Median of {data['rounds']} rounds; each line a fresh process (process wall, incl. interpreter start), measured "
+            "alternately in one run. CLI minus bare = what roilqr adds on top of Ray's own start.",
+            c.table(["what", "wall s", "breakdown (s)"], rows),
+            f"CLI - bare = {m['cli']['wall'] - m['bare']['wall']:.2f} s.",
+        ]
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rounds", type=int, default=3)
+    c.add_out_argument(parser)
+    args = parser.parse_args(argv)
+    data = {"benchmark": "startup", "machine": c.machine(), "rounds": args.rounds}
+    data["median"] = measure(args.rounds)
+    data["machine"]["load_average_at_end"] = c.load_average()
+    paths = c.write_results(args.out, "startup", data, markdown(data))
+    print(markdown(data))
+    print(f"wrote {paths[0]} and {paths[1]}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
