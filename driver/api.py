@@ -147,7 +147,7 @@ def resolve_run(
 # ---- backends ----------------------------------------------------------------
 
 
-def _open_backend(backend: str, run_config: RunConfig, problem, address, num_cpus, workers, max_workers):
+def _open_backend(backend: str, run_config: RunConfig, problem, address, num_cpus, workers, max_workers, worker_timeout=None):
     """The serial backend, or a Ray pool on an embedded or existing cluster; returns (backend, close, address)."""
     if backend == "serial":
         from roilqr_dist.backend import SerialBackend
@@ -173,7 +173,8 @@ def _open_backend(backend: str, run_config: RunConfig, problem, address, num_cpu
     else:
         shutdown = disconnect
     try:
-        pool = WorkerPool(run_config.to_dict(), num_workers=workers, max_workers=max_workers)
+        timeout = {} if worker_timeout is None else {"worker_timeout_s": worker_timeout}
+        pool = WorkerPool(run_config.to_dict(), num_workers=workers, max_workers=max_workers, **timeout)
     except BaseException:
         shutdown()
         raise
@@ -215,6 +216,7 @@ def run(
     resume: str | Path | None = None,
     progress: bool = True,
     on_iteration: Callable[[IterationRecord], None] | None = None,
+    worker_timeout: float | None = None,
 ) -> RunResult:
     """Solve ``problem`` with RO-ILQR (``basis="identity"``: full-order ILQR).
 
@@ -232,12 +234,17 @@ def run(
         resume: a results directory whose checkpoint to continue (``problem`` may be omitted).
         progress: print one line per iteration.
         on_iteration: called with each :class:`IterationRecord`.
+        worker_timeout: seconds a rollout call may run before its worker is declared
+            hung, killed and replaced (default: ``workers.calls.DEFAULT_WORKER_TIMEOUT_S``, 120).
     """
     wall = time.perf_counter()
     if backend not in BACKENDS:
         raise ConfigError(f"backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
     for name, value in (("workers", workers), ("max_workers", max_workers), ("num_cpus", num_cpus)):
         _check_count(name, value)
+    bad_timeout = isinstance(worker_timeout, bool) or not isinstance(worker_timeout, (int, float)) or not 0 < worker_timeout < float("inf")
+    if worker_timeout is not None and bad_timeout:
+        raise ConfigError(f"worker_timeout must be a number of seconds > 0, got {worker_timeout!r}")
     resume_state: LoopState | None = None
     if resume is not None:
         run_config, resume_state = checkpoint.load(Path(resume))
@@ -255,7 +262,7 @@ def run(
     out_dir, created = _prepare_output(output) if output is not None else (None, False)
     reporter = Progress(run_config.problem, run_config.solver.max_iter, quiet=not progress)
     try:
-        rollouts, close, where = _open_backend(backend, run_config, model, address, num_cpus, workers, max_workers)
+        rollouts, close, where = _open_backend(backend, run_config, model, address, num_cpus, workers, max_workers, worker_timeout)
     except BaseException:
         if created and out_dir.is_dir() and not any(out_dir.iterdir()):
             out_dir.rmdir()  # leave no empty results directory behind a run that never started
@@ -277,6 +284,8 @@ def run(
         close()
     policy, note = artifacts.policy_from_result(run_config, model, result)
     info = {"backend": backend, "address": where, "workers": workers_final, "resumed": resume is not None}
+    if hasattr(rollouts, "first_worker_seconds"):
+        info["first_worker_seconds"] = rollouts.first_worker_seconds  # how long the pool waited for its first worker
     if out_dir is not None:
         artifacts.write_all(out_dir, run_config, model, result, policy, note)  # Parquet, npz, plots
         info["wall_seconds"] = time.perf_counter() - wall

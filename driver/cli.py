@@ -51,6 +51,16 @@ def _int_at_least(minimum: int):
 _positive_int, _non_negative_int = _int_at_least(1), _int_at_least(0)
 
 
+def _positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a number of seconds > 0, got {text!r}")
+    return value
+
+
 def add_run_options(p: argparse.ArgumentParser) -> None:
     """Options shared by `run` and `submit` (a submitted job runs `roilqr run` with them)."""
     p.add_argument("problem", nargs="?", help=PROBLEM_HELP)
@@ -64,6 +74,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-cpus", type=_positive_int, help="CPUs of the embedded local cluster (default: this machine's)")
     p.add_argument("--workers", type=_positive_int, help="rollout workers (default: the cluster's CPUs)")
     p.add_argument("--max-workers", type=_positive_int, help="upper bound when the pool grows with the cluster")
+    p.add_argument("--worker-timeout", type=_positive_seconds, metavar="S",
+                   help="a rollout call running longer than this means a hung worker: it is killed and replaced (default 120)")
     p.add_argument("--output", metavar="DIR", help="results directory (default: runs/<time>-<problem>)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
@@ -134,6 +146,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         api.run(
             args.problem, resume=args.resume, backend=args.backend, address=args.address, workers=args.workers,
             max_workers=args.max_workers, num_cpus=args.num_cpus, output=args.output, progress=not args.quiet,
+            worker_timeout=args.worker_timeout,
         )
         return 0
     if not args.problem:
@@ -143,7 +156,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     api.run(
         args.problem, set=overrides, backend=args.backend, address=args.address, workers=args.workers,
         max_workers=args.max_workers, num_cpus=args.num_cpus,
-        output=args.output or default_output(run_config.problem), progress=not args.quiet,
+        output=args.output or default_output(run_config.problem), progress=not args.quiet, worker_timeout=args.worker_timeout,
     )
     return 0
 

@@ -29,8 +29,9 @@ class Progress:
 
     def start(self, initial_cost: float | None, backend: str, workers: int) -> None:
         cost = "" if initial_cost is None else f" initial cost {initial_cost:.6e}"
-        self._emit(f"{self.problem}: backend {backend}, workers {workers}{cost}")
-        self._emit(f"{'iter':>4} {'cost':>13} {'rel.decr':>9} {'modes':>5} {'step':>8} {'mu':>8} {'workers':>7} {'sec':>7}")
+        live = f", workers {workers} live" if backend == "ray" else ""
+        self._emit(f"{self.problem}: backend {backend}{live}{cost}")
+        self._emit(f"{'iter':>4} {'cost':>13} {'rel.decr':>9} {'modes':>5} {'step':>8} {'mu':>8} {'live':>7} {'sec':>7}")
 
     def iteration(self, record: IterationRecord) -> None:
         seconds = sum(record.seconds.values())

@@ -85,7 +85,7 @@ def entrypoint(args: argparse.Namespace) -> str:
         print(f"roilqr: warning: {', '.join('--' + f.replace('_', '-') for f in ignored)} ignored by submit: the job runs on the cluster's Ray pool", file=sys.stderr)
     if args.output and not args.output.startswith("/"):
         print(f"roilqr: warning: --output {args.output} is relative to the job's working directory on the cluster", file=sys.stderr)
-    for flag in ("preset", "basis", "seed", "workers", "max_workers", "output"):
+    for flag in ("preset", "basis", "seed", "workers", "max_workers", "worker_timeout", "output"):
         value = getattr(args, flag)
         if value is not None:
             words += [f"--{flag.replace('_', '-')}", str(value)]

@@ -151,8 +151,9 @@ def perturbation_rollouts(problem: Problem, nominal: Nominal, spec: PerturbSpec,
     """One-step antithetic rollouts, returned as reduced snapshots.
 
     ``time_steps`` lists time steps t (all pairs of t) or blocks (t, first, end) (pairs
-    first..end-1 of t), so a phase can be cut below a time step.  The projection
-    is done row by row, so a row's snapshot is the same in any block.
+    first..end-1 of t), so a phase can be cut below a time step.  Lift and
+    projection are batch-invariant (:func:`project_rows`), so a row's snapshot
+    is the same in any block, on any worker.
     """
     p, n_u = nominal.p, problem.n_u
     per_call = max(1, MAX_BATCH_ENTRIES // (2 * problem.n_x))  # pairs per simulator call
@@ -170,7 +171,7 @@ def perturbation_rollouts(problem: Problem, nominal: Nominal, spec: PerturbSpec,
         row = 0
         for t, first, end in group:
             d_alpha, d_u = draw_perturbations(spec, t, p, n_u, range(first, end))
-            dx = nominal.lift(d_alpha)
+            dx = lift_rows(nominal.modes, d_alpha)
             sl = slice(row, row + end - first)
             np.add(nominal.states[t], dx, out=x_in[0, sl])
             np.subtract(nominal.states[t], dx, out=x_in[1, sl])
@@ -185,7 +186,7 @@ def perturbation_rollouts(problem: Problem, nominal: Nominal, spec: PerturbSpec,
         out = _step(problem, x_in.reshape(2 * rows, -1), u_in.reshape(2 * rows, n_u), what)
         out = _checked(problem, out, what, 2 * rows).reshape(2, rows, problem.n_x)
         diff = (out[0] - out[1]) * 0.5
-        dy_col.append(np.concatenate([nominal.project(diff[i : i + 1]) for i in range(rows)]) if rows else np.empty((0, p)))
+        dy_col.append(project_rows(nominal.modes, diff))
     return snapshots_to_arrow(p, n_u, t_col, pair_col, da_col, du_col, dy_col)
 
 
@@ -203,10 +204,23 @@ def snapshots_to_arrow(p, n_u, t_col, pair_col, da_col, du_col, dy_col) -> pa.Re
 
 
 def project_rows(nominal_modes: np.ndarray | None, dx: np.ndarray) -> np.ndarray:
-    """alpha = Phi^T dx for rows dx [B, n_x], one row at a time, so a row's result never depends on B."""
+    """alpha = Phi^T dx for rows dx [B, n_x], the same bits for a row whatever B and wherever it runs.
+
+    Not BLAS: OpenBLAS's result for a row depends on the batch size and on its
+    thread count (the driver runs it multi-threaded, a Ray worker with one
+    thread), which broke "same bits for any number of workers" at large n_x.
+    ``np.einsum`` (no ``optimize``) sums in a fixed order in one thread.
+    """
     if nominal_modes is None:
         return dx.copy()
-    return np.stack([(dx[i : i + 1] @ nominal_modes)[0] for i in range(dx.shape[0])]) if dx.shape[0] else np.empty((0, nominal_modes.shape[1]))
+    return np.einsum("ij,jk->ik", dx, nominal_modes)
+
+
+def lift_rows(nominal_modes: np.ndarray | None, alpha: np.ndarray) -> np.ndarray:
+    """x = Phi alpha for rows alpha [B, p], batch- and thread-invariant like :func:`project_rows`."""
+    if nominal_modes is None:
+        return alpha.copy()
+    return np.einsum("ij,kj->ik", alpha, nominal_modes)
 
 
 def closed_loop(

@@ -52,6 +52,9 @@ class IterationRecord:
     mu: float  # regularisation used by the accepted backward pass
     workers: int
     seconds: dict[str, float]
+    # Per rollout phase, what a distributed backend measured: units, utilisation (busy
+    # worker-seconds / (workers x wall)), ... (RolloutBackend.phase_stats; {} for serial).
+    pool: dict[str, dict] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -283,7 +286,7 @@ def solve(
         mu = attempt.mu
         state.iteration, state.mu = m + 1, mu
         if not attempt.accepted:
-            record = IterationRecord(m, cost, 0.0, p, captured, n_pairs, 0.0, mu, backend.workers_alive(), sec)
+            record = IterationRecord(m, cost, 0.0, p, captured, n_pairs, 0.0, mu, backend.workers_alive(), sec, backend.phase_stats())
             _finish_iteration(state, record, on_iteration, elapsed_before, started)
             stop_reason = attempt.reason
             break
@@ -293,7 +296,9 @@ def solve(
         ratio = new_cost / cost
         controls, states, cost = attempt.controls, new_states, new_cost
         state.controls = controls
-        record = IterationRecord(m, cost, 1.0 - ratio, p, captured, n_pairs, attempt.step_size, attempt.mu_used, backend.workers_alive(), sec)
+        record = IterationRecord(
+            m, cost, 1.0 - ratio, p, captured, n_pairs, attempt.step_size, attempt.mu_used, backend.workers_alive(), sec, backend.phase_stats()
+        )
         _finish_iteration(state, record, on_iteration, elapsed_before, started)
         if ratio >= 1.0 - cfg.tol:
             stop_reason = "converged"

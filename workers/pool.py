@@ -173,12 +173,12 @@ class WorkerPool(RolloutBackend):
         batches, _ = self._run("perturb", units)
         return _concat_batches(batches)
 
-    def candidates(self, gains: Gains, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def candidates(self, gains: Gains, step_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         self._require()
-        steps = np.asarray(steps, dtype=float)
-        e = steps.shape[0]
+        step_sizes = np.asarray(step_sizes, dtype=float)
+        e = step_sizes.shape[0]
         parts = self.model.units("candidates", e, len(self.slots.live), e)
-        units = [Unit("candidates", (_NOMINAL, gains, steps[r.start : r.stop]), rows=len(r)) for r in split(e, parts)]
+        units = [Unit("candidates", (_NOMINAL, gains, step_sizes[r.start : r.stop]), rows=len(r)) for r in split(e, parts)]
         parts_out, owners = self._run("candidates", units)
         costs = np.concatenate([np.asarray(c) for c, _ in parts_out])
         controls = np.concatenate([np.asarray(u) for _, u in parts_out])
