@@ -31,7 +31,6 @@ import math
 import os
 import signal
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -106,6 +105,7 @@ class ActorSlots:
         self.overhead_s = 0.0  # measured round trip of an empty call
         self.first_worker_s = float("nan")  # how long start() waited for its first worker
         self._first_live_at = 0.0
+        self._waited: set[ray.ObjectRef] = set()  # pending workers reconcile has waited for once
 
     # ------------------------------------------------------------------ sizing
 
@@ -227,8 +227,16 @@ class ActorSlots:
             self._spawn()
         if not self.live and not self._pending and target > 0:
             self._anchor()
-        if self._pending:  # workers that had a CPU start in seconds; the rest join mid-phase
-            self._wait_pending(time.monotonic() + grow_wait_s, before + max(0, missing) or 1)
+        # Workers started since the last iteration (replacements, growth) had a CPU: they
+        # start in seconds, so wait for them once; any still starting then join mid-phase.
+        fresh = [ref for ref in self._pending if ref not in self._waited]
+        deadline = time.monotonic() + grow_wait_s
+        while fresh and time.monotonic() < deadline:
+            ready, fresh = ray.wait(fresh, num_returns=1, timeout=max(0.0, deadline - time.monotonic()))
+            for ref in ready:
+                if ref in self._pending:
+                    self._settle(ref)
+        self._waited = set(self._pending)
         self.live.sort(key=lambda s: s.wid)
         if len(self.live) > before:
             logger.info("rollout pool grew from %d to %d workers", before, len(self.live))
@@ -309,127 +317,14 @@ class ActorSlots:
         ``bind(args)`` turns a unit's args into the call's args at dispatch time
         (e.g. to pass the current ref of a shared object); ``on_lost(error)`` says
         whether a lost object was a shared one that has been published again (the
-        unit re-runs on the same worker without counting a fault).
+        unit re-runs on the same worker without counting a fault).  See
+        :class:`workers.dispatch.PhaseRun`.
         """
         if self.closed:
             raise RuntimeError("the worker pool is closed")
-        started = time.monotonic()
-        n = len(units)
-        results: list[Any] = [None] * n
-        owners = [-1] * n
-        done = [False] * n
-        queue = deque(range(n))
-        running: dict[ray.ObjectRef, tuple[int, Slot, float]] = {}
-        dup: set[int] = set()
-        busy_slots = {id(s) for s, _ in self._orphans.values()}
-        idle = [s for s in self.live if id(s) not in busy_slots]
-        durations: list[tuple[int, float]] = []
-        busy, duplicates, hung, last_resort, republish = 0.0, 0, 0, True, 2
+        from .dispatch import PhaseRun
 
-        def submit(u: int, slot: Slot, duplicate: bool) -> dict:
-            args = bind(units[u].args) if bind else units[u].args
-            running[getattr(slot.actor, units[u].method).remote(*args)] = (u, slot, time.monotonic())
-            return {"unit": u, "wid": slot.wid, "pid": slot.pid, "node_id": slot.node_id, "duplicate": duplicate}
-
-        def dispatch() -> list[dict]:
-            sent = []
-            while queue and idle:
-                u = queue.popleft()
-                if done[u]:
-                    continue
-                slot = next((s for s in idle if s.wid == units[u].prefer), idle[0])
-                idle.remove(slot)
-                sent.append(submit(u, slot, False))
-            return sent
-
-        def per_row() -> float:
-            return float(np.median([d / max(r, 1) for r, d in durations])) if durations else math.inf
-
-        while not all(done):
-            sent = dispatch()
-            if not queue and idle and durations:  # stragglers: a copy on an idle worker
-                limit = self.straggler_factor * per_row()
-                now = time.monotonic()
-                for u, slot, t0 in sorted(running.values(), key=lambda v: v[2]):
-                    if idle and not done[u] and u not in dup and now - t0 > limit * units[u].rows + self.straggler_floor_s:
-                        dup.add(u)
-                        duplicates += 1
-                        logger.info("%s unit %d on %s is straggling (%.2f s); sending a copy to another worker", phase, u, slot.describe(), now - t0)
-                        target = idle.pop(0)
-                        sent.append(submit(u, target, True))
-            if sent and self.on_dispatch is not None:
-                self.on_dispatch(phase, sent)
-            if not running and not self._pending and not self._orphans:
-                if not (last_resort and (self._vacant or self.target() > len(self.live))):
-                    raise self.no_workers_left(phase)
-                last_resort = False  # nobody left to run the units: one replacement even if no CPU shows free
-                self._spawn(self._vacant.pop(0) if self._vacant else None, cpus=None if self.free_slots() >= 1 else 0.0)
-            now = time.monotonic()
-            wake = [t0 + self.worker_timeout_s for _, _, t0 in running.values()]
-            wake += [t0 + self.worker_timeout_s for _, t0 in self._orphans.values()]
-            wake += [d for _, d in self._pending.values()]
-            if durations and idle and not queue:
-                limit = self.straggler_factor * per_row()
-                wake += [t0 + limit * units[u].rows + self.straggler_floor_s for u, _, t0 in running.values() if u not in dup]
-            refs = [*running, *self._pending, *self._orphans]
-            timeout = max(0.01, min(wake) - now) if wake else None
-            ready, _ = ray.wait(refs, num_returns=1, timeout=timeout)
-            now = time.monotonic()
-            for ref, (u, slot, t0) in list(running.items()):
-                if ref not in ready and now - t0 > self.worker_timeout_s:
-                    del running[ref]
-                    hung += 1
-                    self._hung(slot, phase, now - t0)
-                    if not done[u]:
-                        queue.appendleft(u)
-                        self.reruns += 1
-            hung += self._hung_orphans(exclude=ready)
-            if not ready:
-                self._expire()
-                continue
-            ref = ready[0]
-            if ref in self._pending:
-                slot = self._settle(ref)
-                if slot is not None:
-                    logger.info("%s joined the pool", slot.describe())
-                    idle.append(slot)
-                continue
-            if ref in self._orphans:
-                slot, _ = self._orphans.pop(ref)
-                out = fetch(ref)
-                if out.ok:
-                    idle.append(slot)
-                else:
-                    self._fault(slot)
-                continue
-            u, slot, t0 = running.pop(ref)
-            out = fetch(ref)
-            if out.ok:
-                busy += now - t0
-                if not done[u]:
-                    results[u], owners[u], done[u] = out.value, slot.wid, True
-                    durations.append((units[u].rows, now - t0))
-                idle.append(slot)
-            elif isinstance(out.error, ObjectLostError) and on_lost is not None and republish > 0 and on_lost(out.error):
-                republish -= 1
-                logger.info("a shared object was lost during %s; published it again", phase)
-                queue.appendleft(u)
-                self.reruns += 1
-                idle.append(slot)
-            else:
-                logger.info("%s failed during %s (%s); its unit will run again", slot.describe(), phase, type(out.error).__name__)
-                if not done[u]:
-                    queue.appendleft(u)
-                    self.reruns += 1
-                self._fault(slot)
-        for ref, (u, slot, t0) in running.items():  # losing copies: their workers are busy until they finish
-            busy += time.monotonic() - t0
-            self._orphans[ref] = (slot, t0)
-        self.hung += hung
-        self.duplicates += duplicates
-        wall = time.monotonic() - started
-        workers = len({id(s) for s in self.live}) or 1
-        return results, owners, PhaseStats(n, workers, wall, busy, duplicates, hung, tuple(durations))
+        return PhaseRun(self, phase, units, bind, on_lost).run()
 
     def _hung_orphans(self, exclude=()) -> int:
         now, found = time.monotonic(), 0
