@@ -168,7 +168,7 @@ class WorkerPool(RolloutBackend):
     def perturb(self, spec: PerturbSpec) -> pa.RecordBatch:
         self._require()
         rows = self.problem.horizon * spec.n_pairs
-        parts = self.model.units("perturb", rows, len(self.slots.live), rows)
+        parts = self.model.units("perturb", rows, len(self.slots.live), rows, self._row_s("perturb", 2.0))
         units = [Unit("perturb", (_NOMINAL, spec, pair_blocks(r, spec.n_pairs)), rows=len(r)) for r in split(rows, parts)]
         batches, _ = self._run("perturb", units)
         return _concat_batches(batches)
@@ -177,7 +177,7 @@ class WorkerPool(RolloutBackend):
         self._require()
         step_sizes = np.asarray(step_sizes, dtype=float)
         e = step_sizes.shape[0]
-        parts = self.model.units("candidates", e, len(self.slots.live), e)
+        parts = self.model.units("candidates", e, len(self.slots.live), e, self._row_s("candidates", float(self.problem.horizon)))
         units = [Unit("candidates", (_NOMINAL, gains, step_sizes[r.start : r.stop]), rows=len(r)) for r in split(e, parts)]
         parts_out, owners = self._run("candidates", units)
         costs = np.concatenate([np.asarray(c) for c, _ in parts_out])
@@ -226,6 +226,13 @@ class WorkerPool(RolloutBackend):
             raise RuntimeError("the worker pool is closed")
         if self._nominal_ref is None:
             raise RuntimeError("set_nominal must be called before perturb or candidates")
+
+    def _row_s(self, phase: str, steps_per_row: float) -> float | None:
+        """The phase's measured per-row time; before its first run, guessed from the forward pass (one simulated step per row)."""
+        s = self.model.row_s.get(phase)
+        if s is None and "forward" in self.model.row_s:
+            s = self.model.row_s["forward"] * steps_per_row
+        return s
 
     def _bind(self, args: tuple) -> tuple:
         return tuple(self._nominal_ref if a is _NOMINAL else a for a in args)
