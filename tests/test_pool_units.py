@@ -154,3 +154,27 @@ def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cl
     assert len(hung_lines) == 1 and f"worker {stopped[0]['wid']} (pid {stopped[0]['pid']}" in hung_lines[0]
     # Documented bound: the worker timeout plus a few seconds (the replacement's start).
     assert disturbed - undisturbed <= timeout + 8.0, (disturbed, undisturbed)
+
+
+@pytest.mark.ray
+def test_api_run_writes_per_phase_pool_stats_and_takes_a_worker_timeout(ray_cluster, tmp_path, capsys):
+    import json
+    import re
+
+    from driver import api
+    from roilqr_dist.errors import ConfigError
+
+    out = tmp_path / "run"
+    result = api.run("allen_cahn", set={"N": 16, "T": 10, "max_iter": 2}, workers=2, worker_timeout=30.0, output=out)
+    ref = _serial({"N": 16, "T": 10, "max_iter": 2})
+    assert result.final_cost == ref.final_cost
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["run"]["first_worker_seconds"] >= 0
+    for record in summary["records"]:
+        pool = record["pool"]
+        assert set(pool) >= {"perturb", "candidates", "forward"}
+        assert pool["perturb"]["units"] >= record["workers"] >= 1
+        assert 0 < pool["perturb"]["utilisation"] <= 1.0 + 1e-9
+    assert re.search(r"backend ray, workers [12] live", capsys.readouterr().out)
+    with pytest.raises(ConfigError, match="worker_timeout must be a number of seconds > 0"):
+        api.run("allen_cahn", set={"N": 16}, worker_timeout=0)
