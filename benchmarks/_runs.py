@@ -54,6 +54,7 @@ def summarise(result: SolveResult, problem) -> dict[str, Any]:
         "simulations": dict(result.simulations),
         "one_step_simulations": result.total_simulations,
         "rollout_calls": result.rollout_calls,
+        "pool": [r.pool for r in records],  # per iteration: units, utilisation, ... of each phase (Ray pool only)
     }
     return out
 
@@ -68,11 +69,15 @@ def run_solver(
     """Solve ``name`` with flat ``overrides`` (problem and solver keys) through ``driver.api.run``.
 
     ``backend="ray"`` uses the Ray connection of this process when there is
-    one (the benchmark connects once), else an embedded cluster for the call.
+    one (the benchmark connects once), else an embedded cluster for the call,
+    and waits for all ``workers`` before the first iteration so that every
+    timed iteration runs on the full pool.
     Returns (summary, result, run_config); the summary's ``startup_seconds`` is
     the call's wall time beyond the solver's own (pool start, cluster start).
     """
-    run = api.run(name, set=dict(overrides), backend=backend, workers=workers, max_workers=workers, progress=False, on_iteration=on_iteration)
+    run = api.run(
+        name, set=dict(overrides), backend=backend, workers=workers, max_workers=workers, progress=False, on_iteration=on_iteration, wait_for_workers=backend == "ray"
+    )
     problem = run.config.build_problem()
     summary = summarise(run.result, problem)
     summary["problem"] = describe(name, overrides, problem)

@@ -106,7 +106,7 @@ def entrypoint(args: argparse.Namespace) -> str:
         print(f"roilqr: warning: --output {args.output} is relative to the job's working directory on the cluster", file=sys.stderr)
     elif args.output:
         print(f"roilqr: warning: --output {args.output} is on the cluster's disk; use a store URI (s3://BUCKET/PREFIX) to fetch the results from here", file=sys.stderr)
-    for flag in ("preset", "basis", "seed", "workers", "max_workers", "output"):
+    for flag in ("preset", "basis", "seed", "workers", "max_workers", "worker_timeout", "output"):
         value = getattr(args, flag)
         if value is not None:
             words += [f"--{flag.replace('_', '-')}", str(value)]

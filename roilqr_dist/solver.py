@@ -55,6 +55,9 @@ class IterationRecord:
     workers: int
     seconds: dict[str, float]
     clamped: int = 0  # entries of the new nominal controls [T, n_u] at an actuator limit
+    # Per rollout phase, what a distributed backend measured: units, utilisation (busy
+    # worker-seconds / (workers x wall)), ... (RolloutBackend.phase_stats; {} for serial).
+    pool: dict[str, dict] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -310,7 +313,7 @@ def solve(
         mu = attempt.mu
         state.iteration, state.mu = m + 1, mu
         if not attempt.accepted:
-            record = IterationRecord(m, cost, 0.0, p, captured, n_pairs, 0.0, mu, backend.workers_alive(), sec, limits.at_limit(controls))
+            record = IterationRecord(m, cost, 0.0, p, captured, n_pairs, 0.0, mu, backend.workers_alive(), sec, clamped=limits.at_limit(controls), pool=backend.phase_stats())
             _finish_iteration(state, record, on_iteration, elapsed_before, started)
             stop_reason = attempt.reason
             break
@@ -323,7 +326,8 @@ def solve(
         controls, states, cost = attempt.controls, new_states, new_cost
         state.controls = controls
         record = IterationRecord(
-            m, cost, 1.0 - ratio, p, captured, n_pairs, attempt.step_size, attempt.mu_used, backend.workers_alive(), sec, limits.at_limit(controls)
+            m, cost, 1.0 - ratio, p, captured, n_pairs, attempt.step_size, attempt.mu_used, backend.workers_alive(), sec,
+            clamped=limits.at_limit(controls), pool=backend.phase_stats(),
         )
         _finish_iteration(state, record, on_iteration, elapsed_before, started)
         if ratio >= 1.0 - cfg.tol:
