@@ -19,7 +19,6 @@ import pytest
 from driver import api, checkpoint
 from driver import formats as f
 from driver.cli import main
-from driver.evaluate import evaluate_policy
 from roilqr_dist import SerialBackend, resolve, solve
 from roilqr_dist.lbfgs import lbfgs_reference
 from roilqr_dist.solver import initial_controls, run_limits
@@ -161,12 +160,10 @@ def test_ray_pool_with_limits_is_bit_identical_to_serial(workers):
     assert [r.clamped for r in result.records] == [r.clamped for r in reference.records]
     assert np.array_equal(result.controls, reference.controls) and np.array_equal(result.gains.feedback, reference.gains.feedback)
     assert reference.records[-1].clamped > 0
-    # the saved law evaluated on Ray tasks: same costs as in this process, every control clamped
-    from driver.artifacts import policy_from_result
-
-    policy, _ = policy_from_result(run, problem, result)
-    on_ray = evaluate_policy(run, policy, result.final_cost, noise=0.05, episodes=4, backend="ray", workers=workers)
-    here = evaluate_policy(run, policy, result.final_cost, noise=0.05, episodes=4, backend="serial")
+    # the law of the run evaluated on Ray tasks (public API, in memory): the same costs as in this process
+    ran = api.run("burgers", set=overrides, backend="serial", progress=False)
+    on_ray = api.evaluate(ran, noise=0.05, episodes=4, backend="ray", workers=workers)
+    here = api.evaluate(ran, noise=0.05, episodes=4, backend="serial")
     assert np.array_equal(on_ray.closed_loop, here.closed_loop) and np.array_equal(on_ray.open_loop, here.open_loop)
 
 
