@@ -254,8 +254,8 @@ def run(
     if resume_state is None:
         _, projected = projected_initial(model, run_config.solver)  # a bad init file fails here, before any cluster starts
         if projected:
-            box = run_limits(model, run_config.solver).to_json()
-            reporter.note(f"initial guess projected into the actuator limits: {projected} control value(s) clamped (u_min {box['u_min']}, u_max {box['u_max']})")
+            box = run_limits(model, run_config.solver).describe()
+            reporter.note(f"initial guess projected into the actuator limits ({box}): {projected} control value(s) clamped")
     out_dir, created = _prepare_output(output) if output is not None else (None, False)
     try:
         rollouts, close, where = _open_backend(backend, run_config, model, address, num_cpus, workers, max_workers)

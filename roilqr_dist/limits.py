@@ -87,6 +87,14 @@ class Limits:
     def contains(self, controls: np.ndarray) -> bool:
         return bool(np.all((controls >= self.lower_array) & (controls <= self.upper_array)))
 
+    def describe(self) -> str:
+        """``u_min = 0, u_max = inf`` (one number when a side is the same for every control, else the list)."""
+
+        def side(values):
+            return f"{values[0]:g}" if len(set(values)) == 1 else "[" + ", ".join(f"{x:g}" for x in values) + "]"
+
+        return f"u_min = {side(self.lower)}, u_max = {side(self.upper)}"
+
     def to_json(self) -> dict[str, list[float | None]]:
         """JSON-safe form: null for an unbounded side (JSON has no infinity)."""
 
@@ -123,7 +131,8 @@ def resolve(problem: Any, u_min: Bound | None = None, u_max: Bound | None = None
                 field_value = coerce(f"{name}{where}", field_value)
         sides.append(_per_control(name, field_value, n_u, default, where))
     lower, upper = sides
+    origin = {name: " (the model's default)" if value is None and getattr(problem, name, None) is not None else "" for name, value in (("u_min", u_min), ("u_max", u_max))}
     for i, (lo, hi) in enumerate(zip(lower, upper)):
         if not lo < hi:
-            raise ConfigError(f"u_min[{i}] = {lo:g} must be below u_max[{i}] = {hi:g} (control {i})")
+            raise ConfigError(f"u_min[{i}] = {lo:g}{origin['u_min']} must be below u_max[{i}] = {hi:g}{origin['u_max']} (control {i})")
     return Limits(lower, upper)

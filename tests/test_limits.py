@@ -42,6 +42,8 @@ def test_default_is_unbounded_and_round_trips():
     assert from_dict(again.to_dict()).limits() == again.limits()
     assert again.limits().to_json() == {"u_min": [-1.0, -2.0], "u_max": [3.0, 3.0]}
     assert limits.to_json() == {"u_min": [None, None], "u_max": [None, None]}
+    assert again.limits().describe() == "u_min = [-1, -2], u_max = 3"
+    assert Limits((0.0,) * 4, (math.inf,) * 4).describe() == "u_min = 0, u_max = inf"
 
 
 def test_model_default_limits_and_field_override(monkeypatch):
@@ -50,7 +52,7 @@ def test_model_default_limits_and_field_override(monkeypatch):
     assert run.limits() == Limits((0.0,) * 4, (math.inf,) * 4)  # heaters cannot cool
     assert resolve(HEAT, {"N": 6, "u_min": -math.inf}).limits() == Limits.unbounded(4)
     assert resolve(HEAT, {"N": 6, "u_max": 2}).limits() == Limits((0.0,) * 4, (2.0,) * 4)
-    with pytest.raises(ConfigError, match=r"u_min\[0\] = 0 must be below u_max\[0\] = -1"):
+    with pytest.raises(ConfigError, match=r"u_min\[0\] = 0 \(the model.s default\) must be below u_max\[0\] = -1 \(control 0\)"):
         resolve(HEAT, {"N": 6, "u_max": -1})
 
 
