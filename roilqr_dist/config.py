@@ -118,7 +118,7 @@ class RunConfig:
         return {
             "problem": self.problem,
             "problem_config": dataclasses.asdict(self.problem_config),
-            "solver": dataclasses.asdict(self.solver),
+            "solver": lim.json_safe(dataclasses.asdict(self.solver)),
         }
 
 

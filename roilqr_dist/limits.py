@@ -22,6 +22,7 @@ import numpy as np
 from .errors import ConfigError
 
 FIELDS = ("u_min", "u_max")
+INFINITIES = {"inf": math.inf, "+inf": math.inf, "-inf": -math.inf}  # the spelling of TOML and of our JSON files
 Bound = float | tuple[float, ...]
 
 
@@ -36,7 +37,25 @@ def coerce(name: str, value: Any) -> Bound | None:
     return _number(name, value)
 
 
+def json_safe(solver_fields: dict[str, Any]) -> dict[str, Any]:
+    """The u_min / u_max fields with infinities as the strings "inf" / "-inf" (JSON has no infinity; :func:`coerce` reads them back)."""
+    out = dict(solver_fields)
+    for name in FIELDS:
+        value = out.get(name)
+        if isinstance(value, tuple):
+            out[name] = [_json_number(x) for x in value]
+        elif value is not None:
+            out[name] = _json_number(value)
+    return out
+
+
+def _json_number(x: float) -> float | str:
+    return x if math.isfinite(x) else ("inf" if x > 0 else "-inf")
+
+
 def _number(label: str, value: Any) -> float:
+    if isinstance(value, str) and value.strip().lower() in INFINITIES:
+        return INFINITIES[value.strip().lower()]
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ConfigError(f"{label} must be a number (or -inf / inf), got {value!r}")
     if math.isnan(value):

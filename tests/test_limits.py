@@ -145,3 +145,17 @@ def test_submit_sends_toml_limits_as_set_pairs_that_parse_back(tmp_path):
     pairs = [words[i + 1] for i, w in enumerate(words) if w == "--set"]
     run = resolve("burgers", parse_set(pairs))
     assert run.limits() == Limits((-math.inf, -math.inf), (1.5, math.inf))
+
+
+def test_infinite_limits_are_strict_json_and_round_trip(tmp_path):
+    """summary.json / checkpoint.json carry the config: an infinite limit must not become JSON's non-standard Infinity."""
+    import json
+
+    def strict(constant):
+        raise AssertionError(f"non-standard JSON constant {constant}")
+
+    run = resolve(HEAT, {"N": 6, "u_min": -math.inf, "u_max": [1, 2, math.inf, 3]})
+    text = json.dumps(run.to_dict())
+    data = json.loads(text, parse_constant=strict)
+    assert data["solver"]["u_min"] == "-inf" and data["solver"]["u_max"] == [1.0, 2.0, "inf", 3.0]
+    assert from_dict(data).limits() == run.limits() == Limits((-math.inf,) * 4, (1.0, 2.0, math.inf, 3.0))
