@@ -156,6 +156,14 @@ def markdown(data: dict[str, Any]) -> str:
     )
 
 
+def _json_case(case: tuple) -> list:
+    """A case for the JSON file: infinite limits as "inf" / "-inf" (JSON has no infinity)."""
+    from roilqr_dist.limits import json_safe
+
+    name, bounded, unbounded = case
+    return [name, json_safe(bounded), json_safe(unbounded)]
+
+
 def print_hex(keys) -> None:
     for key in keys:
         name, _, unbounded = CASES[key]
@@ -195,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     data: dict[str, Any] = {
         "benchmark": "limits",
         "machine": c.machine(),
-        "settings": {"mode": "smoke" if args.smoke else "quick" if args.quick else "full", "repeats": args.repeats, "cases": {k: CASES[k] for k in keys}},
+        "settings": {"mode": "smoke" if args.smoke else "quick" if args.quick else "full", "repeats": args.repeats, "cases": {k: _json_case(CASES[k]) for k in keys}},
         "results": [run_case(key, init, args.repeats, extra, lbfgs_max_iter) for key in keys for init in INITS],
     }
     paths = c.write_results(args.out, "limits", data, markdown(data))
