@@ -22,6 +22,7 @@ import numpy as np
 from .errors import ConfigError
 
 FIELDS = ("u_min", "u_max")
+INFINITIES = {"inf": math.inf, "+inf": math.inf, "-inf": -math.inf}  # the spelling of TOML and of our JSON files
 Bound = float | tuple[float, ...]
 
 
@@ -36,7 +37,25 @@ def coerce(name: str, value: Any) -> Bound | None:
     return _number(name, value)
 
 
+def json_safe(solver_fields: dict[str, Any]) -> dict[str, Any]:
+    """The u_min / u_max fields with infinities as the strings "inf" / "-inf" (JSON has no infinity; :func:`coerce` reads them back)."""
+    out = dict(solver_fields)
+    for name in FIELDS:
+        value = out.get(name)
+        if isinstance(value, tuple):
+            out[name] = [_json_number(x) for x in value]
+        elif value is not None:
+            out[name] = _json_number(value)
+    return out
+
+
+def _json_number(x: float) -> float | str:
+    return x if math.isfinite(x) else ("inf" if x > 0 else "-inf")
+
+
 def _number(label: str, value: Any) -> float:
+    if isinstance(value, str) and value.strip().lower() in INFINITIES:
+        return INFINITIES[value.strip().lower()]
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ConfigError(f"{label} must be a number (or -inf / inf), got {value!r}")
     if math.isnan(value):
@@ -87,6 +106,14 @@ class Limits:
     def contains(self, controls: np.ndarray) -> bool:
         return bool(np.all((controls >= self.lower_array) & (controls <= self.upper_array)))
 
+    def describe(self) -> str:
+        """``u_min = 0, u_max = inf`` (one number when a side is the same for every control, else the list)."""
+
+        def side(values):
+            return f"{values[0]:g}" if len(set(values)) == 1 else "[" + ", ".join(f"{x:g}" for x in values) + "]"
+
+        return f"u_min = {side(self.lower)}, u_max = {side(self.upper)}"
+
     def to_json(self) -> dict[str, list[float | None]]:
         """JSON-safe form: null for an unbounded side (JSON has no infinity)."""
 
@@ -123,7 +150,8 @@ def resolve(problem: Any, u_min: Bound | None = None, u_max: Bound | None = None
                 field_value = coerce(f"{name}{where}", field_value)
         sides.append(_per_control(name, field_value, n_u, default, where))
     lower, upper = sides
+    origin = {name: " (the model's default)" if value is None and getattr(problem, name, None) is not None else "" for name, value in (("u_min", u_min), ("u_max", u_max))}
     for i, (lo, hi) in enumerate(zip(lower, upper)):
         if not lo < hi:
-            raise ConfigError(f"u_min[{i}] = {lo:g} must be below u_max[{i}] = {hi:g} (control {i})")
+            raise ConfigError(f"u_min[{i}] = {lo:g}{origin['u_min']} must be below u_max[{i}] = {hi:g}{origin['u_max']} (control {i})")
     return Limits(lower, upper)
