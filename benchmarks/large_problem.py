@@ -1,107 +1,202 @@
-"""A large problem: allen_cahn on a 256 x 256 grid (65 536 states) solved by RO-ILQR.
+"""Large problems (262 144 states, 2-D and 3-D) serially and on Ray workers, and the compiled kernels against numpy in whole solves.
 
-Full-order ILQR is out of reach at this size (p = 65 536: each iteration would
-need 65 540 perturbation pairs per step and a 65 536-dimensional Riccati
-pass); RO-ILQR works with a handful of POD modes.  Reported: wall time,
-iterations, modes per iteration, cost per iteration, seconds by phase, the
-peak resident memory of the driver, and the largest perturbation batch
-(capped at ``rollouts.MAX_BATCH_ENTRIES`` state entries per simulator call).
+Three parts, in one run, each solve through the public API (``driver.api.run``):
 
-    python benchmarks/large_problem.py                          # serial
-    python benchmarks/large_problem.py --backend ray --workers 2   # writes large_problem_ray.{json,md}
+* **large**: ``allen_cahn`` N = 512 (2-D), ``allen_cahn`` dim = 3, N = 64 and
+  ``cahn_hilliard`` dim = 3, N = 64 (each 262 144 states), serial and on an
+  embedded Ray cluster with 2 workers: solver time, wall time, iterations,
+  modes, costs, and peak memory: the largest resident set (RSS) of the whole
+  process tree (this process and every Ray process it started, summed),
+  sampled every 0.1 s, and the driver's own ``ru_maxrss``; beside the
+  memory estimate of ``roilqr_dist.memory`` and the budget;
+* **defaults**: the three default problems, serial, solver time best of 3,
+  ``kernel = "numba"`` (compiled) and ``kernel = "numpy"`` side by side;
+* **n256**: ``allen_cahn`` N = 256, serial, compiled and numpy side by side.
+
+    python benchmarks/large_problem.py                     # everything (tens of minutes on 2 loaded cores)
+    python benchmarks/large_problem.py --parts defaults n256
+    python benchmarks/large_problem.py --smoke --out /tmp/x
 """
 
 from __future__ import annotations
 
 import argparse
-import math
+import os
+import resource
 import sys
+import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import _common as c
-import _runs
 
-from roilqr_dist import rollouts
+from driver.api import run
+from roilqr_dist import memory
+from roilqr_dist.config import resolve
+
+LARGE = [("allen_cahn", {"N": 512}), ("allen_cahn", {"dim": 3, "N": 64}), ("cahn_hilliard", {"dim": 3, "N": 64})]
+SMOKE_LARGE = [("allen_cahn", {"N": 32, "max_iter": 2}), ("cahn_hilliard", {"dim": 3, "N": 8, "max_iter": 2})]
+DEFAULTS = ["burgers", "allen_cahn", "cahn_hilliard"]
+PARTS = ("large", "defaults", "n256")
+
+
+class TreeRss:
+    """Peak summed RSS of this process and all its descendants, sampled on a thread (Linux /proc)."""
+
+    def __init__(self, interval: float = 0.1) -> None:
+        self.interval, self.peak, self._stop = interval, 0, threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, tree_rss(os.getpid()))
+            self._stop.wait(self.interval)
+
+
+def tree_rss(root: int) -> int:
+    """Bytes resident in ``root`` and its descendants now."""
+    parents: dict[int, int] = {}
+    rss: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            status = (entry / "status").read_text()
+        except OSError:
+            continue
+        fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
+        pid = int(entry.name)
+        parents[pid] = int(fields.get("PPid", "0").strip() or 0)
+        rss[pid] = int(fields.get("VmRSS", "0 kB").split()[0]) * 1024 if "VmRSS" in fields else 0
+    total = 0
+    for pid in rss:
+        p = pid
+        while p and p != root:
+            p = parents.get(p, 0)
+        if p == root:
+            total += rss[pid]
+    return total
+
+
+def label(name: str, overrides: dict[str, Any]) -> str:
+    if name == "burgers":
+        return "burgers"
+    n, dim = overrides.get("N", 50 if name == "allen_cahn" else 20), overrides.get("dim", 2)
+    return f"{name} {'x'.join([str(n)] * dim)}"
+
+
+def solve_once(name: str, overrides: dict[str, Any], backend: str = "serial", workers: int | None = None) -> dict[str, Any]:
+    cfg = resolve(name, overrides)
+    est = memory.estimate(cfg.problem_config.state_size(), 4 if name != "burgers" else 2, cfg.problem_config.T, cfg.solver)
+    budget, source = memory.budget_bytes()
+    with TreeRss() as sampler:
+        started = time.perf_counter()
+        res = run(name, set=overrides, backend=backend, workers=workers, progress=False)
+        wall = time.perf_counter() - started
+    r = res.result
+    return {
+        "problem": name, "overrides": overrides, "label": label(name, overrides), "backend": backend, "workers": res.workers,
+        "n_x": cfg.problem_config.state_size(), "seconds": r.seconds, "wall_seconds": wall, "iterations": r.iterations,
+        "stop_reason": r.stop_reason, "initial_cost": r.initial_cost, "final_cost": r.final_cost, "modes": [x.modes for x in r.records],
+        "peak_tree_rss_gb": sampler.peak / 1e9, "driver_maxrss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9,
+        "estimate_gb": est.total / 1e9, "budget_gb": budget / 1e9, "budget_source": source,
+    }
+
+
+def part_large(cases, backends, workers: int) -> list[dict[str, Any]]:
+    rows = []
+    for name, overrides in cases:
+        for backend in backends:
+            row = solve_once(name, overrides, backend, workers if backend == "ray" else None)
+            rows.append(row)
+            print(f"{row['label']:28s} {backend:6s} {row['seconds']:7.1f} s solver, {row['wall_seconds']:7.1f} s wall, {row['iterations']} it, "
+                  f"{row['stop_reason']}, peak RSS {row['peak_tree_rss_gb']:.2f} GB (estimate {row['estimate_gb']:.2f})", flush=True)
+    return rows
+
+
+def part_kernels(cases, repeats: int) -> list[dict[str, Any]]:
+    """Serial solver times, compiled and numpy kernels interleaved, best of ``repeats``."""
+    rows = []
+    for name, overrides in cases:
+        runs: dict[str, list[dict[str, Any]]] = {"numba": [], "numpy": []}
+        for _ in range(repeats):
+            for kernel in runs:
+                runs[kernel].append(solve_once(name, dict(overrides, kernel=kernel)))
+        best = {k: min(v, key=lambda r: r["seconds"]) for k, v in runs.items()}
+        same = best["numba"]["final_cost"] == best["numpy"]["final_cost"] and best["numba"]["iterations"] == best["numpy"]["iterations"]
+        row = {"label": label(name, overrides), "problem": name, "overrides": overrides, "repeats": repeats,
+               "compiled_seconds": best["numba"]["seconds"], "numpy_seconds": best["numpy"]["seconds"],
+               "speedup": best["numpy"]["seconds"] / best["numba"]["seconds"], "same_result": same,
+               "iterations": best["numba"]["iterations"], "final_cost": best["numba"]["final_cost"],
+               "all_seconds": {k: [r["seconds"] for r in v] for k, v in runs.items()}}
+        rows.append(row)
+        print(f"{row['label']:28s} compiled {row['compiled_seconds']:.3f} s, numpy {row['numpy_seconds']:.3f} s, x{row['speedup']:.2f}, same result {same}", flush=True)
+    return rows
+
+
+def markdown(data: dict[str, Any]) -> str:
+    parts = ["# Large problems and whole-solve kernel comparison", c.machine_line(data["machine"])]
+    if data.get("large"):
+        parts += [
+            "## 262 144 states, serial and on Ray workers",
+            "Solver = the RO-ILQR loop's wall time; wall = the whole `driver.api.run` call (Ray: cluster start and "
+            "shutdown included). Peak RSS = the largest summed resident set of this process and every process it "
+            "started (Ray: raylet, GCS, workers), sampled every 0.1 s. Estimate = `roilqr_dist.memory`'s upper "
+            f"bound for the driver; budget {data['large'][0]['budget_gb']:.3g} GB ({data['large'][0]['budget_source']}).",
+            c.table(
+                ["problem", "backend", "solver time", "wall time", "iterations", "stop", "initial cost", "final cost", "modes", "peak RSS (tree)", "driver ru_maxrss", "estimate"],
+                [[r["label"], r["backend"] + (f" ({r['workers']} workers)" if r["backend"] == "ray" else ""), c.fmt_seconds(r["seconds"]),
+                  c.fmt_seconds(r["wall_seconds"]), r["iterations"], r["stop_reason"], f"{r['initial_cost']:.6g}", f"{r['final_cost']:.6g}",
+                  " ".join(map(str, r["modes"])), f"{r['peak_tree_rss_gb']:.2f} GB", f"{r['driver_maxrss_gb']:.2f} GB", f"{r['estimate_gb']:.2f} GB"]
+                 for r in data["large"]],
+            ),
+        ]
+    for key, title in (("defaults", "Default problems, serial solver time"), ("n256", "allen_cahn 256 x 256, serial solver time")):
+        if data.get(key):
+            parts += [
+                f"## {title}: compiled vs numpy kernels",
+                f"Best of {data[key][0]['repeats']} (interleaved); same result = identical final cost and iterations (the kernels are bit-identical).",
+                c.table(["problem", "compiled", "numpy", "speed-up", "iterations", "final cost", "same result"],
+                        [[r["label"], c.fmt_seconds(r["compiled_seconds"]), c.fmt_seconds(r["numpy_seconds"]), f"{r['speedup']:.2f}x",
+                          r["iterations"], f"{r['final_cost']:.8g}", r["same_result"]] for r in data[key]]),
+            ]
+    return "\n\n".join(parts)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--N", type=int, default=256, help="grid size (default 256)")
-    parser.add_argument("--backend", choices=("serial", "ray"), default="serial")
-    parser.add_argument("--workers", type=int, help="Ray pool size (default: the machine's cores)")
-    parser.add_argument("--max-iter", type=int, help="iteration cap (default: the preset's)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--smoke", action="store_true", help="N = 32, 2 iterations, for the smoke test")
+    parser.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS))
+    parser.add_argument("--backends", nargs="+", choices=("serial", "ray"), default=["serial", "ray"])
+    parser.add_argument("--workers", type=int, default=2, help="Ray workers for the large runs (default 2)")
+    parser.add_argument("--repeats", type=int, default=3, help="repeats of the kernel comparisons (best of)")
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, serial, 2 iterations, for the smoke test")
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
+    if args.smoke and args.out == c.DEFAULT_OUT:
+        args.out = c.DEFAULT_OUT / "quick"  # a smoke run never overwrites the committed full results
+    data: dict[str, Any] = {"benchmark": "large_problem", "machine": c.machine(), "settings": vars(args) | {"out": str(args.out)}}
     if args.smoke:
-        args.N, args.max_iter = 32, args.max_iter or 2
-    overrides: dict[str, Any] = {"N": args.N, "seed": args.seed}
-    if args.max_iter is not None:
-        overrides["max_iter"] = args.max_iter
-
-    shutdown = lambda: None  # noqa: E731
-    factory = None
-    if args.backend == "ray":
-        from workers.cluster import connect
-        from workers.pool import WorkerPool
-
-        shutdown = connect(None, args.workers)
-
-        def factory(run_config, problem):
-            return WorkerPool(run_config.to_dict(), num_workers=args.workers)
-
-    progress = []
-
-    def on_iteration(record, state):
-        progress.append(record)
-        print(f"  iteration {record.iteration:3d}  cost {record.cost:.8g}  modes {record.modes:3d}  {sum(record.seconds.values()):7.2f} s", flush=True)
-
-    try:
-        started = time.perf_counter()
-        summary, result, run_config = _runs.run_solver("allen_cahn", overrides, backend_factory=factory, on_iteration=on_iteration)
-        wall = time.perf_counter() - started
-    finally:
-        shutdown()
-    n_x = summary["problem"]["n_x"]
-    largest_pairs = max(summary["pairs"]) if summary["pairs"] else 0
-    per_group = max(1, rollouts.MAX_BATCH_ENTRIES // (2 * max(largest_pairs, 1) * n_x))
-    steps_per_call = min(per_group, summary["problem"]["T"])
-    summary.update(
-        {
-            "wall_seconds_including_setup": wall,
-            "backend": args.backend,
-            "largest_perturbation_batch_rows": 2 * largest_pairs * steps_per_call,
-            "largest_perturbation_batch_gb": 2 * largest_pairs * steps_per_call * n_x * 8 / 1e9,
-            "max_batch_entries": rollouts.MAX_BATCH_ENTRIES,
-            "peak_rss_gb": _runs.peak_rss_gb(),
-        }
-    )
-    data = {"benchmark": "large_problem", "machine": c.machine(), "settings": {"N": args.N, "backend": args.backend, "workers": args.workers, "max_iter": args.max_iter, "seed": args.seed}, "result": summary}
-    phases = ", ".join(f"{p} {c.fmt_seconds(s)}" for p, s in summary["phase_seconds"].items())
-    md = "\n\n".join(
-        [
-            f"# Large problem: allen_cahn {args.N} x {args.N} ({n_x} states), RO-ILQR",
-            c.machine_line(data["machine"]),
-            c.table(
-                ["backend", "wall time", "iterations", "stop", "initial cost", "final cost", "modes per iteration", "peak RSS (driver)"],
-                [[
-                    args.backend + (f" ({args.workers or 'all'} workers)" if args.backend == "ray" else ""),
-                    c.fmt_seconds(summary["seconds"]), summary["iterations"], summary["stop_reason"],
-                    f"{summary['initial_cost']:.6g}", f"{summary['final_cost']:.6g}", " ".join(map(str, summary["modes"])),
-                    f"{summary['peak_rss_gb']:.2f} GB",
-                ]],
-            ),
-            f"Seconds by phase: {phases}. Largest perturbation call: {summary['largest_perturbation_batch_rows']} rows "
-            f"({summary['largest_perturbation_batch_gb']:.2f} GB of states; cap {rollouts.MAX_BATCH_ENTRIES} entries per call). "
-            f"One-step simulations: {summary['one_step_simulations']}.",
-        ]
-    )
-    paths = c.write_results(args.out, "large_problem" if args.backend == "serial" else "large_problem_ray", data, md)
-    print(f"{summary['seconds']:.1f} s, {summary['iterations']} iterations, cost {summary['initial_cost']:.6g} -> {summary['final_cost']:.6g}, modes {summary['modes']}")
+        data["large"] = part_large(SMOKE_LARGE, ["serial"], args.workers)
+        data["defaults"] = part_kernels([("burgers", {"n_nodes": 20, "T": 5, "max_iter": 2})], 1)
+    else:
+        if "large" in args.parts:
+            data["large"] = part_large(LARGE, args.backends, args.workers)
+        if "defaults" in args.parts:
+            data["defaults"] = part_kernels([(name, {}) for name in DEFAULTS], args.repeats)
+        if "n256" in args.parts:
+            data["n256"] = part_kernels([("allen_cahn", {"N": 256})], 1)
+    paths = c.write_results(args.out, "large_problem", data, markdown(data))
     print(f"wrote {paths[0]} and {paths[1]}")
-    return 0 if math.isfinite(summary["final_cost"]) else 1
+    return 0
 
 
 if __name__ == "__main__":

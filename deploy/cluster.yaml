@@ -99,11 +99,14 @@ initialization_commands: []
 
 # Install roilqr-dist on every node (inside the container).  The image's Ray 2.61
 # satisfies the package's ray[default] requirement, so pip leaves Ray alone and
-# adds numpy/scipy/pyarrow if missing.  Instead of the shipped wheel, from git:
+# adds numpy/scipy/pyarrow/numba if missing.  Instead of the shipped wheel, from git:
 #   pip install "roilqr-dist @ git+https://github.com/YOUR_ORG/roilqr-dist.git@v0.1.0"
+# The last command compiles the simulator kernels once per node into numba's cache (next to the
+# installed package, or NUMBA_CACHE_DIR if set), so that no run pays the compile cost.
 setup_commands:
     - pip install --no-cache-dir ~/roilqr-dist/roilqr_dist-*.whl
     - roilqr --help > /dev/null
+    - python -c "from roilqr_dist.problems.kernels import prewarm; prewarm()"
 
 head_setup_commands:
     - pip install --no-cache-dir 'boto3>=1.26'   # the autoscaler launches EC2 workers

@@ -41,8 +41,9 @@ def test_simulator_smoke(tmp_path):
     assert data["all_checks_ok"]
     assert {r["name"] for r in data["results"]} == {"burgers", "allen_cahn", "cahn_hilliard"}
     for r in data["results"]:
-        assert r["check"]["bit_identical_to_reference"] and r["check"]["batch_invariant"]
-        assert r["cell_updates_per_s"] > 0 and r["ratio_to_limit"] > 0 and r["speedup"] > 0
+        assert r["check"]["bit_identical_to_numpy"] and r["check"]["batch_invariant"]
+        assert r["compiled"]["cell_updates_per_s"] > 0 and r["compiled"]["ratio_to_limit"] > 0 and r["speedup_vs_numpy"] > 0
+        assert r["numpy"]["cell_updates_per_s"] > 0
 
 
 def test_paper_table_smoke(tmp_path):
@@ -81,11 +82,13 @@ def test_peer_lbfgs_smoke(tmp_path):
 
 
 def test_large_problem_smoke(tmp_path):
-    data = run_script("large_problem.py", tmp_path)
-    result = data["result"]
-    assert result["problem"]["n_x"] == 32 * 32
-    assert result["iterations"] == 2 and result["final_cost"] < result["initial_cost"]
-    assert all(m < 32 * 32 for m in result["modes"])
+    data = run_script("large_problem.py", tmp_path, timeout=300)
+    assert [r["n_x"] for r in data["large"]] == [32 * 32, 8**3]
+    for r in data["large"]:
+        assert r["iterations"] == 2 and r["final_cost"] < r["initial_cost"]
+        assert all(m < r["n_x"] for m in r["modes"])
+        assert 0 < r["peak_tree_rss_gb"] and 0 < r["estimate_gb"] < r["budget_gb"]
+    assert data["defaults"][0]["same_result"] and data["defaults"][0]["speedup"] > 0
 
 
 def test_scaling_smoke(tmp_path):

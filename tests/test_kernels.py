@@ -105,3 +105,22 @@ def test_non_contiguous_inputs_are_accepted():
     states, controls = random_inputs(problem, 8)
     strided, cstrided = states[::2], controls[::2]
     assert np.array_equal(problem.step(strided, cstrided), problem.step_numpy(strided, cstrided))
+
+
+def test_thread_count_follows_omp_num_threads_unless_numba_num_threads_is_set():
+    """Ray sets OMP_NUM_THREADS in each actor to the CPUs it reserved; NUMBA_NUM_THREADS wins where given."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    code = "from roilqr_dist.problems import kernels; print(kernels.threads())"
+
+    def threads(**env):
+        base = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "NUMBA_NUM_THREADS")}
+        out = subprocess.run([sys.executable, "-c", code], env=dict(base, PYTHONPATH=str(root), **env), capture_output=True, text=True, check=True)
+        return int(out.stdout.strip())
+
+    assert threads(OMP_NUM_THREADS="1") == 1
+    assert threads(OMP_NUM_THREADS="1", NUMBA_NUM_THREADS="2") == 2

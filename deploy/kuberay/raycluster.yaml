@@ -57,7 +57,7 @@ spec:
       spec:
         containers:
           - name: ray-head
-            image: roilqr-dist:0.1.0
+            image: roilqr-dist:0.1.0  # numba kernel cache pre-warmed in the image (NUMBA_CACHE_DIR, deploy/Dockerfile)
             imagePullPolicy: IfNotPresent
             env:
               - name: RAY_AUTH_MODE
@@ -104,7 +104,7 @@ spec:
         spec:
           containers:
             - name: ray-worker
-              image: roilqr-dist:0.1.0
+              image: roilqr-dist:0.1.0  # numba kernel cache pre-warmed in the image (NUMBA_CACHE_DIR, deploy/Dockerfile)
               imagePullPolicy: IfNotPresent
               env:
                 - name: RAY_AUTH_MODE

@@ -36,7 +36,7 @@ spec:
       restartPolicy: Never
       containers:
         - name: ray-job-submitter
-          image: roilqr-dist:0.1.0
+          image: roilqr-dist:0.1.0  # numba kernel cache pre-warmed in the image (NUMBA_CACHE_DIR, deploy/Dockerfile)
           imagePullPolicy: IfNotPresent
           env:
             - name: RAY_AUTH_MODE
@@ -86,7 +86,7 @@ spec:
         spec:
           containers:
             - name: ray-head
-              image: roilqr-dist:0.1.0
+              image: roilqr-dist:0.1.0  # numba kernel cache pre-warmed in the image (NUMBA_CACHE_DIR, deploy/Dockerfile)
               imagePullPolicy: IfNotPresent
               env:
                 - name: RAY_AUTH_MODE
@@ -132,7 +132,7 @@ spec:
           spec:
             containers:
               - name: ray-worker
-                image: roilqr-dist:0.1.0
+                image: roilqr-dist:0.1.0  # numba kernel cache pre-warmed in the image (NUMBA_CACHE_DIR, deploy/Dockerfile)
                 imagePullPolicy: IfNotPresent
                 env:
                   - name: RAY_AUTH_MODE

@@ -17,9 +17,11 @@ Threads: a batch of two or more rows with at least PARALLEL_MIN_WORK
 cell-updates runs over rows with ``prange`` (numba's ``parallel=True``);
 smaller ones stay on the calling thread, since waking the pool costs more
 than they take (microseconds on an idle machine, milliseconds on a loaded
-one).  The count is numba's: ``NUMBA_NUM_THREADS`` if set, else
-``os.cpu_count()``, for a serial run; a Ray worker should call
-:func:`set_threads` with the CPUs it reserved (its ``num_cpus``).
+one).  The count: ``NUMBA_NUM_THREADS`` if set; else ``OMP_NUM_THREADS`` if
+set, which Ray sets in every actor to the CPUs it reserved (its
+``num_cpus``), so a worker uses one thread per reserved CPU; else
+``os.cpu_count()`` (a serial run uses the whole machine).  A worker may also
+call :func:`set_threads` with its ``num_cpus`` explicitly.
 
 Compile cache: ``cache=True`` writes the machine code next to this file
 (``__pycache__``) or, where that is not writable or ``NUMBA_CACHE_DIR`` is set,
@@ -30,6 +32,8 @@ a problem's first ``step``.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 from numba import config as _numba_config
 from numba import get_num_threads, njit, prange
@@ -39,6 +43,13 @@ __all__ = ["burgers", "phase_field", "set_threads", "threads"]
 
 # Cell-updates (rows x cells x substeps) below which a batch runs on one thread (~1-2 ms of work).
 PARALLEL_MIN_WORK = 1 << 22
+
+
+def _initial_threads() -> None:
+    """OMP_NUM_THREADS (Ray's per-actor CPU count) caps the threads unless NUMBA_NUM_THREADS is given."""
+    text = os.environ.get("OMP_NUM_THREADS", "")
+    if "NUMBA_NUM_THREADS" not in os.environ and text.isdigit() and int(text) >= 1:
+        set_threads(int(text))
 
 
 def set_threads(n: int) -> int:
@@ -53,6 +64,32 @@ def threads() -> int:
     return get_num_threads()
 
 
+_initial_threads()
+
+
+def prewarm() -> list[str]:
+    """Compile (or load from the cache) every kernel variant: each built-in problem in 2-D and 3-D, one row and a threaded batch.
+
+    The deploy files run this once at image or node set-up time
+    (``python -c "from roilqr_dist.problems.kernels import prewarm; prewarm()"``)
+    so that no run pays the compile cost.  Returns the problems stepped.
+    """
+    from ..config import resolve  # here: config imports the problems package
+
+    global PARALLEL_MIN_WORK
+    saved, PARALLEL_MIN_WORK = PARALLEL_MIN_WORK, 0  # tiny batches, but through the threaded variants too
+    done = []
+    try:
+        for name, overrides in (("burgers", {}), ("allen_cahn", {}), ("cahn_hilliard", {}), ("allen_cahn", {"dim": 3, "N": 4}), ("cahn_hilliard", {"dim": 3, "N": 4})):
+            problem = resolve(name, overrides).build_problem()
+            for rows in (1, 2):
+                problem.step(np.repeat(problem.x0[None], rows, axis=0), np.zeros((rows, problem.n_u)))
+            done.append(f"{name} dim={overrides.get('dim', 1 if name == 'burgers' else 2)}")
+    finally:
+        PARALLEL_MIN_WORK = saved
+    return done
+
+
 def _parallel(states: np.ndarray, substeps: int) -> bool:
     rows, cells = states.shape
     return rows > 1 and rows * cells * substeps >= PARALLEL_MIN_WORK and get_num_threads() > 1
@@ -62,11 +99,9 @@ def _parallel(states: np.ndarray, substeps: int) -> bool:
 
 
 @njit(cache=True)
-def _burgers_row(u0, c0, c1, substeps, adv, dif, out):
-    """K substeps of one row; ``a`` and ``b`` are padded [n + 2] grids holding U1, U2 at the ends."""
+def _burgers_row(u0, c0, c1, substeps, adv, dif, a, b, out):
+    """K substeps of one row in the padded [n + 2] scratch grids ``a``, ``b`` (U1, U2 at the ends)."""
     n = u0.shape[0]
-    a = np.empty(n + 2)
-    b = np.empty(n + 2)
     a[0] = c0
     b[0] = c0
     a[n + 1] = c1
@@ -84,21 +119,26 @@ def _burgers_row(u0, c0, c1, substeps, adv, dif, out):
 
 
 @njit(cache=True, parallel=True)
-def _burgers_par(states, controls, substeps, adv, dif, out):
-    for r in prange(states.shape[0]):
-        _burgers_row(states[r], controls[r, 0], controls[r, 1], substeps, adv, dif, out[r])
+def _burgers_par(states, controls, substeps, adv, dif, out, chunks):
+    rows, n = states.shape
+    for c in prange(chunks):  # one chunk per thread, each with its own scratch; rows c, c + chunks, ...
+        a, b = np.empty(n + 2), np.empty(n + 2)
+        for r in range(c, rows, chunks):
+            _burgers_row(states[r], controls[r, 0], controls[r, 1], substeps, adv, dif, a, b, out[r])
 
 
 @njit(cache=True)
-def _burgers_ser(states, controls, substeps, adv, dif, out):
-    for r in range(states.shape[0]):
-        _burgers_row(states[r], controls[r, 0], controls[r, 1], substeps, adv, dif, out[r])
+def _burgers_ser(states, controls, substeps, adv, dif, out, chunks):
+    rows, n = states.shape
+    a, b = np.empty(n + 2), np.empty(n + 2)
+    for r in range(rows):
+        _burgers_row(states[r], controls[r, 0], controls[r, 1], substeps, adv, dif, a, b, out[r])
 
 
 def burgers(states: np.ndarray, controls: np.ndarray, substeps: int, adv: float, dif: float) -> np.ndarray:
     out = np.empty_like(states)
     kernel = _burgers_par if _parallel(states, substeps) else _burgers_ser
-    kernel(states, controls, substeps, adv, dif, out)
+    kernel(states, controls, substeps, adv, dif, out, min(get_num_threads(), states.shape[0]))
     return out
 
 
@@ -193,11 +233,13 @@ def _laplacian_step_3d(src, dst, rate):
 
 
 @njit(cache=True)
-def _phase_row_2d(phi0, c, mask, cahn_hilliard, substeps, gamma, rate, out):
-    """K substeps of one row [N^2]; ``mask`` the region-A grid (uint8 [N, N]), ``c`` = (T_A, h_A, T_B, h_B)."""
+def _phase_row_2d(phi0, c, mask, cahn_hilliard, substeps, gamma, rate, a, b, out):
+    """K substeps of one row [N^2] in the scratch grids ``a``, ``b`` [N, N]; ``mask`` region A (uint8 [N, N]).
+
+    ``c`` = (T_A, h_A, T_B, h_B).
+    """
     ta, ha, tb, hb = -2.0 * c[0], -1.0 * c[1], -2.0 * c[2], -1.0 * c[3]
-    a = phi0.reshape(mask.shape).copy()
-    b = np.empty_like(a)
+    a[...] = phi0.reshape(mask.shape)
     for _ in range(substeps):
         if cahn_hilliard:  # b = -mu, then a += lap(-mu) (-M dt)
             _potential_2d(a, b, mask, ta, ha, tb, hb, gamma, 0.0, 1)
@@ -209,11 +251,10 @@ def _phase_row_2d(phi0, c, mask, cahn_hilliard, substeps, gamma, rate, out):
 
 
 @njit(cache=True)
-def _phase_row_3d(phi0, c, mask, cahn_hilliard, substeps, gamma, rate, out):
-    """As :func:`_phase_row_2d` for a row [N^3] and a mask [N, N, N]."""
+def _phase_row_3d(phi0, c, mask, cahn_hilliard, substeps, gamma, rate, a, b, out):
+    """As :func:`_phase_row_2d` for a row [N^3], scratch and mask [N, N, N]."""
     ta, ha, tb, hb = -2.0 * c[0], -1.0 * c[1], -2.0 * c[2], -1.0 * c[3]
-    a = phi0.reshape(mask.shape).copy()
-    b = np.empty_like(a)
+    a[...] = phi0.reshape(mask.shape)
     for _ in range(substeps):
         if cahn_hilliard:
             _potential_3d(a, b, mask, ta, ha, tb, hb, gamma, 0.0, 1)
@@ -224,28 +265,39 @@ def _phase_row_3d(phi0, c, mask, cahn_hilliard, substeps, gamma, rate, out):
     out[:] = a.reshape(-1)
 
 
-@njit(cache=True, parallel=True)
-def _phase_par_2d(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out):
-    for r in prange(states.shape[0]):
-        _phase_row_2d(states[r], controls[r], mask, cahn_hilliard, substeps, gamma, rate, out[r])
-
-
-@njit(cache=True)
-def _phase_ser_2d(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out):
-    for r in range(states.shape[0]):
-        _phase_row_2d(states[r], controls[r], mask, cahn_hilliard, substeps, gamma, rate, out[r])
+# Batch drivers: the threaded ones split the rows into one chunk per thread (rows c, c + chunks, ...),
+# each chunk with its own two scratch grids, allocated once per call (a fresh allocation per row of
+# a 512^2 grid cost more in page faults than the arithmetic).
 
 
 @njit(cache=True, parallel=True)
-def _phase_par_3d(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out):
-    for r in prange(states.shape[0]):
-        _phase_row_3d(states[r], controls[r], mask, cahn_hilliard, substeps, gamma, rate, out[r])
+def _phase_par_2d(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out, chunks):
+    for c in prange(chunks):
+        a, b = np.empty(mask.shape), np.empty(mask.shape)
+        for r in range(c, states.shape[0], chunks):
+            _phase_row_2d(states[r], controls[r], mask, cahn_hilliard, substeps, gamma, rate, a, b, out[r])
 
 
 @njit(cache=True)
-def _phase_ser_3d(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out):
+def _phase_ser_2d(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out, chunks):
+    a, b = np.empty(mask.shape), np.empty(mask.shape)
     for r in range(states.shape[0]):
-        _phase_row_3d(states[r], controls[r], mask, cahn_hilliard, substeps, gamma, rate, out[r])
+        _phase_row_2d(states[r], controls[r], mask, cahn_hilliard, substeps, gamma, rate, a, b, out[r])
+
+
+@njit(cache=True, parallel=True)
+def _phase_par_3d(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out, chunks):
+    for c in prange(chunks):
+        a, b = np.empty(mask.shape), np.empty(mask.shape)
+        for r in range(c, states.shape[0], chunks):
+            _phase_row_3d(states[r], controls[r], mask, cahn_hilliard, substeps, gamma, rate, a, b, out[r])
+
+
+@njit(cache=True)
+def _phase_ser_3d(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out, chunks):
+    a, b = np.empty(mask.shape), np.empty(mask.shape)
+    for r in range(states.shape[0]):
+        _phase_row_3d(states[r], controls[r], mask, cahn_hilliard, substeps, gamma, rate, a, b, out[r])
 
 
 _PHASE = {(2, False): _phase_ser_2d, (2, True): _phase_par_2d, (3, False): _phase_ser_3d, (3, True): _phase_par_3d}
@@ -254,5 +306,6 @@ _PHASE = {(2, False): _phase_ser_2d, (2, True): _phase_par_2d, (3, False): _phas
 def phase_field(states, controls, mask, cahn_hilliard: bool, substeps: int, gamma: float, rate: float) -> np.ndarray:
     """One control step of a batch [B, N^dim]; ``mask`` [N]*dim uint8 region A; ``rate`` M dt (AC) or -M dt (CH)."""
     out = np.empty_like(states)
-    _PHASE[mask.ndim, _parallel(states, substeps)](states, controls, mask, cahn_hilliard, substeps, gamma, rate, out)
+    kernel = _PHASE[mask.ndim, _parallel(states, substeps)]
+    kernel(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out, min(get_num_threads(), states.shape[0]))
     return out
