@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import _common as c
-
 from driver.api import run
 from roilqr_dist import memory
 from roilqr_dist.config import resolve
@@ -78,12 +77,12 @@ def tree_rss(root: int) -> int:
         parents[pid] = int(fields.get("PPid", "0").strip() or 0)
         rss[pid] = int(fields.get("VmRSS", "0 kB").split()[0]) * 1024 if "VmRSS" in fields else 0
     total = 0
-    for pid in rss:
+    for pid, resident in rss.items():
         p = pid
         while p and p != root:
             p = parents.get(p, 0)
         if p == root:
-            total += rss[pid]
+            total += resident
     return total
 
 
@@ -129,8 +128,8 @@ def part_kernels(cases, repeats: int) -> list[dict[str, Any]]:
     for name, overrides in cases:
         runs: dict[str, list[dict[str, Any]]] = {"numba": [], "numpy": []}
         for _ in range(repeats):
-            for kernel in runs:
-                runs[kernel].append(solve_once(name, dict(overrides, kernel=kernel)))
+            for kernel, results in runs.items():
+                results.append(solve_once(name, dict(overrides, kernel=kernel)))
         best = {k: min(v, key=lambda r: r["seconds"]) for k, v in runs.items()}
         same = best["numba"]["final_cost"] == best["numpy"]["final_cost"] and best["numba"]["iterations"] == best["numpy"]["iterations"]
         row = {"label": label(name, overrides), "problem": name, "overrides": overrides, "repeats": repeats,
@@ -148,10 +147,12 @@ def markdown(data: dict[str, Any]) -> str:
     if data.get("large"):
         parts += [
             "## 262 144 states, serial and on Ray workers",
-            "Solver = the RO-ILQR loop's wall time; wall = the whole `driver.api.run` call (Ray: cluster start and "
-            "shutdown included). Peak RSS = the largest summed resident set of this process and every process it "
-            "started (Ray: raylet, GCS, workers), sampled every 0.1 s. Estimate = `roilqr_dist.memory`'s upper "
-            f"bound for the driver; budget {data['large'][0]['budget_gb']:.3g} GB ({data['large'][0]['budget_source']}).",
+            (
+                "Solver = the RO-ILQR loop's wall time; wall = the whole `driver.api.run` call (Ray: cluster start and "
+                "shutdown included). Peak RSS = the largest summed resident set of this process and every process it "
+                "started (Ray: raylet, GCS, workers), sampled every 0.1 s. Estimate = `roilqr_dist.memory`'s upper "
+                f"bound for the driver; budget {data['large'][0]['budget_gb']:.3g} GB ({data['large'][0]['budget_source']})."
+            ),
             c.table(
                 ["problem", "backend", "solver time", "wall time", "iterations", "stop", "initial cost", "final cost", "modes", "peak RSS (tree)", "driver ru_maxrss", "estimate"],
                 [[r["label"], r["backend"] + (f" ({r['workers']} workers)" if r["backend"] == "ray" else ""), c.fmt_seconds(r["seconds"]),
