@@ -98,13 +98,17 @@ def solve_once(name: str, overrides: dict[str, Any], backend: str = "serial", wo
     est = memory.estimate(cfg.problem_config.state_size(), 4 if name != "burgers" else 2, cfg.problem_config.T, cfg.solver)
     budget, source = memory.budget_bytes()
     with TreeRss() as sampler:
-        started = time.perf_counter()
+        started, cpu = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF)
         res = run(name, set=overrides, backend=backend, workers=workers, progress=False)
-        wall = time.perf_counter() - started
+        wall, cpu_end = time.perf_counter() - started, resource.getrusage(resource.RUSAGE_SELF)
     r = res.result
     return {
         "problem": name, "overrides": overrides, "label": label(name, overrides), "backend": backend, "workers": res.workers,
         "n_x": cfg.problem_config.state_size(), "seconds": r.seconds, "wall_seconds": wall, "iterations": r.iterations,
+        # CPU seconds of this process (all its threads): the work itself, independent of how loaded the machine was
+        # (for Ray runs the workers' CPU is not included).
+        "driver_cpu_seconds": (cpu_end.ru_utime - cpu.ru_utime) + (cpu_end.ru_stime - cpu.ru_stime),
+        "load_average": c.load_average(),
         "stop_reason": r.stop_reason, "initial_cost": r.initial_cost, "final_cost": r.final_cost, "modes": [x.modes for x in r.records],
         "peak_tree_rss_gb": sampler.peak / 1e9, "driver_maxrss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9,
         "estimate_gb": est.total / 1e9, "budget_gb": budget / 1e9, "budget_source": source,
@@ -117,7 +121,8 @@ def part_large(cases, backends, workers: int) -> list[dict[str, Any]]:
         for backend in backends:
             row = solve_once(name, overrides, backend, workers if backend == "ray" else None)
             rows.append(row)
-            print(f"{row['label']:28s} {backend:6s} {row['seconds']:7.1f} s solver, {row['wall_seconds']:7.1f} s wall, {row['iterations']} it, "
+            print(f"{row['label']:28s} {backend:6s} {row['seconds']:7.1f} s solver, {row['wall_seconds']:7.1f} s wall, "
+                  f"{row['driver_cpu_seconds']:7.1f} s driver CPU, {row['iterations']} it, "
                   f"{row['stop_reason']}, peak RSS {row['peak_tree_rss_gb']:.2f} GB (estimate {row['estimate_gb']:.2f})", flush=True)
     return rows
 
@@ -134,6 +139,8 @@ def part_kernels(cases, repeats: int) -> list[dict[str, Any]]:
         same = best["numba"]["final_cost"] == best["numpy"]["final_cost"] and best["numba"]["iterations"] == best["numpy"]["iterations"]
         row = {"label": label(name, overrides), "problem": name, "overrides": overrides, "repeats": repeats,
                "compiled_seconds": best["numba"]["seconds"], "numpy_seconds": best["numpy"]["seconds"],
+               "compiled_cpu_seconds": min(r["driver_cpu_seconds"] for r in runs["numba"]),
+               "numpy_cpu_seconds": min(r["driver_cpu_seconds"] for r in runs["numpy"]),
                "speedup": best["numpy"]["seconds"] / best["numba"]["seconds"], "same_result": same,
                "iterations": best["numba"]["iterations"], "final_cost": best["numba"]["final_cost"],
                "all_seconds": {k: [r["seconds"] for r in v] for k, v in runs.items()}}
@@ -150,13 +157,16 @@ def markdown(data: dict[str, Any]) -> str:
             (
                 "Solver = the RO-ILQR loop's wall time; wall = the whole `driver.api.run` call (Ray: cluster start and "
                 "shutdown included). Peak RSS = the largest summed resident set of this process and every process it "
-                "started (Ray: raylet, GCS, workers), sampled every 0.1 s. Estimate = `roilqr_dist.memory`'s upper "
+                "started (Ray: raylet, GCS, workers), sampled every 0.1 s. Driver CPU = user + system seconds of the "
+                "driver process, all threads (serial: the whole solve's work, whatever the load; Ray: without the "
+                "workers'). Estimate = `roilqr_dist.memory`'s upper "
                 f"bound for the driver; budget {data['large'][0]['budget_gb']:.3g} GB ({data['large'][0]['budget_source']})."
             ),
             c.table(
-                ["problem", "backend", "solver time", "wall time", "iterations", "stop", "initial cost", "final cost", "modes", "peak RSS (tree)", "driver ru_maxrss", "estimate"],
+                ["problem", "backend", "solver time", "wall time", "driver CPU", "load avg (1 min) after", "iterations", "stop", "initial cost", "final cost", "modes",
+                 "peak RSS (tree)", "driver ru_maxrss", "estimate"],
                 [[r["label"], r["backend"] + (f" ({r['workers']} workers)" if r["backend"] == "ray" else ""), c.fmt_seconds(r["seconds"]),
-                  c.fmt_seconds(r["wall_seconds"]), r["iterations"], r["stop_reason"], f"{r['initial_cost']:.6g}", f"{r['final_cost']:.6g}",
+                  c.fmt_seconds(r["wall_seconds"]), c.fmt_seconds(r["driver_cpu_seconds"]), (r["load_average"] or ["-"])[0], r["iterations"], r["stop_reason"], f"{r['initial_cost']:.6g}", f"{r['final_cost']:.6g}",
                   " ".join(map(str, r["modes"])), f"{r['peak_tree_rss_gb']:.2f} GB", f"{r['driver_maxrss_gb']:.2f} GB", f"{r['estimate_gb']:.2f} GB"]
                  for r in data["large"]],
             ),
@@ -166,8 +176,9 @@ def markdown(data: dict[str, Any]) -> str:
             parts += [
                 f"## {title}: compiled vs numpy kernels",
                 f"Best of {data[key][0]['repeats']} (interleaved); same result = identical final cost and iterations (the kernels are bit-identical).",
-                c.table(["problem", "compiled", "numpy", "speed-up", "iterations", "final cost", "same result"],
+                c.table(["problem", "compiled", "numpy", "speed-up", "compiled CPU", "numpy CPU", "iterations", "final cost", "same result"],
                         [[r["label"], c.fmt_seconds(r["compiled_seconds"]), c.fmt_seconds(r["numpy_seconds"]), f"{r['speedup']:.2f}x",
+                          c.fmt_seconds(r["compiled_cpu_seconds"]), c.fmt_seconds(r["numpy_cpu_seconds"]),
                           r["iterations"], f"{r['final_cost']:.8g}", r["same_result"]] for r in data[key]]),
             ]
     return "\n\n".join(parts)
