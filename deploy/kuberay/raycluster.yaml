@@ -57,7 +57,7 @@ spec:
       spec:
         containers:
           - name: ray-head
-            image: roilqr-dist:0.1.0
+            image: roilqr-dist:0.1.0  # numba kernel cache pre-warmed in the image (NUMBA_CACHE_DIR, deploy/Dockerfile)
             imagePullPolicy: IfNotPresent
             # Object-store credentials for `--output s3://...` (the driver runs on the head and writes every
             # artifact): the keys of the Secret roilqr-store become env vars, e.g.
@@ -113,7 +113,7 @@ spec:
         spec:
           containers:
             - name: ray-worker
-              image: roilqr-dist:0.1.0
+              image: roilqr-dist:0.1.0  # numba kernel cache pre-warmed in the image (NUMBA_CACHE_DIR, deploy/Dockerfile)
               imagePullPolicy: IfNotPresent
               env:
                 - name: RAY_AUTH_MODE

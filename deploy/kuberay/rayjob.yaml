@@ -38,7 +38,7 @@ spec:
       restartPolicy: Never
       containers:
         - name: ray-job-submitter
-          image: roilqr-dist:0.1.0
+          image: roilqr-dist:0.1.0  # numba kernel cache pre-warmed in the image (NUMBA_CACHE_DIR, deploy/Dockerfile)
           imagePullPolicy: IfNotPresent
           env:
             - name: RAY_AUTH_MODE
@@ -88,7 +88,7 @@ spec:
         spec:
           containers:
             - name: ray-head
-              image: roilqr-dist:0.1.0
+              image: roilqr-dist:0.1.0  # numba kernel cache pre-warmed in the image (NUMBA_CACHE_DIR, deploy/Dockerfile)
               imagePullPolicy: IfNotPresent
               # Object-store credentials for `--output s3://...` (the driver runs on the head and writes every
               # artifact): the keys of the Secret roilqr-store become env vars, e.g.
@@ -143,7 +143,7 @@ spec:
           spec:
             containers:
               - name: ray-worker
-                image: roilqr-dist:0.1.0
+                image: roilqr-dist:0.1.0  # numba kernel cache pre-warmed in the image (NUMBA_CACHE_DIR, deploy/Dockerfile)
                 imagePullPolicy: IfNotPresent
                 env:
                   - name: RAY_AUTH_MODE
