@@ -40,6 +40,7 @@ import ray
 from ray.exceptions import ObjectLostError
 
 from .calls import DEFAULT_WORKER_TIMEOUT_S, NoWorkersLeft, PhaseStats, Unit, fetch
+from .dispatch import PhaseRun
 
 logger = logging.getLogger(__name__)
 
@@ -322,8 +323,6 @@ class ActorSlots:
         """
         if self.closed:
             raise RuntimeError("the worker pool is closed")
-        from .dispatch import PhaseRun
-
         return PhaseRun(self, phase, units, bind, on_lost).run()
 
     def _hung_orphans(self, exclude=()) -> int:
