@@ -6,17 +6,41 @@ import json
 import shutil
 import sys
 from pathlib import Path
+from typing import Any
+
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import readme_tables  # noqa: E402
 
+#: Every table the README must carry generated (the scaling table is hand-written while scaling.json is reworked).
+GENERATED = {"paper_table", "peer_lbfgs", "limits", "simulator", "compile_cost", "large_problem", "default_problems", "store_overhead"}
+
+
+def _readme() -> str:
+    return (ROOT / "README.md").read_text()
+
+
+def _doubled(x: Any) -> Any:
+    """Every float in a result file times two (ints, strings and flags kept), so every measured figure moves."""
+    if isinstance(x, dict):
+        return {k: _doubled(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_doubled(v) for v in x]
+    return 2 * x if isinstance(x, float) else x
+
 
 def test_readme_tables_match_the_committed_results():
-    text = (ROOT / "README.md").read_text()
-    assert len(readme_tables.BLOCK.findall(text)) >= 2
+    text = _readme()
     assert readme_tables.synced(text) == text, "README tables are stale: run python benchmarks/readme_tables.py"
+
+
+def test_every_measured_table_is_a_generated_block():
+    names = [m.group("name") for m in readme_tables.BLOCK.finditer(_readme())]
+    assert len(names) == len(set(names)), names
+    assert GENERATED <= set(names) <= set(readme_tables.RENDERERS), names
 
 
 def test_a_changed_result_makes_the_check_fail(tmp_path):
@@ -25,5 +49,31 @@ def test_a_changed_result_makes_the_check_fail(tmp_path):
     data = json.loads((results / "paper_table.json").read_text())
     data["results"][0]["roilqr"]["seconds"] *= 2
     (results / "paper_table.json").write_text(json.dumps(data))
-    text = (ROOT / "README.md").read_text()
+    text = _readme()
     assert readme_tables.synced(text, results) != text
+
+
+@pytest.mark.parametrize("name", sorted(GENERATED))
+def test_each_table_follows_its_result_file(tmp_path, name):
+    stem, _ = readme_tables.RENDERERS[name]
+    results = tmp_path / "results"
+    results.mkdir()
+    source = ROOT / "benchmarks" / "results" / f"{stem}.json"
+    before = readme_tables.render(name)
+    (results / f"{stem}.json").write_text(json.dumps(_doubled(json.loads(source.read_text()))))
+    after = readme_tables.render(name, results)
+    changed = [(a, b) for a, b in zip(before.splitlines(), after.splitlines(), strict=True) if a != b]
+    assert len(changed) >= 2, f"{name}: doubling the measurements in {stem}.json moved only {changed}"
+
+
+def test_number_formats_round_as_the_tables_show():
+    assert readme_tables._sig(129.7035) == "130"
+    assert readme_tables._sig(42.887) == "42.9"
+    assert readme_tables._sig(0.170731) == "0.171"
+    assert readme_tables._sig(0.2802, 2) == "0.28"
+    assert readme_tables._int(3119267.45) == "3 119 267"
+    assert readme_tables._mcell(1681.2e6) == "1 680"
+    assert readme_tables._mcell(2031.4e6) == "2 030"
+    assert readme_tables._mcell(26.9e6) == "27"
+    assert readme_tables._span([0.0305, 0.0345], lambda x: f"{x:.2f}") == "0.03"
+    assert readme_tables._span([0.5148, 0.783], lambda x: f"{x:.2f}") == "0.51–0.78"
