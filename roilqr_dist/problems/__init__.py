@@ -10,12 +10,14 @@ from __future__ import annotations
 
 from .base import Problem, QuadraticCost
 from .burgers import Burgers, BurgersConfig
+from .kuramoto_sivashinsky import KuramotoSivashinsky, KuramotoSivashinskyConfig
 from .phase_field import AllenCahn, AllenCahnConfig, CahnHilliard, CahnHilliardConfig
 
 PROBLEMS: dict[str, type[Problem]] = {
     "burgers": Burgers,
     "allen_cahn": AllenCahn,
     "cahn_hilliard": CahnHilliard,
+    "kuramoto_sivashinsky": KuramotoSivashinsky,
 }
 PROBLEM_CONFIGS = {name: cls.Config for name, cls in PROBLEMS.items()}
 
@@ -30,4 +32,6 @@ __all__ = [
     "AllenCahnConfig",
     "CahnHilliard",
     "CahnHilliardConfig",
+    "KuramotoSivashinsky",
+    "KuramotoSivashinskyConfig",
 ]
