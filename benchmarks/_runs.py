@@ -42,6 +42,8 @@ class StepCounter:
 def size_label(problem) -> str:
     if problem.name == "burgers":
         return f"{problem.n_x} nodes"
+    if not hasattr(problem.config, "N"):
+        return f"{problem.n_x} states"
     n = problem.config.N
     return f"{n}x{n}"
 

@@ -50,6 +50,10 @@ class SolverConfig:
     seed: int = 0
     init: str = "random"  # random | zeros | path to a .npy/.npz control sequence
     init_std: float = 0.1
+    adapt: bool = True  # enlarge the snapshot set when the model's predictions fail (roilqr_dist.adaptive)
+    trust: float = 0.5  # a model is trusted when actual / predicted decrease at eps = 1 >= trust
+    memory: int = 20  # most remembered trajectories in the snapshot set
+    holdout: int = 2  # extra perturbation pairs per step held back to measure the identification residual
     preset: str = "default"
 
     def __post_init__(self) -> None:
@@ -77,6 +81,12 @@ class SolverConfig:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"seed must be an integer >= 0, got {self.seed!r}")
         v.positive("init_std", self.init_std)
+        if not isinstance(self.adapt, bool):
+            raise ConfigError(f"adapt must be true or false, got {self.adapt!r}")
+        if not (isinstance(self.trust, (int, float)) and 0.0 < self.trust < 1.0):
+            raise ConfigError(f"trust must be a number in (0, 1), got {self.trust!r}")
+        v.positive_int("memory", self.memory, 0)
+        v.positive_int("holdout", self.holdout, 0)
         if self.init not in ("random", "zeros") and not Path(self.init).suffix in (".npy", ".npz"):
             raise ConfigError(f"init must be random, zeros or a path to a .npy/.npz control sequence; got {self.init!r}")
 
@@ -88,6 +98,8 @@ PRESET_VALUES: dict[str, dict[str, Any]] = {
         "snapshots_include_goal": False,
         "steps": PAPER_STEPS,
         "line_search": "first",
+        "adapt": False,
+        "holdout": 0,
         "preset": "paper",
     },
 }

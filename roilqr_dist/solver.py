@@ -16,6 +16,7 @@ from typing import Callable
 
 import numpy as np
 
+from . import adaptive
 from .backend import RolloutBackend
 from .config import SolverConfig
 from .cost import state_weights, trajectory_cost
@@ -24,7 +25,6 @@ from .pod import pod_basis
 from .problems.base import Problem
 from .riccati import BackwardResult, NotPositiveDefinite, backward_pass
 from .rollouts import INIT_STREAM, Gains, Nominal, PerturbSpec, stream
-from .sysid import identify
 
 PHASES = ("forward", "pod", "rollouts", "identification", "backward", "line_search")
 # Backward passes (with mu raised between them) tried before an iteration gives up.
@@ -35,6 +35,7 @@ STOP_MESSAGES = {
     "max_iter": "max_iter iterations were reached before the cost stalled",
     "no admissible step": "no step size of the line search decreased the cost enough (Armijo), even with more regularisation",
     "regularisation exhausted": "Q_uu + mu I stayed indefinite up to the largest regularisation tried (mu_max, or MAX_ATTEMPTS raises)",
+    "stalled": "the cost stopped decreasing but the reduced model's predicted decrease did not come true: no trustworthy model, the answer may be above the optimum",
 }
 # One-step simulations are counted per phase of the loop.
 SIMULATION_PHASES = ("forward", "rollouts", "line_search")
@@ -52,6 +53,12 @@ class IterationRecord:
     mu: float  # regularisation used by the accepted backward pass
     workers: int
     seconds: dict[str, float]
+    trust_ratio: float = float("nan")  # actual / predicted decrease at eps = 1 (see roilqr_dist.adaptive)
+    predicted_decrease: float = float("nan")  # predicted relative decrease at eps = 1
+    holdout_residual: float = float("nan")  # identification residual on held-back perturbation rows
+    trusted: bool = True  # the model's prediction came true (or it predicted ~nothing)
+    basis_level: str = "pod"  # pod | all modes | full order (the adaptation ladder)
+    memory: int = 0  # remembered trajectories in this iteration's snapshot set
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -69,6 +76,7 @@ class LoopState:
     seconds: float = 0.0  # solver wall time spent so far
     simulations: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SIMULATION_PHASES, 0))
     rollout_calls: int = 0  # calls of the backend's forward, perturb and candidates
+    basis_state: adaptive.BasisState = field(default_factory=adaptive.BasisState)  # snapshot memory and ladder level
 
 
 @dataclass(frozen=True)
@@ -137,13 +145,12 @@ def initial_controls(problem: Problem, cfg: SolverConfig) -> np.ndarray:
     return np.array(controls, dtype=float)
 
 
-def _basis(problem: Problem, cfg: SolverConfig, states: np.ndarray) -> tuple[np.ndarray | None, int, float]:
-    if cfg.basis == "identity":
+def _basis(problem: Problem, cfg: SolverConfig, states: np.ndarray, adapted: adaptive.BasisState) -> tuple[np.ndarray | None, int, float]:
+    if cfg.basis == "identity" or adapted.level == adaptive.FULL_ORDER:
         return None, problem.n_x, 1.0
-    snapshots = states.T
-    if cfg.snapshots_include_goal:
-        snapshots = np.column_stack([snapshots, problem.goal])
-    basis = pod_basis(snapshots, cfg.energy, cfg.max_modes or None)
+    snapshots = adapted.snapshots(states, problem.goal if cfg.snapshots_include_goal else None)
+    energy = 1.0 if adapted.level == adaptive.ALL_MODES else cfg.energy
+    basis = pod_basis(snapshots, energy, cfg.max_modes or None)
     return basis.modes, basis.p, basis.captured
 
 
@@ -176,6 +183,7 @@ class Attempt:
     mu_used: float = float("nan")  # the regularisation of the accepted backward pass
     step_size: float = 0.0
     controls: np.ndarray | None = None  # the accepted candidate's applied controls [T, n_u]
+    candidate_costs: np.ndarray | None = None  # costs of every step size of the accepted line search
 
 
 def _raise_mu(cfg: SolverConfig, mu: float) -> float:
@@ -212,7 +220,7 @@ def regularised_step(cfg, backend, a, b, derivatives, cost, mu, step_sizes, work
         ok = _admissible(cfg, cost, costs, step_sizes, bp)
         if ok.any():
             pick = _pick(cfg, costs, step_sizes, ok)
-            return Attempt(True, max(mu / cfg.mu_factor, cfg.mu_min), "", bp, mu, float(step_sizes[pick]), cand_controls[pick])
+            return Attempt(True, max(mu / cfg.mu_factor, cfg.mu_min), "", bp, mu, float(step_sizes[pick]), cand_controls[pick], costs)
         if mu >= cfg.mu_max:
             break
         mu = _raise_mu(cfg, mu)
@@ -255,6 +263,7 @@ def solve(
     modes: np.ndarray | None = None
     gain_modes: np.ndarray | None = None
     stop_reason = "max_iter"
+    adapting = cfg.adapt and cfg.basis == "pod"
     for m in range(state.iteration, cfg.max_iter):
         sec = dict.fromkeys(PHASES, 0.0)
         clock = time.perf_counter()
@@ -265,9 +274,11 @@ def solve(
             sec[phase] += now - clock
             clock = now
 
-        modes, p, captured = _basis(problem, cfg, states)
-        n_pairs = cfg.pairs or p + problem.n_u
-        if n_pairs < p + problem.n_u:
+        adapted = state.basis_state
+        modes, p, captured = _basis(problem, cfg, states, adapted)
+        level = adaptive.LEVEL_NAMES[adaptive.FULL_ORDER if modes is None else adapted.level]
+        n_pairs = (cfg.pairs or p + problem.n_u) + cfg.holdout
+        if n_pairs - cfg.holdout < p + problem.n_u:
             raise ConfigError(f"pairs = {cfg.pairs} is below p + n_u = {p + problem.n_u} at iteration {m}; use pairs = 0 (auto) or more")
         nominal = Nominal(states, controls, modes)
         backend.set_nominal(nominal)
@@ -276,28 +287,47 @@ def solve(
         state.rollout_calls += 1
         state.simulations["rollouts"] += problem.horizon * 2 * n_pairs
         lap("rollouts")
-        a, b = identify(batch, problem.horizon)
+        a, b, residual = adaptive.identify_with_holdout(batch, problem.horizon, cfg.holdout)
         derivatives = _cost_derivatives(problem, nominal)
         lap("identification")
         attempt = regularised_step(cfg, backend, a, b, derivatives, cost, mu, step_sizes, state, lap)
         mu = attempt.mu
         state.iteration, state.mu = m + 1, mu
+        diagnostics = {"holdout_residual": residual, "basis_level": level, "memory": len(adapted.memory)}
         if not attempt.accepted:
-            record = IterationRecord(m, cost, 0.0, p, captured, n_pairs, 0.0, mu, backend.workers_alive(), sec)
+            changed = False
+            if adapting:
+                state.basis_state, changed = adaptive.adapt(adapted, states, False, False, cfg.memory)
+            record = IterationRecord(m, cost, 0.0, p, captured, n_pairs, 0.0, mu, backend.workers_alive(), sec, trusted=False, **diagnostics)
             _finish_iteration(state, record, on_iteration, elapsed_before, started)
+            if changed:
+                continue
             stop_reason = attempt.reason
             break
         gains, gain_modes = attempt.backward.gains, modes
+        trust, predicted = adaptive.trust_ratio(cost, attempt.candidate_costs, step_sizes, attempt.backward)
+        trusted = adaptive.is_trusted(trust, predicted, cfg.tol, cfg.trust)
+        linearised_at = states
         new_states, new_cost = _forward(problem, backend, attempt.controls, state, simulated=False)
         lap("forward")
         ratio = new_cost / cost
         controls, states, cost = attempt.controls, new_states, new_cost
         state.controls = controls
-        record = IterationRecord(m, cost, 1.0 - ratio, p, captured, n_pairs, attempt.step_size, attempt.mu_used, backend.workers_alive(), sec)
+        changed = False
+        if adapting:
+            state.basis_state, changed = adaptive.adapt(adapted, linearised_at, True, trusted, cfg.memory)
+        record = IterationRecord(
+            m, cost, 1.0 - ratio, p, captured, n_pairs, attempt.step_size, attempt.mu_used, backend.workers_alive(), sec,
+            trust_ratio=trust, predicted_decrease=predicted, trusted=trusted, **diagnostics,
+        )
         _finish_iteration(state, record, on_iteration, elapsed_before, started)
         if ratio >= 1.0 - cfg.tol:
-            stop_reason = "converged"
-            break
+            if trusted:
+                stop_reason = "converged"
+                break
+            if not changed:
+                stop_reason = "stalled"
+                break
     return SolveResult(
         states=states,
         controls=controls,

@@ -11,8 +11,9 @@ a control step and enters the nonlinear part N(u) = -(u^2)_x / 2 + B a.
 The state is the field at the grid points x_i = i L / n (cost weight dx = L / n).
 ETDRK4 integrates the stiff linear part exactly, so it has no step-size
 stability limit like explicit Euler's (``stability_limit()`` is None); its
-accuracy is fourth order in dt, and dt <= 0.25 keeps the one-step error of a
-chaotic trajectory near round-off at n = 64 (see tests/test_kuramoto_sivashinsky.py).
+accuracy is fourth order in dt: at dt = 0.25 one control step of a chaotic
+state is off by ~1e-4 (max abs, on a field of size ~2), 16x less per halving
+of dt (see tests/test_kuramoto_sivashinsky.py).
 
 Batch invariance: every operation is a row-wise FFT (numpy's pocketfft
 transforms each row on its own) or elementwise, so a row's result does not

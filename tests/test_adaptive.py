@@ -1,0 +1,91 @@
+"""The basis-adaptation functions against closed forms and hand-built cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from roilqr_dist import adaptive
+from roilqr_dist.riccati import BackwardResult
+from roilqr_dist.rollouts import Gains, snapshots_to_arrow
+from roilqr_dist.sysid import identify
+
+
+def _bp(lin: float, quad: float) -> BackwardResult:
+    return BackwardResult(Gains(np.zeros((1, 1)), np.zeros((1, 1, 1))), lin, quad)
+
+
+def test_trust_ratio_uses_the_unit_step():
+    steps = np.array([4.0, 2.0, 1.0, 0.5])
+    bp = _bp(-10.0, 5.0)  # model: J(eps) - J = -10 eps + 5 eps^2 -> predicted decrease 5 at eps = 1
+    costs = np.array([100.0, 96.0, 97.0, 99.0])  # actual decrease 3 at eps = 1
+    ratio, predicted = adaptive.trust_ratio(100.0, costs, steps, bp)
+    assert ratio == pytest.approx(3.0 / 5.0) and predicted == pytest.approx(0.05)
+    assert adaptive.unit_step_index(np.array([4.0, 2.0, 0.5])) in (1, 2)  # |log 2| = |log 0.5|: either neighbour
+
+
+def test_trust_ratio_without_a_prediction_is_nan():
+    ratio, predicted = adaptive.trust_ratio(100.0, np.array([90.0]), np.array([1.0]), _bp(0.0, 0.0))
+    assert np.isnan(ratio) and predicted == 0.0
+
+
+@pytest.mark.parametrize(
+    "ratio, predicted, trusted",
+    [(0.9, 0.1, True), (0.2, 0.1, False), (float("nan"), 0.1, False), (-1.0, 5e-4, True), (0.2, 2e-3, False)],
+)
+def test_is_trusted(ratio, predicted, trusted):
+    assert adaptive.is_trusted(ratio, predicted, tol=1e-4, threshold=0.5) is trusted
+
+
+def _linear_batch(a, b, n_pairs, noise_rows=()):
+    """Snapshots of d_alpha' = A d_alpha + B d_u exactly (plus a disturbance on the given pair indices)."""
+    horizon, p, n_u = b.shape
+    rng = np.random.default_rng(0)
+    cols = ([], [], [], [], [])
+    for t in range(horizon):
+        da, du = rng.standard_normal((n_pairs, p)), rng.standard_normal((n_pairs, n_u))
+        y = da @ a[t].T + du @ b[t].T
+        for i in noise_rows:
+            y[i] += 0.1
+        for col, block in zip(cols, (np.full(n_pairs, t, np.int32), np.arange(n_pairs, dtype=np.int32), da, du, y)):
+            col.append(block)
+    return snapshots_to_arrow(p, n_u, *cols)
+
+
+def test_holdout_fit_recovers_the_model_and_measures_the_held_back_rows():
+    rng = np.random.default_rng(3)
+    a, b = rng.standard_normal((3, 4, 4)), rng.standard_normal((3, 4, 2))
+    exact = _linear_batch(a, b, n_pairs=8)
+    got_a, got_b, residual = adaptive.identify_with_holdout(exact, 3, holdout=2)
+    np.testing.assert_allclose(got_a, a, atol=1e-12)
+    np.testing.assert_allclose(got_b, b, atol=1e-12)
+    assert residual < 1e-12
+    # a disturbance on a held-back row leaves the fit exact and shows in the residual
+    disturbed = _linear_batch(a, b, n_pairs=8, noise_rows=(7,))
+    got_a, _, residual = adaptive.identify_with_holdout(disturbed, 3, holdout=2)
+    np.testing.assert_allclose(got_a, a, atol=1e-12)
+    assert residual > 1e-3
+    # holdout = 0 is the plain identification
+    plain_a, plain_b = identify(exact, 3)
+    h_a, h_b, res0 = adaptive.identify_with_holdout(exact, 3, holdout=0)
+    np.testing.assert_array_equal(h_a, plain_a) and np.testing.assert_array_equal(h_b, plain_b)
+    assert np.isnan(res0)
+
+
+def test_adapt_ladder_memory_then_all_modes_then_full_order_and_back():
+    x1, x2 = np.ones((3, 5)), 2 * np.ones((3, 5))
+    s0 = adaptive.BasisState()
+    s1, changed = adaptive.adapt(s0, x1, accepted=True, trusted=False, max_memory=1)
+    assert changed and len(s1.memory) == 1 and s1.level == adaptive.POD
+    s2, _ = adaptive.adapt(s1, x2, accepted=True, trusted=False, max_memory=1)
+    assert len(s2.memory) == 1 and s2.memory[0] is x2  # bounded: the oldest goes
+    s3, changed = adaptive.adapt(s2, x2, accepted=False, trusted=False, max_memory=1)
+    assert changed and s3.level == adaptive.ALL_MODES
+    s4, _ = adaptive.adapt(s3, x2, accepted=False, trusted=False, max_memory=1)
+    assert s4.level == adaptive.FULL_ORDER
+    s5, changed = adaptive.adapt(s4, x2, accepted=False, trusted=False, max_memory=1)
+    assert not changed and s5 == s4  # nothing left: the caller stops
+    s6, changed = adaptive.adapt(s4, x2, accepted=True, trusted=True, max_memory=1)
+    assert changed and s6.level == adaptive.POD and s6.memory == s4.memory  # shrinks back to the reduced basis
+    snaps = s6.snapshots(x1, np.zeros(5))
+    assert snaps.shape == (5, 3 + 1 + 3)
