@@ -50,4 +50,5 @@ class Progress:
             f"{self.problem}: {reason} after {iterations} iterations, cost {initial_cost:.6e} -> {final_cost:.6e} "
             f"({final_cost / initial_cost:.3%} of initial), solver {seconds:.2f} s"
             + (f"; results in {out_dir}" if out_dir is not None else "")
+            + ("; NO TRUSTWORTHY MODEL at the end: the reduced model's predicted decreases did not come true, the answer may be above the optimum" if reason == "stalled" else "")
         )
