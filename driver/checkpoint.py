@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from roilqr_dist.adaptive import BasisState
 from roilqr_dist.config import RunConfig, from_dict
 from roilqr_dist.errors import ConfigError
 from roilqr_dist.solver import IterationRecord, LoopState
@@ -33,6 +34,8 @@ def save(out_dir: Path, run_config: RunConfig, state: LoopState) -> Path:
         "records": [r.to_dict() for r in state.records],
         "simulations": state.simulations,
         "rollout_calls": state.rollout_calls,
+        "basis_memory": [m.tolist() for m in state.basis_state.memory],  # the adaptation's remembered trajectories
+        "basis_level": state.basis_state.level,
     }
     return write_json(Path(out_dir) / CHECKPOINT_FILE, payload, indent=1)
 
@@ -54,6 +57,7 @@ def load(out_dir: Path) -> tuple[RunConfig, LoopState]:
         )
         state.simulations.update({k: int(v) for k, v in payload.get("simulations", {}).items()})
         state.rollout_calls = int(payload.get("rollout_calls", 0))
+        state.basis_state = BasisState(tuple(np.asarray(m, dtype=float) for m in payload.get("basis_memory", [])), int(payload.get("basis_level", 0)))
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"--resume: {path} is incomplete or damaged ({type(exc).__name__}: {exc})") from None
     return run_config, state

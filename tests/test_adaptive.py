@@ -89,3 +89,31 @@ def test_adapt_ladder_memory_then_all_modes_then_full_order_and_back():
     assert changed and s6.level == adaptive.POD and s6.memory == s4.memory  # shrinks back to the reduced basis
     snaps = s6.snapshots(x1, np.zeros(5))
     assert snaps.shape == (5, 3 + 1 + 3)
+
+
+def test_resume_with_remembered_trajectories_is_bit_identical(tmp_path):
+    """The checkpoint carries the adaptation's memory: a run stopped and resumed equals the uninterrupted one."""
+    import dataclasses
+
+    from driver import checkpoint
+    from roilqr_dist import SerialBackend, resolve, solve
+
+    run_config = resolve("kuramoto_sivashinsky", {"max_iter": 3})
+    prob = run_config.build_problem()
+    saved = {}
+
+    def keep(record, state):
+        saved["state"] = state
+        checkpoint.save(tmp_path, run_config, state)
+
+    with SerialBackend(prob) as backend:
+        solve(prob, run_config.solver, backend, on_iteration=keep)
+    assert saved["state"].basis_state.memory  # KS's second iteration is untrusted: something was remembered
+    longer = dataclasses.replace(run_config.solver, max_iter=6)
+    _, state = checkpoint.load(tmp_path)
+    with SerialBackend(prob) as backend:
+        resumed = solve(prob, longer, backend, resume=state)
+    with SerialBackend(prob) as backend:
+        straight = solve(prob, longer, backend)
+    np.testing.assert_array_equal(resumed.controls, straight.controls)
+    assert [r.modes for r in resumed.records] == [r.modes for r in straight.records]
