@@ -99,10 +99,10 @@ def identify_with_holdout(batch, horizon: int, holdout: int) -> tuple[np.ndarray
     starts = np.concatenate([[0], np.cumsum(counts)])
     a, b = np.empty((horizon, p, p)), np.empty((horizon, p, n_u))
     err = norm = 0.0
+    x = np.hstack([data["d_alpha"], data["d_u"]])  # [rows, p + n_u]
     for t in range(horizon):
         fit = slice(starts[t], starts[t + 1] - holdout)
         held = slice(starts[t + 1] - holdout, starts[t + 1])
-        x = np.hstack([data["d_alpha"], data["d_u"]])
         w = lstsq(x[fit], data["d_alpha_next"][fit], lapack_driver="gelsy", check_finite=False)[0]
         a[t], b[t] = w[:p].T, w[p:].T
         if holdout:
