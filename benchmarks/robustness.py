@@ -146,8 +146,9 @@ def regression(repeats: int) -> dict[str, Any]:
     for name, size in REGRESSION.items():
         for init in ("random", "zeros"):
             runs: dict[str, list] = {"before": [], "adaptive": []}
-            for _ in range(repeats):
-                for label, extra in (("before", BEFORE), ("adaptive", {})):
+            for rep in range(repeats):
+                order = (("before", BEFORE), ("adaptive", {}))
+                for label, extra in order if rep % 2 == 0 else order[::-1]:  # ABBA: neither always runs first
                     summary, result, _ = _runs.run_solver(name, {**size, "init": init, **extra})
                     runs[label].append((summary, result))
             row = {}

@@ -53,7 +53,7 @@ class SolverConfig:
     adapt: bool = True  # enlarge the snapshot set when the model's predictions fail (roilqr_dist.adaptive)
     trust: float = 0.5  # a model is trusted when actual / predicted decrease at eps = 1 >= trust
     memory: int = 20  # most remembered trajectories in the snapshot set
-    holdout: int = 2  # extra perturbation pairs per step held back to measure the identification residual
+    holdout: int = 1  # extra perturbation pairs per step held back to measure the identification residual
     preset: str = "default"
 
     def __post_init__(self) -> None:
