@@ -24,6 +24,8 @@ SMOKE_SIZES = {"burgers": {"n_nodes": 20, "T": 5}, "allen_cahn": {"N": 10, "T": 
 def size_label(problem) -> str:
     if problem.name == "burgers":
         return f"{problem.n_x} nodes"
+    if not hasattr(problem.config, "N"):
+        return f"{problem.n_x} states"
     n = problem.config.N
     return f"{n}x{n}"
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from roilqr_dist.adaptive import BasisState
 from roilqr_dist.config import RunConfig, from_dict
 from roilqr_dist.errors import ConfigError
 from roilqr_dist.solver import IterationRecord, LoopState
@@ -35,6 +36,8 @@ def save(out_dir: Path, run_config: RunConfig, state: LoopState) -> Path:
         "simulations": state.simulations,
         "rollout_calls": state.rollout_calls,
         "feed_forward": None if state.feed_forward is None else state.feed_forward.tolist(),  # box-QP warm start (limits only)
+        "basis_memory": [m.tolist() for m in state.basis_state.memory],  # the adaptation's remembered trajectories
+        "basis_level": state.basis_state.level,
     }
     return write_json(open_dir(out_dir) / CHECKPOINT_FILE, payload, indent=1)
 
@@ -58,6 +61,7 @@ def load(out_dir: Path) -> tuple[RunConfig, LoopState]:
         state.rollout_calls = int(payload.get("rollout_calls", 0))
         if payload.get("feed_forward") is not None:
             state.feed_forward = np.asarray(payload["feed_forward"], dtype=float)
+        state.basis_state = BasisState(tuple(np.asarray(m, dtype=float) for m in payload.get("basis_memory", [])), int(payload.get("basis_level", 0)))
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"--resume: {path} is incomplete or damaged ({type(exc).__name__}: {exc})") from None
     return run_config, state
