@@ -86,21 +86,17 @@ def _problem_name(problem: Any, backend: str) -> tuple[str, dict[str, Any]]:
     return f"{cls.__module__}{SEPARATOR}{cls.__qualname__}", dataclasses.asdict(config)
 
 
-def resolve_run(
-    problem: Any,
-    *,
-    set: Mapping[str, Any] | None = None,
-    config: str | Path | Mapping[str, Any] | None = None,
-    preset: str | None = None,
-    basis: str | None = None,
-    seed: int | None = None,
-    backend: str = "ray",
-) -> RunConfig:
-    """The validated RunConfig of a run; layers (later wins): model instance, config file/dict, ``set``, flags."""
+def resolve_run(problem: Any, *, backend: str = "ray", **layers: Any) -> RunConfig:
+    """The validated RunConfig of a run, from ``run``'s keyword layers (later wins):
+    a model instance, ``config`` (TOML file or dict), ``set``, then ``preset``, ``basis``, ``seed``."""
+    unknown = sorted(set(layers) - {"set", "config", "preset", "basis", "seed"})
+    if unknown:
+        raise TypeError(f"resolve_run() got unexpected keyword(s) {', '.join(unknown)}")
+    config, preset, basis, seed = (layers.get(k) for k in ("config", "preset", "basis", "seed"))
     name, overrides = _problem_name(problem, backend)
     if config is not None:
         overrides.update(load_toml(config) if isinstance(config, (str, Path)) else dict(config))
-    overrides.update(set or {})
+    overrides.update(layers.get("set") or {})
     for key, value in (("preset", preset), ("basis", basis), ("seed", seed)):
         if value is not None:
             overrides[key] = value
