@@ -28,6 +28,7 @@ the two agree bit for bit.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -99,16 +100,18 @@ class PhaseField(Problem):
 
     control_names = ("T_A", "h_A", "T_B", "h_B")
 
-    def __init__(self, config: AllenCahnConfig | CahnHilliardConfig, goal_width: int, x0_value: float) -> None:
+    X0_VALUE: float = 0.0  # the uniform initial field
+
+    def __init__(self, config: PhaseFieldConfig) -> None:
         self.config = config
         n, dim = config.N, config.dim
         self.grid_shape = (n,) * dim
-        goal = goal_pattern(config.goal, n, goal_width, dim)
+        goal = goal_pattern(config.goal, n, goal_width(config.goal, n, config.BANDS_DIVISOR, dim), dim)
         self.goal = goal.reshape(-1)
         self.region_a = (self.goal > 0).astype(float)
         self.region_b = 1.0 - self.region_a
         self.n_x, self.n_u, self.horizon = n**dim, 4, config.T
-        self.x0 = np.full(self.n_x, x0_value)
+        self.x0 = np.full(self.n_x, self.X0_VALUE)
         self.cost = QuadraticCost(config.q, config.qT, config.r, 1.0)
         self._mask = (goal > 0).astype(np.uint8)  # region A [N]*dim, for the compiled kernels
         if dim == 3:
@@ -236,7 +239,7 @@ class _Block:
         out.reshape(self.rows, self.n, self.n)[...] = self.cells[:, 1:-1, 1:-1]
 
 
-def _validate(cfg: AllenCahnConfig | CahnHilliardConfig, r_scale: float, r_base: int, bands_divisor: int) -> None:
+def _validate(cfg: PhaseFieldConfig, r_scale: float, r_base: int, bands_divisor: int) -> None:
     """Checks shared by both phase-field configs; resolves the size-dependent default of r.
 
     r defaults to r_scale (N / r_base)^2 in 2-D, and to r_scale N^3 / r_base^2
@@ -258,7 +261,9 @@ def _validate(cfg: AllenCahnConfig | CahnHilliardConfig, r_scale: float, r_base:
 
 
 @dataclass(frozen=True)
-class AllenCahnConfig:
+class PhaseFieldConfig:
+    """Fields both phase-field models share; each model's config sets its own defaults of the first four."""
+
     N: int = 50
     M: float = 1.0
     gamma: float = 0.5
@@ -267,22 +272,38 @@ class AllenCahnConfig:
     T: int = 10
     q: float = 1.0
     qT: float = 10.0
-    r: float | None = None  # default 10 (N/50)^2 (3-D: 10 N^3 / 50^2), resolved in __post_init__
+    r: float | None = None  # size-dependent default, resolved in __post_init__ (see _validate)
     goal: str = "bands"
     dim: int = 2  # 2: N x N grid; 3: N x N x N
     kernel: str = "numba"  # numba: compiled (default); numpy: the oracle formulas
 
+    # r = R_SCALE (N / R_BASE)^2 in 2-D; band width N // BANDS_DIVISOR
+    R_SCALE: ClassVar[float] = 10.0
+    R_BASE: ClassVar[int] = 50
+    BANDS_DIVISOR: ClassVar[int] = 10
+    LAPLACIAN_POWER: ClassVar[int] = 1  # of the linear part's operator, for the stability limit
+
     def __post_init__(self) -> None:
-        _validate(self, r_scale=10.0, r_base=50, bands_divisor=10)
+        _validate(self, r_scale=self.R_SCALE, r_base=self.R_BASE, bands_divisor=self.BANDS_DIVISOR)
 
     def state_size(self) -> int:
         """n_x = N^dim, known before building (the memory check uses it)."""
         return self.N**self.dim
 
     def dt_limit(self) -> tuple[float, str]:
-        """Linear stability of explicit Euler for M gamma lap: dt <= 2 / (4 dim M gamma) (module docstring)."""
-        d = 2 * self.dim
-        return 1.0 / (d * self.M * self.gamma), f"Laplacian ({self.dim}-D): 1 / ({d} M gamma) with M = {self.M:g}, gamma = {self.gamma:g}"
+        """Linear stability of explicit Euler for M gamma (-lap)^p: dt <= 2 / (M gamma (4 dim)^p) (module docstring).
+
+        p = 1 (Allen-Cahn): 1 / (2 dim M gamma); p = 2 (Cahn-Hilliard): 1 / (8 dim^2 M gamma).
+        """
+        p, dim = self.LAPLACIAN_POWER, self.dim
+        d = (4 * dim) ** p // 2
+        what = "Laplacian" if p == 1 else "biharmonic"
+        return 1.0 / (d * self.M * self.gamma), f"{what} ({dim}-D): 1 / ({d} M gamma) with M = {self.M:g}, gamma = {self.gamma:g}"
+
+
+@dataclass(frozen=True)
+class AllenCahnConfig(PhaseFieldConfig):
+    """Allen-Cahn: r defaults to 10 (N/50)^2 (3-D: 10 N^3 / 50^2); bands N // 10 wide."""
 
     def build(self) -> AllenCahn:
         return AllenCahn(self)
@@ -294,8 +315,7 @@ class AllenCahn(PhaseField):
     Config = AllenCahnConfig
     name = "allen_cahn"
 
-    def __init__(self, config: AllenCahnConfig) -> None:
-        super().__init__(config, goal_width(config.goal, config.N, 10, config.dim), -1.0)
+    X0_VALUE = -1.0
 
     def _substeps(self, block: _Block) -> None:
         """K substeps phi += -M dt c, written as phi += (M dt) (-c)."""
@@ -309,31 +329,17 @@ class AllenCahn(PhaseField):
 
 
 @dataclass(frozen=True)
-class CahnHilliardConfig:
+class CahnHilliardConfig(PhaseFieldConfig):
+    """Cahn-Hilliard: r defaults to 3 (N/20)^2 (3-D: 3 N^3 / 20^2); bands N // 4 wide."""
+
     N: int = 20
-    M: float = 1.0
     gamma: float = 1.0
     dt: float = 0.0025
     K: int = 100
-    T: int = 10
-    q: float = 1.0
-    qT: float = 10.0
-    r: float | None = None  # default 3 (N/20)^2 (3-D: 3 N^3 / 20^2), resolved in __post_init__
-    goal: str = "bands"
-    dim: int = 2  # 2: N x N grid; 3: N x N x N
-    kernel: str = "numba"  # numba: compiled (default); numpy: the oracle formulas
-
-    def __post_init__(self) -> None:
-        _validate(self, r_scale=3.0, r_base=20, bands_divisor=4)
-
-    def state_size(self) -> int:
-        """n_x = N^dim, known before building (the memory check uses it)."""
-        return self.N**self.dim
-
-    def dt_limit(self) -> tuple[float, str]:
-        """Linear stability of explicit Euler for M gamma lap^2: dt <= 2 / (16 dim^2 M gamma) (module docstring)."""
-        d = 8 * self.dim * self.dim
-        return 1.0 / (d * self.M * self.gamma), f"biharmonic ({self.dim}-D): 1 / ({d} M gamma) with M = {self.M:g}, gamma = {self.gamma:g}"
+    R_SCALE: ClassVar[float] = 3.0
+    R_BASE: ClassVar[int] = 20
+    BANDS_DIVISOR: ClassVar[int] = 4
+    LAPLACIAN_POWER: ClassVar[int] = 2
 
     def build(self) -> CahnHilliard:
         return CahnHilliard(self)
@@ -345,8 +351,7 @@ class CahnHilliard(PhaseField):
     Config = CahnHilliardConfig
     name = "cahn_hilliard"
 
-    def __init__(self, config: CahnHilliardConfig) -> None:
-        super().__init__(config, goal_width(config.goal, config.N, 4, config.dim), 0.0)
+    X0_VALUE = 0.0
 
     def _substeps(self, block: _Block) -> None:
         """K substeps phi += M dt lap(c), written as phi += (-M dt) lap(-c)."""
