@@ -26,11 +26,12 @@ BLOCK_ENTRIES = 1 << 14
 
 @dataclass(frozen=True)
 class BurgersConfig:
-    n_nodes: int = 100
-    nu: float = 0.05
-    dt: float = 0.002
-    K: int = 100
-    T: int = 20
+    n_nodes: int = 100  # interior grid nodes on [-1, 1]
+    nu: float = 0.05  # viscosity
+    dt: float = 0.002  # explicit-Euler substep
+    K: int = 100  # substeps per control step
+    T: int = 20  # control steps
+    # the cost J = sum q dx |x - g|^2 + r |u|^2, terminal qT dx |x_T - g|^2, toward the flat goal_value
     q: float = 1.0
     qT: float = 20.0
     r: float = 0.02
