@@ -51,7 +51,8 @@ print(json.dumps({"import": t1 - t0, "init": t2 - t1, "actors": t3 - t2, "shutdo
 STEPS = r"""
 import json, sys, time
 t = [time.perf_counter()]
-from driver import artifacts, cli
+from driver import artifacts
+from driver.results import write_results
 from roilqr_dist import resolve, solve
 from workers.cluster import connect
 from workers.pool import WorkerPool
@@ -67,7 +68,7 @@ t.append(time.perf_counter())
 pool.close()
 shutdown()
 t.append(time.perf_counter())
-cli.write_results(__import__("pathlib").Path(sys.argv[1]), rc, result, {"backend": "ray"})
+write_results(__import__("pathlib").Path(sys.argv[1]), rc, result, {"backend": "ray"})
 artifacts.write_all(__import__("pathlib").Path(sys.argv[1]), rc, problem, result)
 t.append(time.perf_counter())
 names = ["import", "connect", "pool_start", "solve", "shutdown", "results_and_plots"]
