@@ -46,8 +46,10 @@ def test_node_added_mid_run_grows_the_pool_with_the_same_result(scenarios):
 def test_node_removed_mid_run_reruns_its_chunks_with_the_same_result(scenarios):
     shrink = scenarios["shrink"]
     assert shrink["removed_during"] == "perturb"
-    assert shrink["failures"] >= 1
-    assert shrink["reruns"] >= 1 or shrink["duplicates"] >= 1  # re-run, or a straggler copy had won already
+    # Units are small: the victim's unit either failed with its node (re-run, or a straggler
+    # copy had won already) or had just finished (the worker is dropped when the node is seen gone).
+    in_flight = shrink["failures"] >= 1 and (shrink["reruns"] >= 1 or shrink["duplicates"] >= 1)
+    assert in_flight or shrink["node_losses"] >= 1, shrink
     assert shrink["workers"][-1] == 2 and shrink["alive_at_end"] == 2
     assert shrink["same_costs"] and shrink["same_controls"]
 
@@ -135,6 +137,7 @@ def _main() -> None:
                 "failures": pool.failures,
                 "reruns": pool.reruns,
                 "duplicates": pool.duplicates,
+                "node_losses": pool.node_losses,
                 "alive_at_end": pool.workers_alive(),
             }
 

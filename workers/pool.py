@@ -140,6 +140,7 @@ class WorkerPool(RolloutBackend):
     reruns = property(lambda self: self.slots.reruns)
     hung = property(lambda self: self.slots.hung)
     duplicates = property(lambda self: self.slots.duplicates)
+    node_losses = property(lambda self: self.slots.node_losses)  # idle workers dropped because their node left
     first_worker_seconds = property(lambda self: self.slots.first_worker_s)  # how long the start waited for its first worker
 
     def wait_for_workers(self, timeout_s: float = 60.0) -> int:

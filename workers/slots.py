@@ -101,7 +101,7 @@ class ActorSlots:
         self._orphans: dict[ray.ObjectRef, tuple[Slot, float]] = {}  # losing duplicates still running: ref -> (slot, t0)
         self._next_wid = 0
         self.closed = False
-        self.failures = self.dropped = self.reruns = self.hung = self.duplicates = 0
+        self.failures = self.dropped = self.reruns = self.hung = self.duplicates = self.node_losses = 0
         self.overhead_s = 0.0  # measured round trip of an empty call
         self.first_worker_s = float("nan")  # how long start() waited for its first worker
         self._first_live_at = 0.0
@@ -207,6 +207,7 @@ class ActorSlots:
         for slot in list(self.live):
             if slot.node_id is not None and slot.node_id not in alive:
                 logger.info("%s: its node left the cluster; dropping it", slot.describe())
+                self.node_losses += 1
                 self.live.remove(slot)
                 self._kill(slot)
                 self._vacant.append(slot)
