@@ -85,7 +85,8 @@ def run_case(label: str, args: argparse.Namespace) -> dict[str, Any]:
         overhead.append(pools[0].model.overhead_s)
         row = {
             "backend": "ray", "workers": k, "workers_alive": summary["workers"], "final_cost": summary["final_cost"], **it,
-            "pool_overhead_seconds_per_iteration": it["seconds_per_iteration"] - base["rollout_seconds_per_iteration"] / k - base["driver_seconds_per_iteration"],
+            "pool_overhead_seconds_per_iteration":
+                it["seconds_per_iteration"] - base["rollout_seconds_per_iteration"] / k - base["driver_seconds_per_iteration"],
             "call_overhead_s": pools[0].model.overhead_s,
             "utilisation": {ph: sum(s[ph]["utilisation"] for s in stats if ph in s) / max(1, sum(ph in s for s in stats)) for ph in ("perturb", "candidates")},
             "units": {ph: [s.get(ph, {}).get("units") for s in stats] for ph in ("perturb", "candidates")},
@@ -101,7 +102,9 @@ def run_case(label: str, args: argparse.Namespace) -> dict[str, Any]:
     t1 = pred[1]
     return {
         "case": label, "problem": serial["problem"], "shape": shape, "call_overhead_s": c_s, "rows": rows,
-        "predicted": [{"workers": w, "seconds_per_iteration": s, "speedup": base["seconds_per_iteration"] / s, "efficiency_vs_1": t1 / (w * s)} for w, s in pred.items()],
+        "predicted": [
+            {"workers": w, "seconds_per_iteration": s, "speedup": base["seconds_per_iteration"] / s, "efficiency_vs_1": t1 / (w * s)} for w, s in pred.items()
+        ],
     }
 
 
@@ -113,7 +116,9 @@ def markdown(data: dict[str, Any]) -> str:
              "s from the serial run, c the measured call overhead. Efficiency = t(1) / (W t(W))."]
     for case in data["results"]:
         sh = case["shape"]
-        parts.append(f"## {case['case']} (T = {sh['horizon']}, {sh['pairs']} pairs per step, {sh['candidates']} candidates; c = {case['call_overhead_s'] * 1e3:.2f} ms)")
+        parts.append(
+            f"## {case['case']} (T = {sh['horizon']}, {sh['pairs']} pairs per step, {sh['candidates']} candidates; c = {case['call_overhead_s'] * 1e3:.2f} ms)"
+        )
         body = []
         for r in case["rows"]:
             ray = r["backend"] == "ray"
@@ -148,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     from workers.cluster import connect
 
     data: dict[str, Any] = {"benchmark": "scaling", "machine": c.machine(), "results": [],
-                            "settings": {"cases": args.cases, "max_workers": args.max_workers, "max_iter": args.max_iter, "seed": args.seed, "smoke": args.smoke}}
+                            "settings": {"cases": args.cases, "max_workers": args.max_workers, "max_iter": args.max_iter, "seed": args.seed,
+                                         "smoke": args.smoke}}
     shutdown = connect(None, args.max_workers)
     try:
         _runs.warm_up()
