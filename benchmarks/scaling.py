@@ -92,7 +92,9 @@ def run_case(label: str, args: argparse.Namespace) -> dict[str, Any]:
     t1 = pred[1]
     return {
         "case": label, "problem": serial["problem"], "shape": shape, "call_overhead_s": c_s, "rows": rows,
-        "predicted": [{"workers": w, "seconds_per_iteration": s, "speedup": base["seconds_per_iteration"] / s, "efficiency_vs_1": t1 / (w * s)} for w, s in pred.items()],
+        "predicted": [
+            {"workers": w, "seconds_per_iteration": s, "speedup": base["seconds_per_iteration"] / s, "efficiency_vs_1": t1 / (w * s)} for w, s in pred.items()
+        ],
     }
 
 
@@ -104,7 +106,9 @@ def markdown(data: dict[str, Any]) -> str:
              "s from the serial run, c the measured call overhead. Efficiency = t(1) / (W t(W))."]
     for case in data["results"]:
         sh = case["shape"]
-        parts.append(f"## {case['case']} (T = {sh['horizon']}, {sh['pairs']} pairs per step, {sh['candidates']} candidates; c = {case['call_overhead_s'] * 1e3:.2f} ms)")
+        parts.append(
+            f"## {case['case']} (T = {sh['horizon']}, {sh['pairs']} pairs per step, {sh['candidates']} candidates; c = {case['call_overhead_s'] * 1e3:.2f} ms)"
+        )
         body = []
         for r in case["rows"]:
             ray = r["backend"] == "ray"
@@ -139,7 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     from workers.cluster import connect
 
     data: dict[str, Any] = {"benchmark": "scaling", "machine": c.machine(), "results": [],
-                            "settings": {"cases": args.cases, "max_workers": args.max_workers, "max_iter": args.max_iter, "seed": args.seed, "smoke": args.smoke}}
+                            "settings": {"cases": args.cases, "max_workers": args.max_workers, "max_iter": args.max_iter, "seed": args.seed,
+                                         "smoke": args.smoke}}
     shutdown = connect(None, args.max_workers)
     try:
         _runs.warm_up()
