@@ -282,6 +282,31 @@ def store_overhead(data: dict[str, Any]) -> str:
 
 Renderer = Callable[[dict[str, Any]], str]
 #: README block name -> (result file stem in benchmarks/results/, renderer); one JSON may feed several tables.
+def scaling(data: dict[str, Any]) -> str:
+    """Measured s/iteration beside the cost model's prediction, and the model's speed-up for W = 1 .. 64."""
+    measured = []
+    for case in data["results"]:
+        cells = [case["case"]]
+        for r in case["rows"]:
+            cell = f"{r['seconds_per_iteration']:.3g}"
+            if r["backend"] == "ray":
+                cell += f" ({r['predicted_seconds_per_iteration']:.3g}); util. {min(r['utilisation'].values()):.2f}–{max(r['utilisation'].values()):.2f}"
+            cells.append(cell)
+        cells.append("yes" if all(r.get("bit_identical_to_serial", True) for r in case["rows"]) else "**no**")
+        measured.append(cells)
+    workers = [r["workers"] for r in data["results"][0]["rows"]]
+    head = ["case"] + ["serial" if w == 0 else f"{w} worker{'s' if w > 1 else ''} (model)" for w in workers] + ["same bits as serial"]
+    predicted_w = [p["workers"] for p in data["results"][0]["predicted"]]
+    model = [[case["case"]] + [f"{p['speedup']:.2g}× / {p['efficiency_vs_1']:.2f}" for p in case["predicted"]] for case in data["results"]]
+    return "\n\n".join(
+        [
+            c.table(head, measured),
+            c.table(["model: speed-up / efficiency"] + [f"W = {w}" for w in predicted_w], model),
+            _load(data["machine"]),
+        ]
+    )
+
+
 RENDERERS: dict[str, tuple[str, Renderer]] = {
     "paper_table": ("paper_table", paper_table),
     "peer_lbfgs": ("peer_lbfgs", peer_lbfgs),
@@ -291,6 +316,7 @@ RENDERERS: dict[str, tuple[str, Renderer]] = {
     "large_problem": ("large_problem", large_problem),
     "default_problems": ("large_problem", default_problems),
     "store_overhead": ("store_overhead", store_overhead),
+    "scaling": ("scaling", scaling),
 }
 
 
