@@ -124,3 +124,10 @@ def test_thread_count_follows_omp_num_threads_unless_numba_num_threads_is_set():
 
     assert threads(OMP_NUM_THREADS="1") == 1
     assert threads(OMP_NUM_THREADS="1", NUMBA_NUM_THREADS="2") == 2
+
+
+def test_prewarm_steps_every_problem_and_restores_the_threshold():
+    before = kernels.PARALLEL_MIN_WORK
+    done = kernels.prewarm()
+    assert done == ["burgers dim=1", "allen_cahn dim=2", "cahn_hilliard dim=2", "allen_cahn dim=3", "cahn_hilliard dim=3"]
+    assert kernels.PARALLEL_MIN_WORK == before

@@ -3,7 +3,7 @@
 Why compiled: numpy makes one memory pass per arithmetic operation (13-19 per
 substep), so the numpy kernels run at a few per cent of a streaming copy.  Here
 each row of a batch is advanced through all K substeps while its grid stays in
-cache, and each substep is one loop over the cells (Cahn-Hilliard: two, since
+cache (where it fits: two grids of a 50 x 50 field are 40 KB), and each substep is one loop over the cells (Cahn-Hilliard: two, since
 its update is a Laplacian of the chemical potential).
 
 Reproducibility: ``fastmath`` is off and every cell sees exactly the
