@@ -21,7 +21,7 @@ pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 GROW = {"T": 5, "max_iter": 3}
 # Chunks of ~100 ms or more, so that the node goes while its worker is busy.
-SHRINK = {"T": 3, "max_iter": 2, "K": 5000}
+SHRINK = {"T": 3, "max_iter": 2, "K": 5000, "kernel": "numpy"}  # numpy kernels: slower units, so the node goes mid-unit
 MANY = {"N": 24, "T": 10, "max_iter": 3}
 
 
@@ -101,6 +101,7 @@ def _main() -> None:
         # (a) Grow: 2 nodes, a third joins after iteration 0.
         rc, problem, ref = reference(GROW)
         with WorkerPool(rc.to_dict()) as pool:
+            pool.wait_for_workers(60)  # both nodes' workers before iteration 0, so that growth is the third node's
 
             def add_node(record, state):
                 if record.iteration == 0:
@@ -131,6 +132,7 @@ def _main() -> None:
             removed.append(phase)
 
         with WorkerPool(rc.to_dict(), on_dispatch=remove_node) as pool:
+            pool.wait_for_workers(60)  # a pool starts with what fits at once; this scenario needs all three
             assert pool.workers_alive() == 3, pool.workers()
             result = solve(problem, rc.solver, pool)
             out["shrink"] = {

@@ -114,7 +114,7 @@ def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cl
 
     from workers.pool import WorkerPool
 
-    overrides = {"N": 48, "T": 10, "max_iter": 10, "K": 100, "tol": 0.0}
+    overrides = {"N": 48, "T": 10, "max_iter": 10, "K": 100, "tol": 0.0, "kernel": "numpy"}  # numpy kernels: units long enough to stop one mid-unit
     rc = resolve("allen_cahn", overrides)
     ref = _serial(overrides)
     timeout = 2.0
