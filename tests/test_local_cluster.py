@@ -242,7 +242,8 @@ def test_submit_to_a_store_then_fetch(head, s3_env, tmp_path):
     def stable(path: Path) -> dict:
         doc = json.loads(path.read_text())
         doc = {k: v for k, v in doc.items() if k not in volatile}
-        doc["records"] = [{k: v for k, v in r.items() if k != "seconds"} for r in doc["records"]]
+        # per record: wall times, and what only a pool has (its live workers, per-phase units and utilisation)
+        doc["records"] = [{k: v for k, v in r.items() if k not in ("seconds", "workers", "pool")} for r in doc["records"]]
         return doc
 
     remote, here = stable(dest / "summary.json"), stable(tmp_path / "local" / "summary.json")

@@ -27,7 +27,7 @@ import numpy as np
 import pyarrow as pa
 import ray
 
-from roilqr_dist import config
+from roilqr_dist import config, memory
 from roilqr_dist.policy import evaluate_episodes
 from roilqr_dist.rollouts import Block, Gains, Nominal, PerturbSpec, closed_loop_candidates, forward, perturbation_rollouts, reuse_candidate
 
@@ -36,6 +36,7 @@ class RolloutWorkerImpl:
     """The plain class behind :data:`RolloutWorker` (usable in-process, e.g. for debugging)."""
 
     def __init__(self, run_config: Mapping[str, Any]) -> None:
+        memory.set_role("worker")  # check this worker's share of the memory estimate, not the whole solve's
         self.problem = config.from_dict(run_config).build_problem()
         self._last_candidates: tuple[np.ndarray, np.ndarray] | None = None  # applied controls, states
 
