@@ -31,6 +31,7 @@ def _readme_block(heading: str) -> str:
     return match.group(1)
 
 
+@pytest.mark.slow
 def test_readme_python_api_example_runs_verbatim(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     exec(compile(_readme_block("### Python API"), "README.md", "exec"), {})
@@ -91,6 +92,7 @@ def test_load_round_trips_a_results_directory(tmp_path):
     assert back.backend == "serial"
 
 
+@pytest.mark.slow
 def test_resume_may_extend_max_iter_only(tmp_path):
     full = api.run("burgers", set=dict(SMALL, max_iter=4, tol=0.0), backend="serial", progress=False)
     api.run("burgers", set=dict(SMALL, max_iter=2, tol=0.0), backend="serial", output=tmp_path / "r", progress=False)

@@ -36,6 +36,7 @@ def run_script(name: str, out: Path, *extra: str, env: dict | None = None, timeo
     return json.loads((out / f"{stem}.json").read_text())
 
 
+@pytest.mark.slow
 def test_simulator_smoke(tmp_path):
     data = run_script("simulator.py", tmp_path)
     assert data["all_checks_ok"]
@@ -46,6 +47,7 @@ def test_simulator_smoke(tmp_path):
         assert r["numpy"]["cell_updates_per_s"] > 0
 
 
+@pytest.mark.slow
 def test_paper_table_smoke(tmp_path):
     data = run_script("paper_table.py", tmp_path)
     assert [r["problem"] for r in data["results"]] == ["burgers", "allen_cahn", "cahn_hilliard"]
@@ -60,6 +62,7 @@ def test_paper_table_smoke(tmp_path):
         assert r["time_ratio_fo_over_ro"] > 0 and r["cost_ratio_ro_over_fo"] > 0
 
 
+@pytest.mark.slow
 def test_paper_table_caps_full_order_and_extrapolates(tmp_path):
     data = run_script("paper_table.py", tmp_path, "--problems", "allen_cahn", "--max-iter", "3", "--fo-max-iter", "1")
     fo = data["results"][0]["ilqr"]
@@ -69,6 +72,7 @@ def test_paper_table_caps_full_order_and_extrapolates(tmp_path):
     assert "extrapolated" in (tmp_path / "paper_table.md").read_text()
 
 
+@pytest.mark.slow
 def test_peer_lbfgs_smoke(tmp_path):
     data = run_script("peer_lbfgs.py", tmp_path)
     for r in data["results"]:
@@ -81,6 +85,7 @@ def test_peer_lbfgs_smoke(tmp_path):
         assert ro["forward_and_line_search_simulations"] > 0
 
 
+@pytest.mark.slow
 def test_large_problem_smoke(tmp_path):
     data = run_script("large_problem.py", tmp_path, timeout=300)
     assert [r["n_x"] for r in data["large"]] == [32 * 32, 8**3]
@@ -134,6 +139,7 @@ def test_kernels_bit_identical_to_original_across_blocks(name, overrides, rows):
         assert np.array_equal(problem.step(states[i : i + 1], controls[i : i + 1])[0], got[i])
 
 
+@pytest.mark.slow
 def test_store_overhead_smoke(tmp_path):
     data = run_script("store_overhead.py", tmp_path, timeout=240)
     for where in ("local", "s3"):
@@ -145,6 +151,7 @@ def test_store_overhead_smoke(tmp_path):
     assert data["settings"]["store"] == "moto_server on loopback"
 
 
+@pytest.mark.slow
 def test_limits_smoke(tmp_path):
     data = run_script("limits.py", tmp_path)
     assert [r["init"] for r in data["results"]] == ["random", "zeros"]

@@ -90,6 +90,7 @@ def test_toml_config_and_set_precedence(tmp_path):
     assert summary["seed"] == 9
 
 
+@pytest.mark.slow
 def test_resume_after_killing_the_driver(tmp_path):
     """SIGKILL the driver mid-run, resume from its checkpoint: same result as an uninterrupted run."""
     args = ["allen_cahn", "--set", "N=48", "--set", "tol=0", "--set", "max_iter=12", "--backend", "serial", "--quiet"]

@@ -84,6 +84,7 @@ def saved_controls(directory):
     return out, limits
 
 
+@pytest.mark.slow
 def test_every_saved_and_replayed_control_is_inside_the_limits(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["run", "burgers", "--set", "u_min=[-1.5, -1.0]", "--set", "u_max=1.5", "--set", "init_std=3", "--backend", "serial", "--output", str(out)]
@@ -114,6 +115,7 @@ def test_every_saved_and_replayed_control_is_inside_the_limits(tmp_path, capsys)
     assert main(["evaluate", str(out), "--episodes", "4", "--noise", "0.02", "--backend", "serial"]) == 0
 
 
+@pytest.mark.slow
 def test_resume_with_limits_is_bit_identical(tmp_path):
     """Stop a bounded run after 3 iterations (checkpoint as the CLI writes it), resume through the CLI: same run."""
     overrides = ["allen_cahn", "--set", "N=20", "--set", "u_min=-4", "--set", "u_max=4", "--set", "tol=0", "--set", "max_iter=7"]
@@ -200,6 +202,7 @@ def test_unbounded_fields_give_the_unbounded_run():
     assert np.array_equal(results[0].controls, results[1].controls)
 
 
+@pytest.mark.slow
 def test_python_api_with_limits(tmp_path):
     """driver.api.run(..., set={"u_max": ...}), then load and evaluate: the limits hold throughout."""
     out = tmp_path / "api"

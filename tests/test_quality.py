@@ -59,6 +59,7 @@ def test_roilqr_default_reaches_lbfgs_optimum(optimum, name, init):
     assert all(r.modes < res.states.shape[1] for r in res.records)  # and in a reduced space
 
 
+@pytest.mark.slow
 def test_full_order_ilqr_reaches_lbfgs_optimum(optimum):
     res = run("allen_cahn", basis="identity")
     assert_monotone(res)

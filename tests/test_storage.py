@@ -253,6 +253,7 @@ def test_bucket_names_keep_their_case():
     assert storage.display_uri("s3://Legacy-Bucket/Run") == "s3://Legacy-Bucket/Run"
 
 
+@pytest.mark.slow
 def test_an_endpoint_that_never_answers_fails_in_seconds(s3_env, monkeypatch):
     """A server that accepts connections and sends nothing: the check's 3 s without a byte, one attempt."""
     import socket

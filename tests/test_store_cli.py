@@ -128,6 +128,7 @@ def _cli(*argv: str, env: dict | None = None, timeout: float = 240) -> subproces
     return subprocess.run([sys.executable, "-m", "driver", *argv], check=False, capture_output=True, text=True, timeout=timeout, env=full, cwd=ROOT)
 
 
+@pytest.mark.slow
 def test_run_to_s3_writes_every_artifact_equal_to_a_local_run(s3_env, tmp_path):
     local = tmp_path / "local"
     assert main(["run", *SMALL, "--output", str(local)]) == 0
@@ -185,6 +186,7 @@ def test_resume_from_the_store_after_killing_the_driver(s3_env, tmp_path):
     np.testing.assert_array_equal(np.array(json.loads((tmp_path / "full" / "checkpoint.json").read_text())["controls"]), np.array(json.loads(store.read_text("checkpoint.json"))["controls"]))
 
 
+@pytest.mark.slow
 def test_plot_evaluate_and_load_on_the_uri(s3_env, tmp_path):
     from driver import api
 
@@ -209,6 +211,7 @@ def test_plot_evaluate_and_load_on_the_uri(s3_env, tmp_path):
     np.testing.assert_array_equal(remote.states, here.states)
 
 
+@pytest.mark.slow
 def test_fetch_copies_a_finished_run(s3_env, tmp_path):
     assert main(["run", *SMALL, "--output", s3_env.uri]) == 0
     dest = tmp_path / "down"
@@ -260,6 +263,7 @@ def test_cli_unreachable_endpoint_exit_1(s3_env):
     assert "cannot reach the store" in line
 
 
+@pytest.mark.slow
 def test_api_run_output_uri_then_load_and_evaluate(s3_env):
     from driver import api
 
