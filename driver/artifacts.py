@@ -64,7 +64,10 @@ def iterations_table(run_config, result) -> pa.Table:
     schema = f.iterations_schema(PHASES)
     columns: dict[str, list] = {name: [] for name in schema.names}
     for r in records:
-        for name in ("iteration", "cost", "relative_decrease", "modes", "energy_captured", "pairs", "step", "mu", "workers", "clamped"):
+        for name in (
+            "iteration", "cost", "relative_decrease", "modes", "energy_captured", "pairs", "step", "mu", "workers", "clamped",
+            "trust_ratio", "predicted_decrease", "holdout_residual", "trusted", "basis_level", "memory",
+        ):
             columns[name].append(getattr(r, name))
         for phase in PHASES:
             columns[f"seconds_{phase}"].append(float(r.seconds.get(phase, 0.0)))

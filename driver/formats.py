@@ -164,6 +164,13 @@ def iterations_schema(phases: tuple[str, ...]) -> pa.Schema:
         pa.field("mu", pa.float64(), nullable=False),
         pa.field("workers", pa.int32(), nullable=False),
         pa.field("clamped", pa.int32(), nullable=False),
+        # the reduced model's check (roilqr_dist.adaptive): NaN where an iteration had no value
+        pa.field("trust_ratio", pa.float64(), nullable=False),
+        pa.field("predicted_decrease", pa.float64(), nullable=False),
+        pa.field("holdout_residual", pa.float64(), nullable=False),
+        pa.field("trusted", pa.bool_(), nullable=False),
+        pa.field("basis_level", pa.string(), nullable=False),
+        pa.field("memory", pa.int32(), nullable=False),
     ]
     fields += [pa.field(f"seconds_{phase}", pa.float64(), nullable=False) for phase in phases]
     return pa.schema(fields)

@@ -41,14 +41,15 @@ def test_iterations_parquet_matches_records(burgers_run):
     assert meta["format"] == "roilqr-iterations/1"
     assert meta["problem"] == "burgers"
     assert json.loads(meta["initial_cost"]) == result.initial_cost
-    expected = ["iteration", "cost", "relative_decrease", "modes", "energy_captured", "pairs", "step", "mu", "workers", "clamped"]
-    expected += [f"seconds_{p}" for p in PHASES]
+    fields = ["iteration", "cost", "relative_decrease", "modes", "energy_captured", "pairs", "step", "mu", "workers", "clamped"]
+    fields += ["trust_ratio", "predicted_decrease", "holdout_residual", "trusted", "basis_level", "memory"]
+    expected = fields + [f"seconds_{p}" for p in PHASES]
     assert table.column_names == expected
     assert table.schema.field("iteration").type == pa.int32()
     assert table.schema.field("cost").type == pa.float64()
     assert table.num_rows == len(result.records) == 3
-    for name in expected[:10]:
-        assert table.column(name).to_pylist() == [getattr(r, name) for r in result.records], name
+    for name in fields:  # NaN != NaN: compare as float.hex / repr
+        assert [repr(v) for v in table.column(name).to_pylist()] == [repr(getattr(r, name)) for r in result.records], name
     for phase in PHASES:
         assert table.column(f"seconds_{phase}").to_pylist() == [r.seconds[phase] for r in result.records]
 
