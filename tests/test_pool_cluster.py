@@ -130,6 +130,11 @@ def _main() -> None:
             node = next(n for n in cluster.worker_nodes if n.node_id == victim["node_id"])
             cluster.remove_node(node, allow_graceful=False)
             removed.append(phase)
+            # The GCS notices a killed node only after its health checks fail (seconds); wait for
+            # that here, so the scenario does not depend on how fast the rest of the run is.
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and any(n["NodeID"] == victim["node_id"] and n["Alive"] for n in ray.nodes()):
+                time.sleep(0.2)
 
         with WorkerPool(rc.to_dict(), on_dispatch=remove_node) as pool:
             pool.wait_for_workers(60)  # a pool starts with what fits at once; this scenario needs all three
