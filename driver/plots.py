@@ -128,7 +128,13 @@ def _field(flat: np.ndarray, shape) -> np.ndarray:
     return grid[shape[0] // 2] if len(shape) == 3 else grid
 
 
-def _image_row(fig: Figure, panels: list[tuple[str, np.ndarray]], norm: Normalize, cmap: str, label: str) -> None:
+def _axis_names(shape) -> tuple[str, str]:
+    """Grid indices along an image's rows and columns: (i, j) in 2-D; (j, k) for the mid-plane i = N // 2 in 3-D."""
+    return ("j", "k") if len(shape) == 3 else ("i", "j")
+
+
+def _image_row(fig: Figure, panels: list[tuple[str, np.ndarray]], norm: Normalize, cmap: str, label: str, axis_names: tuple[str, str] = ("i", "j")) -> None:
+    """Images side by side; ``axis_names``: the grid indices along rows and columns (j, k for a 3-D mid-plane)."""
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
     image = None
     for ax, (title, data) in zip(axes, panels):
@@ -136,9 +142,9 @@ def _image_row(fig: Figure, panels: list[tuple[str, np.ndarray]], norm: Normaliz
         ax.set_title(title)
         ax.set_xticks([])
         ax.set_yticks([])
-    axes[0].set_ylabel("i (row) \u2192")
+    axes[0].set_ylabel(f"{axis_names[0]} (row) \u2192")
     for ax in axes:
-        ax.set_xlabel("j (column) \u2192")
+        ax.set_xlabel(f"{axis_names[1]} (column) \u2192")
     fig.colorbar(image, ax=list(axes), shrink=0.85, label=label)
 
 
@@ -152,7 +158,7 @@ def state(files, path: Path) -> Path:
                 panels.append(("goal", _field(files.goal, files.grid_shape)))
             norm, cmap = _field_norm([p[1] for p in panels])
             fig = Figure(figsize=(2.6 * len(panels) + 1.2, 3.2), layout="constrained")
-            _image_row(fig, panels, norm, cmap, "state")
+            _image_row(fig, panels, norm, cmap, "state", _axis_names(files.grid_shape))
         else:
             fig = Figure(figsize=(8, 4.5), layout="constrained")
             ax = fig.subplots()
@@ -184,7 +190,7 @@ def modes(files, path: Path) -> Path | None:
             panels = [(f"mode {j + 1}", _field(shown[:, j], files.grid_shape)) for j in range(shown.shape[1])]
             m = float(np.max(np.abs(shown))) or 1.0
             fig = Figure(figsize=(2.6 * len(panels) + 1.2, 3.2), layout="constrained")
-            _image_row(fig, panels, Normalize(-m, m), "RdBu_r", "mode value")
+            _image_row(fig, panels, Normalize(-m, m), "RdBu_r", "mode value", _axis_names(files.grid_shape))
         else:
             fig = Figure(figsize=(8, 4.5), layout="constrained")
             ax = fig.subplots()
