@@ -107,7 +107,7 @@ class Evaluation:
     open_loop: np.ndarray  # [E] costs under u_bar, same noise draws
     nominal_cost: float
     feedback: bool  # False: the policy has no gains, so closed loop = open loop
-    where: str  # "serial" or "ray, N tasks"
+    where: str  # "serial" or "ray, N units"
     path: Path | None = None
     stats: dict[str, float] = field(default_factory=dict)
 
@@ -166,7 +166,7 @@ def evaluate_policy(run_config: RunConfig, policy: FeedbackPolicy, nominal_cost:
         where = "serial"
     else:
         closed, opened, chunks = run_ray(run_config, policy, o.noise, o.seed, o.episodes, o.address, o.num_cpus, o.workers)
-        where = f"ray, {chunks} task{'s' if chunks != 1 else ''}"
+        where = f"ray, {chunks} unit{'s' if chunks != 1 else ''}"
     return Evaluation(run_config.problem, o.noise, o.seed, closed, opened, nominal_cost, policy.has_feedback, where, None, summarize(closed, opened))
 
 

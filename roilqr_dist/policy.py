@@ -12,8 +12,8 @@ open; absent for a run without limits, and in files older than them).  With
 ``identity = True`` the basis is the identity (full-order ILQR) and no Phi is
 stored.  This module owns the npz encoding (:meth:`FeedbackPolicy.to_bytes`,
 :meth:`FeedbackPolicy.from_bytes`); ``driver.formats`` owns where the bytes go.
-It is pure numpy: the Ray fan-out of episodes lives in ``driver/evaluate.py``
-and calls :func:`evaluate_chunk` on each worker.
+It is pure numpy: on a Ray pool each rollout worker runs
+:func:`evaluate_episodes` on its share of the episodes (``driver/evaluate.py``).
 
 Noise: episode ``e`` adds ``noise * w_t`` to the state after every step, with
 ``w = stream(seed, NOISE_STREAM, e).standard_normal((T, n_x))``.  The draws of
@@ -240,13 +240,3 @@ def evaluate_episodes(
     closed = policy.rollout(problem, noise, episode_indices, seed, loop="closed").costs
     opened = policy.rollout(problem, noise, episode_indices, seed, loop="open").costs
     return closed, opened
-
-
-def evaluate_chunk(
-    run_config: Mapping[str, Any], policy_arrays: Mapping[str, Any], noise: float, seed: int, episode_indices: Sequence[int]
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`evaluate_episodes` on a problem rebuilt from a run-config dict (what a remote worker runs)."""
-    from .config import from_dict
-
-    problem = from_dict(run_config).build_problem()
-    return evaluate_episodes(problem, policy_arrays, noise, seed, episode_indices)
