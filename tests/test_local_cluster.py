@@ -10,6 +10,7 @@ every process it recorded is gone.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -106,12 +107,13 @@ class Head:
         return [(int(r.split()[0]), r.split()[1]) for r in rows if r.strip()]
 
 
-@pytest.fixture(scope="module")
-def head():
-    base = Path(tempfile.mkdtemp(prefix="rqlc-", dir="/tmp"))  # short: Ray's unix socket paths < 107 chars
+@contextlib.contextmanager
+def running_head(prefix: str, num_cpus: int, store_mb: int, start_timeout: float):
+    """A head started by the script on free ports in a private state dir, stopped (and checked) at the end."""
+    base = Path(tempfile.mkdtemp(prefix=prefix, dir="/tmp"))  # short: Ray's unix socket paths < 107 chars
     h = Head(base)
     try:
-        started = h.script("start", "--num-cpus", "1", "--object-store-memory", str(100 * 1024 * 1024), timeout=90)
+        started = h.script("start", "--num-cpus", str(num_cpus), "--object-store-memory", str(store_mb * 1024 * 1024), timeout=start_timeout)
         assert started.returncode == 0, f"start failed:\n{started.stdout}\n{started.stderr}"
         h.start_output = started.stdout + started.stderr
         h.pids = h.recorded_pids()
@@ -124,6 +126,12 @@ def head():
                 os.kill(pid, signal.SIGKILL)
         shutil.rmtree(base, ignore_errors=True)
         assert stopped.returncode == 0, stopped.stderr
+
+
+@pytest.fixture(scope="module")
+def head():
+    with running_head("rqlc-", num_cpus=1, store_mb=100, start_timeout=90) as h:
+        yield h
 
 
 def test_status_says_up(head):

@@ -9,16 +9,11 @@ on non-default free ports with a private state dir, as in test_local_cluster.
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import signal
 import subprocess
-import tempfile
 import time
-from pathlib import Path
 
 import pytest
-from test_local_cluster import BIN, Head, _proc_start
+from test_local_cluster import BIN, running_head
 
 from roilqr_dist import SerialBackend, resolve, solve
 
@@ -29,20 +24,8 @@ JOB = {"N": 64}
 
 @pytest.fixture(scope="module")
 def head2():
-    base = Path(tempfile.mkdtemp(prefix="rqsh-", dir="/tmp"))
-    h = Head(base)
-    try:
-        started = h.script("start", "--num-cpus", "2", "--object-store-memory", str(150 * 1024 * 1024), timeout=120)
-        assert started.returncode == 0, f"start failed:\n{started.stdout}\n{started.stderr}"
-        h.pids = h.recorded_pids()
+    with running_head("rqsh-", num_cpus=2, store_mb=150, start_timeout=120) as h:
         yield h
-    finally:
-        stopped = h.script("stop", timeout=60)
-        for pid, start in getattr(h, "pids", []):
-            if _proc_start(pid) == start:
-                os.kill(pid, signal.SIGKILL)
-        shutil.rmtree(base, ignore_errors=True)
-        assert stopped.returncode == 0, stopped.stderr
 
 
 def test_three_jobs_at_once_all_succeed_equal_serial_and_none_waits_for_a_worker(head2, tmp_path):
