@@ -91,11 +91,19 @@ def best_times(fns: dict[str, Callable[[], Any]], min_seconds: float, repeats: i
             for _ in range(loops[key]):
                 fn()
             samples[key].append((time.perf_counter() - started) / loops[key])
-    return {key: {"best": min(s), "median": statistics.median(s), "loops": loops[key], "repeats": repeats} for key, s in samples.items()}
+    return {
+        key: {"best": min(s), "median": statistics.median(s), "loops": loops[key], "repeats": repeats}
+        for key, s in samples.items()
+    }
 
 
 def add_out_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"directory for the JSON and Markdown results (default {DEFAULT_OUT.relative_to(ROOT)})")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=DEFAULT_OUT,
+        help=f"directory for the JSON and Markdown results (default {DEFAULT_OUT.relative_to(ROOT)})",
+    )
 
 
 def results_dir(out_dir: Path, quick: bool | None = None) -> Path:
@@ -111,7 +119,9 @@ def results_dir(out_dir: Path, quick: bool | None = None) -> Path:
     return Path(out_dir)
 
 
-def write_results(out_dir: Path, stem: str, data: dict[str, Any], markdown: str, quick: bool | None = None) -> tuple[Path, Path]:
+def write_results(
+    out_dir: Path, stem: str, data: dict[str, Any], markdown: str, quick: bool | None = None
+) -> tuple[Path, Path]:
     out_dir = results_dir(out_dir, quick)
     out_dir.mkdir(parents=True, exist_ok=True)
     data.setdefault("machine", {})["load_average_at_end"] = load_average()

@@ -18,7 +18,11 @@ from roilqr_dist.solver import PHASES, SolveResult
 # The problems of the paper's table at its sizes, and the small sizes of --quick / --smoke.
 PAPER_SIZES = {"burgers": {}, "allen_cahn": {"N": 50}, "cahn_hilliard": {"N": 20}}
 QUICK_SIZES = {"burgers": {}, "allen_cahn": {"N": 20}, "cahn_hilliard": {"N": 20}}
-SMOKE_SIZES = {"burgers": {"n_nodes": 20, "T": 5}, "allen_cahn": {"N": 10, "T": 3}, "cahn_hilliard": {"N": 8, "T": 3, "K": 20}}
+SMOKE_SIZES = {
+    "burgers": {"n_nodes": 20, "T": 5},
+    "allen_cahn": {"N": 10, "T": 3},
+    "cahn_hilliard": {"N": 8, "T": 3, "K": 20},
+}
 
 
 def size_label(problem) -> str:
@@ -31,7 +35,14 @@ def size_label(problem) -> str:
 
 
 def describe(name: str, overrides: Mapping[str, Any], problem) -> dict[str, Any]:
-    return {"name": name, "overrides": dict(overrides), "n_x": problem.n_x, "n_u": problem.n_u, "T": problem.horizon, "size": size_label(problem)}
+    return {
+        "name": name,
+        "overrides": dict(overrides),
+        "n_x": problem.n_x,
+        "n_u": problem.n_u,
+        "T": problem.horizon,
+        "size": size_label(problem),
+    }
 
 
 def summarise(result: SolveResult, problem) -> dict[str, Any]:
@@ -78,7 +89,14 @@ def run_solver(
     the call's wall time beyond the solver's own (pool start, cluster start).
     """
     run = api.run(
-        name, set=dict(overrides), backend=backend, workers=workers, max_workers=workers, progress=False, on_iteration=on_iteration, wait_for_workers=backend == "ray"
+        name,
+        set=dict(overrides),
+        backend=backend,
+        workers=workers,
+        max_workers=workers,
+        progress=False,
+        on_iteration=on_iteration,
+        wait_for_workers=backend == "ray",
     )
     problem = run.config.build_problem()
     summary = summarise(run.result, problem)
@@ -108,7 +126,9 @@ def run_capped(
     """
     full_max = api.resolve_run(name, set=dict(overrides), backend="serial").solver.max_iter
     with tempfile.TemporaryDirectory(prefix="roilqr-bench-") as tmp:
-        first = api.run(name, set={**overrides, "max_iter": min(1, full_max)}, backend="serial", output=tmp, progress=False).result
+        first = api.run(
+            name, set={**overrides, "max_iter": min(1, full_max)}, backend="serial", output=tmp, progress=False
+        ).result
         first_seconds = first.seconds
         projected = first_seconds * max(expected_iterations, 1)
         if max_iter is not None:

@@ -1,4 +1,5 @@
-"""Large problems (262 144 states, 2-D and 3-D) serially and on Ray workers, and the compiled kernels against numpy in whole solves.
+"""Large problems (262 144 states, 2-D and 3-D) serially and on Ray workers, and the compiled kernels against numpy in
+whole solves.
 
 Three parts, in one run, each solve through the public API (``driver.api.run``):
 
@@ -93,9 +94,13 @@ def label(name: str, overrides: dict[str, Any]) -> str:
     return f"{name} {'x'.join([str(n)] * dim)}"
 
 
-def solve_once(name: str, overrides: dict[str, Any], backend: str = "serial", workers: int | None = None) -> dict[str, Any]:
+def solve_once(
+    name: str, overrides: dict[str, Any], backend: str = "serial", workers: int | None = None
+) -> dict[str, Any]:
     cfg = resolve(name, overrides)
-    est = memory.estimate(cfg.problem_config.state_size(), 4 if name != "burgers" else 2, cfg.problem_config.T, cfg.solver)
+    est = memory.estimate(
+        cfg.problem_config.state_size(), 4 if name != "burgers" else 2, cfg.problem_config.T, cfg.solver
+    )
     budget, source = memory.budget_bytes()
     with TreeRss() as sampler:
         started, cpu = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF)
@@ -103,15 +108,28 @@ def solve_once(name: str, overrides: dict[str, Any], backend: str = "serial", wo
         wall, cpu_end = time.perf_counter() - started, resource.getrusage(resource.RUSAGE_SELF)
     r = res.result
     return {
-        "problem": name, "overrides": overrides, "label": label(name, overrides), "backend": backend, "workers": res.workers,
-        "n_x": cfg.problem_config.state_size(), "seconds": r.seconds, "wall_seconds": wall, "iterations": r.iterations,
+        "problem": name,
+        "overrides": overrides,
+        "label": label(name, overrides),
+        "backend": backend,
+        "workers": res.workers,
+        "n_x": cfg.problem_config.state_size(),
+        "seconds": r.seconds,
+        "wall_seconds": wall,
+        "iterations": r.iterations,
         # CPU seconds of this process (all its threads): the work itself, independent of how loaded the machine was
         # (for Ray runs the workers' CPU is not included).
         "driver_cpu_seconds": (cpu_end.ru_utime - cpu.ru_utime) + (cpu_end.ru_stime - cpu.ru_stime),
         "load_average": c.load_average(),
-        "stop_reason": r.stop_reason, "initial_cost": r.initial_cost, "final_cost": r.final_cost, "modes": [x.modes for x in r.records],
-        "peak_tree_rss_gb": sampler.peak / 1e9, "driver_maxrss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9,
-        "estimate_gb": est.total / 1e9, "budget_gb": budget / 1e9, "budget_source": source,
+        "stop_reason": r.stop_reason,
+        "initial_cost": r.initial_cost,
+        "final_cost": r.final_cost,
+        "modes": [x.modes for x in r.records],
+        "peak_tree_rss_gb": sampler.peak / 1e9,
+        "driver_maxrss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9,
+        "estimate_gb": est.total / 1e9,
+        "budget_gb": budget / 1e9,
+        "budget_source": source,
     }
 
 
@@ -121,9 +139,12 @@ def part_large(cases, backends, workers: int) -> list[dict[str, Any]]:
         for backend in backends:
             row = solve_once(name, overrides, backend, workers if backend == "ray" else None)
             rows.append(row)
-            print(f"{row['label']:28s} {backend:6s} {row['seconds']:7.1f} s solver, {row['wall_seconds']:7.1f} s wall, "
-                  f"{row['driver_cpu_seconds']:7.1f} s driver CPU, {row['iterations']} it, "
-                  f"{row['stop_reason']}, peak RSS {row['peak_tree_rss_gb']:.2f} GB (estimate {row['estimate_gb']:.2f})", flush=True)
+            print(
+                f"{row['label']:28s} {backend:6s} {row['seconds']:7.1f} s solver, {row['wall_seconds']:7.1f} s wall, "
+                f"{row['driver_cpu_seconds']:7.1f} s driver CPU, {row['iterations']} it, "
+                f"{row['stop_reason']}, peak RSS {row['peak_tree_rss_gb']:.2f} GB (estimate {row['estimate_gb']:.2f})",
+                flush=True,
+            )
     return rows
 
 
@@ -136,16 +157,31 @@ def part_kernels(cases, repeats: int) -> list[dict[str, Any]]:
             for kernel, results in runs.items():
                 results.append(solve_once(name, dict(overrides, kernel=kernel)))
         best = {k: min(v, key=lambda r: r["seconds"]) for k, v in runs.items()}
-        same = best["numba"]["final_cost"] == best["numpy"]["final_cost"] and best["numba"]["iterations"] == best["numpy"]["iterations"]
-        row = {"label": label(name, overrides), "problem": name, "overrides": overrides, "repeats": repeats,
-               "compiled_seconds": best["numba"]["seconds"], "numpy_seconds": best["numpy"]["seconds"],
-               "compiled_cpu_seconds": min(r["driver_cpu_seconds"] for r in runs["numba"]),
-               "numpy_cpu_seconds": min(r["driver_cpu_seconds"] for r in runs["numpy"]),
-               "speedup": best["numpy"]["seconds"] / best["numba"]["seconds"], "same_result": same,
-               "iterations": best["numba"]["iterations"], "final_cost": best["numba"]["final_cost"],
-               "all_seconds": {k: [r["seconds"] for r in v] for k, v in runs.items()}}
+        same = (
+            best["numba"]["final_cost"] == best["numpy"]["final_cost"]
+            and best["numba"]["iterations"] == best["numpy"]["iterations"]
+        )
+        row = {
+            "label": label(name, overrides),
+            "problem": name,
+            "overrides": overrides,
+            "repeats": repeats,
+            "compiled_seconds": best["numba"]["seconds"],
+            "numpy_seconds": best["numpy"]["seconds"],
+            "compiled_cpu_seconds": min(r["driver_cpu_seconds"] for r in runs["numba"]),
+            "numpy_cpu_seconds": min(r["driver_cpu_seconds"] for r in runs["numpy"]),
+            "speedup": best["numpy"]["seconds"] / best["numba"]["seconds"],
+            "same_result": same,
+            "iterations": best["numba"]["iterations"],
+            "final_cost": best["numba"]["final_cost"],
+            "all_seconds": {k: [r["seconds"] for r in v] for k, v in runs.items()},
+        }
         rows.append(row)
-        print(f"{row['label']:28s} compiled {row['compiled_seconds']:.3f} s, numpy {row['numpy_seconds']:.3f} s, x{row['speedup']:.2f}, same result {same}", flush=True)
+        print(
+            f"{row['label']:28s} compiled {row['compiled_seconds']:.3f} s, numpy {row['numpy_seconds']:.3f} s, "
+            f"x{row['speedup']:.2f}, same result {same}",
+            flush=True,
+        )
     return rows
 
 
@@ -160,27 +196,83 @@ def markdown(data: dict[str, Any]) -> str:
                 "started (Ray: raylet, GCS, workers), sampled every 0.1 s. Driver CPU = user + system seconds of the "
                 "driver process, all threads (serial: the whole solve's work, whatever the load; Ray: without the "
                 "workers'). Estimate = `roilqr_dist.memory`'s upper "
-                f"bound for the driver; budget {data['large'][0]['budget_gb']:.3g} GB ({data['large'][0]['budget_source']})."
+                f"bound for the driver; budget {data['large'][0]['budget_gb']:.3g} GB "
+                f"({data['large'][0]['budget_source']})."
             ),
             c.table(
-                ["problem", "backend", "solver time", "wall time", "driver CPU", "load avg (1 min) after", "iterations", "stop", "initial cost", "final cost", "modes",
-                 "peak RSS (tree)", "driver ru_maxrss", "estimate"],
-                [[r["label"], r["backend"] + (f" ({r['workers']} workers)" if r["backend"] == "ray" else ""), c.fmt_seconds(r["seconds"]),
-                  c.fmt_seconds(r["wall_seconds"]), c.fmt_seconds(r["driver_cpu_seconds"]), (r["load_average"] or ["-"])[0], r["iterations"], r["stop_reason"],
-                  f"{r['initial_cost']:.6g}", f"{r['final_cost']:.6g}",
-                  " ".join(map(str, r["modes"])), f"{r['peak_tree_rss_gb']:.2f} GB", f"{r['driver_maxrss_gb']:.2f} GB", f"{r['estimate_gb']:.2f} GB"]
-                 for r in data["large"]],
+                [
+                    "problem",
+                    "backend",
+                    "solver time",
+                    "wall time",
+                    "driver CPU",
+                    "load avg (1 min) after",
+                    "iterations",
+                    "stop",
+                    "initial cost",
+                    "final cost",
+                    "modes",
+                    "peak RSS (tree)",
+                    "driver ru_maxrss",
+                    "estimate",
+                ],
+                [
+                    [
+                        r["label"],
+                        r["backend"] + (f" ({r['workers']} workers)" if r["backend"] == "ray" else ""),
+                        c.fmt_seconds(r["seconds"]),
+                        c.fmt_seconds(r["wall_seconds"]),
+                        c.fmt_seconds(r["driver_cpu_seconds"]),
+                        (r["load_average"] or ["-"])[0],
+                        r["iterations"],
+                        r["stop_reason"],
+                        f"{r['initial_cost']:.6g}",
+                        f"{r['final_cost']:.6g}",
+                        " ".join(map(str, r["modes"])),
+                        f"{r['peak_tree_rss_gb']:.2f} GB",
+                        f"{r['driver_maxrss_gb']:.2f} GB",
+                        f"{r['estimate_gb']:.2f} GB",
+                    ]
+                    for r in data["large"]
+                ],
             ),
         ]
-    for key, title in (("defaults", "Default problems, serial solver time"), ("n256", "allen_cahn 256 x 256, serial solver time")):
+    for key, title in (
+        ("defaults", "Default problems, serial solver time"),
+        ("n256", "allen_cahn 256 x 256, serial solver time"),
+    ):
         if data.get(key):
             parts += [
                 f"## {title}: compiled vs numpy kernels",
-                f"Best of {data[key][0]['repeats']} (interleaved); same result = identical final cost and iterations (the kernels are bit-identical).",
-                c.table(["problem", "compiled", "numpy", "speed-up", "compiled CPU", "numpy CPU", "iterations", "final cost", "same result"],
-                        [[r["label"], c.fmt_seconds(r["compiled_seconds"]), c.fmt_seconds(r["numpy_seconds"]), f"{r['speedup']:.2f}x",
-                          c.fmt_seconds(r["compiled_cpu_seconds"]), c.fmt_seconds(r["numpy_cpu_seconds"]),
-                          r["iterations"], f"{r['final_cost']:.8g}", r["same_result"]] for r in data[key]]),
+                f"Best of {data[key][0]['repeats']} (interleaved); same result = identical final cost and iterations "
+                "(the kernels are bit-identical).",
+                c.table(
+                    [
+                        "problem",
+                        "compiled",
+                        "numpy",
+                        "speed-up",
+                        "compiled CPU",
+                        "numpy CPU",
+                        "iterations",
+                        "final cost",
+                        "same result",
+                    ],
+                    [
+                        [
+                            r["label"],
+                            c.fmt_seconds(r["compiled_seconds"]),
+                            c.fmt_seconds(r["numpy_seconds"]),
+                            f"{r['speedup']:.2f}x",
+                            c.fmt_seconds(r["compiled_cpu_seconds"]),
+                            c.fmt_seconds(r["numpy_cpu_seconds"]),
+                            r["iterations"],
+                            f"{r['final_cost']:.8g}",
+                            r["same_result"],
+                        ]
+                        for r in data[key]
+                    ],
+                ),
             ]
     return "\n\n".join(parts)
 
@@ -196,7 +288,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.smoke and args.out == c.DEFAULT_OUT:
         args.out = c.DEFAULT_OUT / "quick"  # a smoke run never overwrites the committed full results
-    data: dict[str, Any] = {"benchmark": "large_problem", "machine": c.machine(), "settings": vars(args) | {"out": str(args.out)}}
+    data: dict[str, Any] = {
+        "benchmark": "large_problem",
+        "machine": c.machine(),
+        "settings": vars(args) | {"out": str(args.out)},
+    }
     if args.smoke:
         data["large"] = part_large(SMOKE_LARGE, ["serial"], args.workers)
         data["defaults"] = part_kernels([("burgers", {"n_nodes": 20, "T": 5, "max_iter": 2})], 1)

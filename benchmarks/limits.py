@@ -47,8 +47,15 @@ def roilqr(problem_name: str, overrides: dict[str, Any]) -> dict[str, Any]:
     with SerialBackend(problem) as backend:
         result = solve(problem, run.solver, backend)
     seconds = time.perf_counter() - started
-    out = {"cost": result.final_cost, "iterations": result.iterations, "stop_reason": result.stop_reason, "seconds": seconds}
-    out["backward_seconds"] = float(sum(r.seconds.get("backward", 0.0) for r in result.records))  # the box QPs live here
+    out = {
+        "cost": result.final_cost,
+        "iterations": result.iterations,
+        "stop_reason": result.stop_reason,
+        "seconds": seconds,
+    }
+    out["backward_seconds"] = float(
+        sum(r.seconds.get("backward", 0.0) for r in result.records)
+    )  # the box QPs live here
     limits = getattr(result, "limits", None)
     if limits is not None:
         out["clamped"] = limits.at_limit(result.controls)
@@ -87,7 +94,9 @@ def best_of(fns: dict[str, Any], repeats: int) -> dict[str, dict[str, Any]]:
     return best
 
 
-def run_case(key: str, init: str, repeats: int, extra: dict[str, Any] | None = None, lbfgs_max_iter: int = 2000) -> dict[str, Any]:
+def run_case(
+    key: str, init: str, repeats: int, extra: dict[str, Any] | None = None, lbfgs_max_iter: int = 2000
+) -> dict[str, Any]:
     name, bounded, unbounded = CASES[key]
     bounded, unbounded = {**bounded, **(extra or {})}, {**unbounded, **(extra or {})}
     timed = best_of(
@@ -103,9 +112,12 @@ def run_case(key: str, init: str, repeats: int, extra: dict[str, Any] | None = N
     row["gap"] = (b["cost"] - ref["cost"]) / ref["cost"]
     row["time_ratio"] = b["seconds"] / u["seconds"]
     row["time_ratio_per_iteration"] = (b["seconds"] / b["iterations"]) / (u["seconds"] / u["iterations"])
-    row["backward_ratio_per_iteration"] = (b["backward_seconds"] / b["iterations"]) / (u["backward_seconds"] / u["iterations"])
+    row["backward_ratio_per_iteration"] = (b["backward_seconds"] / b["iterations"]) / (
+        u["backward_seconds"] / u["iterations"]
+    )
     print(
-        f"{key}/{init}: RO-ILQR {b['cost']:.8g} ({b['iterations']} it, {b['seconds']:.2f} s, {b['clamped']}/{b['controls']} clamped) "
+        f"{key}/{init}: RO-ILQR {b['cost']:.8g} ({b['iterations']} it, {b['seconds']:.2f} s, "
+        f"{b['clamped']}/{b['controls']} clamped) "
         f"L-BFGS-B {ref['cost']:.8g} ({ref['iterations']} it, {ref['seconds']:.1f} s) gap {row['gap']:+.2e}; "
         f"unbounded {u['cost']:.8g} ({u['iterations']} it, {u['seconds']:.2f} s); time ratio {row['time_ratio']:.2f}",
         flush=True,
@@ -131,12 +143,23 @@ def markdown(data: dict[str, Any]) -> str:
                 f"{u['cost']:.8g}",
                 f"{c.fmt_seconds(u['seconds'])} ({u['iterations']} it)",
                 f"{r['time_ratio']:.2f} ({r['time_ratio_per_iteration']:.2f})",
-                f"{1e3 * b['backward_seconds'] / b['iterations']:.3g} / {1e3 * u['backward_seconds'] / u['iterations']:.3g}",
+                f"{1e3 * b['backward_seconds'] / b['iterations']:.3g} / "
+                f"{1e3 * u['backward_seconds'] / u['iterations']:.3g}",
             ]
         )
     header = [
-        "case", "limits", "init", "RO-ILQR cost", "L-BFGS-B cost", "gap", "clamped (RO-ILQR)", "iterations RO-ILQR / L-BFGS-B",
-        "time RO-ILQR / L-BFGS-B", "unbounded RO-ILQR cost", "unbounded time", "time bounded / unbounded (per iteration)",
+        "case",
+        "limits",
+        "init",
+        "RO-ILQR cost",
+        "L-BFGS-B cost",
+        "gap",
+        "clamped (RO-ILQR)",
+        "iterations RO-ILQR / L-BFGS-B",
+        "time RO-ILQR / L-BFGS-B",
+        "unbounded RO-ILQR cost",
+        "unbounded time",
+        "time bounded / unbounded (per iteration)",
         "backward pass ms per iteration, bounded / unbounded",
     ]
     return "\n\n".join(
@@ -144,8 +167,10 @@ def markdown(data: dict[str, Any]) -> str:
             "# Actuator limits: box-constrained RO-ILQR vs L-BFGS-B with the same bounds",
             c.machine_line(data["machine"]),
             (
-                "Serial backend, seed 0, RO-ILQR defaults; L-BFGS-B: `lbfgs_reference(limits=...)` (finite-difference gradients, gtol 1e-10) "
-                "from the same projected initial guess. gap = (RO-ILQR - L-BFGS-B) / L-BFGS-B. RO-ILQR times are the best of "
+                "Serial backend, seed 0, RO-ILQR defaults; L-BFGS-B: `lbfgs_reference(limits=...)` (finite-difference "
+                "gradients, gtol 1e-10) "
+                "from the same projected initial guess. gap = (RO-ILQR - L-BFGS-B) / L-BFGS-B. RO-ILQR times are the "
+                "best of "
                 f"{data['settings']['repeats']} interleaved runs, bounded and unbounded side by side in one process. "
                 "heat_plate's unbounded run lifts the model's own u_min = 0 with u_min = -inf. "
                 "The backward-pass column is the solver's own phase timer (it holds the box QPs)."
@@ -184,7 +209,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--quick", action="store_true", help="burgers only; results go to benchmarks/results/quick/")
-    mode.add_argument("--smoke", action="store_true", help="burgers at T = 5 with 3 iterations, 1 repeat (checks that the script runs)")
+    mode.add_argument(
+        "--smoke",
+        action="store_true",
+        help="burgers at T = 5 with 3 iterations, 1 repeat (checks that the script runs)",
+    )
     parser.add_argument("--hex", action="store_true", help="only print the unbounded final costs as float.hex")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--cases", nargs="+", choices=list(CASES), default=None)
@@ -202,7 +231,11 @@ def main(argv: list[str] | None = None) -> int:
     data: dict[str, Any] = {
         "benchmark": "limits",
         "machine": c.machine(),
-        "settings": {"mode": "smoke" if args.smoke else "quick" if args.quick else "full", "repeats": args.repeats, "cases": {k: _json_case(CASES[k]) for k in keys}},
+        "settings": {
+            "mode": "smoke" if args.smoke else "quick" if args.quick else "full",
+            "repeats": args.repeats,
+            "cases": {k: _json_case(CASES[k]) for k in keys},
+        },
         "results": [run_case(key, init, args.repeats, extra, lbfgs_max_iter) for key in keys for init in INITS],
     }
     paths = c.write_results(args.out, "limits", data, markdown(data))

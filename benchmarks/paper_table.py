@@ -46,10 +46,18 @@ def run_problem(name: str, size: dict[str, Any], args: argparse.Namespace) -> di
     if args.max_iter is not None:
         common["max_iter"] = args.max_iter
     ro, _, _ = _runs.run_solver(name, dict(common, basis="pod"))
-    print(f"{name:14s} RO-ILQR  {ro['seconds']:8.2f} s  {ro['iterations']:3d} it  cost {ro['final_cost']:.6g}  p+n_u {ro['identification_dim_max']}", flush=True)
+    print(
+        f"{name:14s} RO-ILQR  {ro['seconds']:8.2f} s  {ro['iterations']:3d} it  cost {ro['final_cost']:.6g}  p+n_u "
+        f"{ro['identification_dim_max']}",
+        flush=True,
+    )
     fo = _runs.run_capped(name, dict(common, basis="identity"), ro["iterations"], args.fo_max_iter, args.fo_budget)
     label = " (TRUNCATED, extrapolated {:.0f} s)".format(fo["extrapolated_seconds"]) if fo["truncated"] else ""
-    print(f"{name:14s} ILQR     {fo['seconds']:8.2f} s  {fo['iterations']:3d} it  cost {fo['final_cost']:.6g}  n_x+n_u {fo['identification_dim_max']}{label}", flush=True)
+    print(
+        f"{name:14s} ILQR     {fo['seconds']:8.2f} s  {fo['iterations']:3d} it  cost {fo['final_cost']:.6g}  n_x+n_u "
+        f"{fo['identification_dim_max']}{label}",
+        flush=True,
+    )
     fo_time = fo.get("extrapolated_seconds", fo["seconds"])
     # RO-ILQR's cost after as many iterations as a capped ILQR run did: the like-for-like comparison there.
     k = min(fo["iterations"], len(ro["costs"]))
@@ -72,22 +80,51 @@ def markdown(data: dict[str, Any]) -> str:
     rows = []
     for r in data["results"]:
         paper = r["paper"]
-        for method, key, paper_s, paper_dim in (("ILQR", "ilqr", paper["ilqr_s"], paper["dim_fo"]), ("RO-ILQR", "roilqr", paper["roilqr_s"], paper["dim_ro"])):
+        for method, key, paper_s, paper_dim in (
+            ("ILQR", "ilqr", paper["ilqr_s"], paper["dim_fo"]),
+            ("RO-ILQR", "roilqr", paper["roilqr_s"], paper["dim_ro"]),
+        ):
             s = r[key]
-            dims = s["identification_dim_max"] if s["identification_dim_max"] == s["identification_dim_last"] else f"{s['identification_dim_last']} (max {s['identification_dim_max']})"
+            dims = (
+                s["identification_dim_max"]
+                if s["identification_dim_max"] == s["identification_dim_last"]
+                else f"{s['identification_dim_last']} (max {s['identification_dim_max']})"
+            )
             wall = c.fmt_seconds(s["seconds"])
             iters = str(s["iterations"])
             if s.get("truncated"):
-                wall = f"{wall} for {s['iterations']} it; **extrapolated {c.fmt_seconds(s['extrapolated_seconds'])}** for {s['extrapolated_iterations']} it"
+                wall = (
+                    f"{wall} for {s['iterations']} it; **extrapolated "
+                    f"{c.fmt_seconds(s['extrapolated_seconds'])}** for {s['extrapolated_iterations']} it"
+                )
                 iters += " (capped)"
             rows.append(
                 [
-                    f"{r['problem']} ({r['size']})", method, wall, c.fmt_seconds(s["seconds_per_iteration"]), iters,
-                    f"{s['final_cost']:.6g}", s["stop_reason"], dims, c.fmt_seconds(paper_s), paper_dim,
+                    f"{r['problem']} ({r['size']})",
+                    method,
+                    wall,
+                    c.fmt_seconds(s["seconds_per_iteration"]),
+                    iters,
+                    f"{s['final_cost']:.6g}",
+                    s["stop_reason"],
+                    dims,
+                    c.fmt_seconds(paper_s),
+                    paper_dim,
                 ]
             )
     table = c.table(
-        ["problem", "method", "wall time", "s / iteration", "iterations", "final cost", "stop", "ID dim (n + n_u)", "paper time", "paper ID dim"],
+        [
+            "problem",
+            "method",
+            "wall time",
+            "s / iteration",
+            "iterations",
+            "final cost",
+            "stop",
+            "ID dim (n + n_u)",
+            "paper time",
+            "paper ID dim",
+        ],
         rows,
     )
     ratio_rows = []
@@ -95,14 +132,38 @@ def markdown(data: dict[str, Any]) -> str:
         paper = r["paper"]
         t = c.fmt(r["time_ratio_fo_over_ro"]) + (" (extrapolated)" if r["time_ratio_is_extrapolated"] else "")
         cost = f"{r['cost_ratio_ro_over_fo']:.6f}" + (" (vs truncated ILQR)" if r["cost_ratio_vs_truncated_fo"] else "")
-        same = f"{r['cost_ratio_ro_over_fo_same_iterations']:.6f} after {r['ilqr']['iterations']} it" if r["ilqr"]["truncated"] else "-"
-        ratio_rows.append([f"{r['problem']} ({r['size']})", t, c.fmt(paper["ilqr_s"] / paper["roilqr_s"]), cost, same, f"<= {1 + PAPER_COST_GAP:.2f}"])
-    ratios = c.table(["problem", "time ILQR / RO-ILQR", "paper", "final cost RO-ILQR / ILQR", "after ILQR's iterations (capped runs)", "paper"], ratio_rows)
+        same = (
+            f"{r['cost_ratio_ro_over_fo_same_iterations']:.6f} after {r['ilqr']['iterations']} it"
+            if r["ilqr"]["truncated"]
+            else "-"
+        )
+        ratio_rows.append(
+            [
+                f"{r['problem']} ({r['size']})",
+                t,
+                c.fmt(paper["ilqr_s"] / paper["roilqr_s"]),
+                cost,
+                same,
+                f"<= {1 + PAPER_COST_GAP:.2f}",
+            ]
+        )
+    ratios = c.table(
+        [
+            "problem",
+            "time ILQR / RO-ILQR",
+            "paper",
+            "final cost RO-ILQR / ILQR",
+            "after ILQR's iterations (capped runs)",
+            "paper",
+        ],
+        ratio_rows,
+    )
     s = data["settings"]
     notes = [
         "# ILQR vs RO-ILQR (the paper's Tables)",
         c.machine_line(data["machine"]),
-        f"Serial backend, preset `{s['preset']}`, seed {s['seed']}, init random (the same initial guess for both methods)"
+        f"Serial backend, preset `{s['preset']}`, seed {s['seed']}, init random (the same initial guess for both "
+        "methods)"
         + (f", max_iter {s['max_iter']}" if s["max_iter"] is not None else "")
         + f". Paper: {PAPER_MACHINE}. ILQR = the same loop with basis = identity (p = n_x).",
         table,
@@ -124,14 +185,25 @@ def markdown(data: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     size = parser.add_mutually_exclusive_group()
-    size.add_argument("--quick", action="store_true", help="allen_cahn at 20 x 20 (cahn_hilliard stays 20 x 20): a few minutes")
+    size.add_argument(
+        "--quick", action="store_true", help="allen_cahn at 20 x 20 (cahn_hilliard stays 20 x 20): a few minutes"
+    )
     size.add_argument("--smoke", action="store_true", help="tiny grids and 2 iterations, for the smoke test")
     parser.add_argument("--problems", nargs="+", choices=list(PAPER), default=list(PAPER))
     parser.add_argument("--preset", choices=("default", "paper"), default="default")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-iter", type=int, help="iteration cap for both methods (default: the preset's)")
-    parser.add_argument("--fo-max-iter", type=int, help="stop full-order ILQR after this many iterations (reported as truncated, with an extrapolation)")
-    parser.add_argument("--fo-budget", type=float, default=900.0, help="seconds a full-order ILQR run may be projected to take before it is capped (default 900)")
+    parser.add_argument(
+        "--fo-max-iter",
+        type=int,
+        help="stop full-order ILQR after this many iterations (reported as truncated, with an extrapolation)",
+    )
+    parser.add_argument(
+        "--fo-budget",
+        type=float,
+        default=900.0,
+        help="seconds a full-order ILQR run may be projected to take before it is capped (default 900)",
+    )
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
     sizes = _runs.SMOKE_SIZES if args.smoke else _runs.QUICK_SIZES if args.quick else _runs.PAPER_SIZES

@@ -75,10 +75,18 @@ def run_problem(name: str, size: dict[str, Any], args: argparse.Namespace) -> di
     gap = (ro["final_cost"] - peer["final_cost"]) / peer["final_cost"]
     print(
         f"{name:14s} RO-ILQR {ro['seconds']:7.2f} s {ro['one_step_simulations']:9d} sims cost {ro['final_cost']:.8g} | "
-        f"L-BFGS-B {peer['seconds']:7.2f} s {peer['one_step_simulations']:9d} sims cost {peer['final_cost']:.8g} (RO gap {gap:+.2e})",
+        f"L-BFGS-B {peer['seconds']:7.2f} s {peer['one_step_simulations']:9d} sims cost {peer['final_cost']:.8g} (RO "
+        f"gap {gap:+.2e})",
         flush=True,
     )
-    return {"problem": name, "size": ro["problem"]["size"], "n_controls": horizon * ro["problem"]["n_u"], "roilqr": ro, "lbfgs": peer, "roilqr_gap_to_lbfgs": gap}
+    return {
+        "problem": name,
+        "size": ro["problem"]["size"],
+        "n_controls": horizon * ro["problem"]["n_u"],
+        "roilqr": ro,
+        "lbfgs": peer,
+        "roilqr_gap_to_lbfgs": gap,
+    }
 
 
 def verdict(r: dict[str, Any]) -> str:
@@ -86,18 +94,25 @@ def verdict(r: dict[str, Any]) -> str:
     name = f"{r['problem']} ({r['size']})"
     parts = []
     if reach is None:
-        parts.append(f"L-BFGS-B never reached RO-ILQR's cost (its final cost is {-r['roilqr_gap_to_lbfgs']:+.2e} relative to RO-ILQR's)")
+        parts.append(
+            f"L-BFGS-B never reached RO-ILQR's cost (its final cost is {-r['roilqr_gap_to_lbfgs']:+.2e} relative to "
+            "RO-ILQR's)"
+        )
     else:
         faster = reach["seconds"] < ro["seconds"]
         cheaper = reach["one_step_simulations"] < ro["one_step_simulations"]
         parts.append(
-            f"L-BFGS-B reached RO-ILQR's cost after {c.fmt_seconds(reach['seconds'])} and {reach['one_step_simulations']} one-step "
+            f"L-BFGS-B reached RO-ILQR's cost after {c.fmt_seconds(reach['seconds'])} and "
+            f"{reach['one_step_simulations']} one-step "
             f"simulations vs RO-ILQR's {c.fmt_seconds(ro['seconds'])} and {ro['one_step_simulations']}: "
             + ("**L-BFGS-B wins on time**" if faster else "RO-ILQR wins on time")
             + (", **L-BFGS-B wins on simulations**" if cheaper else ", RO-ILQR wins on simulations")
         )
     if r["roilqr_gap_to_lbfgs"] > 1e-6:
-        parts.append(f"L-BFGS-B's final cost is lower by {r['roilqr_gap_to_lbfgs']:.2e} relative (it runs to gtol, RO-ILQR stops at tol)")
+        parts.append(
+            f"L-BFGS-B's final cost is lower by {r['roilqr_gap_to_lbfgs']:.2e} relative (it runs to gtol, RO-ILQR "
+            "stops at tol)"
+        )
     elif r["roilqr_gap_to_lbfgs"] < -1e-6:
         parts.append(f"RO-ILQR's final cost is lower by {-r['roilqr_gap_to_lbfgs']:.2e} relative")
     else:
@@ -111,16 +126,46 @@ def markdown(data: dict[str, Any]) -> str:
         ro, peer, reach = r["roilqr"], r["lbfgs"], r["lbfgs"]["to_roilqr_cost"]
         label = f"{r['problem']} ({r['size']}, {r['n_controls']} controls)"
         rows.append(
-            [label, "RO-ILQR", c.fmt_seconds(ro["seconds"]), ro["iterations"], "-", ro["one_step_simulations"],
-             f"{ro['perturbation_simulations']} + {ro['forward_and_line_search_simulations']}", f"{ro['final_cost']:.8g}", "-", ro["stop_reason"]]
+            [
+                label,
+                "RO-ILQR",
+                c.fmt_seconds(ro["seconds"]),
+                ro["iterations"],
+                "-",
+                ro["one_step_simulations"],
+                f"{ro['perturbation_simulations']} + {ro['forward_and_line_search_simulations']}",
+                f"{ro['final_cost']:.8g}",
+                "-",
+                ro["stop_reason"],
+            ]
         )
         rows.append(
-            [label, "L-BFGS-B", c.fmt_seconds(peer["seconds"]), peer["iterations"], f"{peer['trajectories']} ({peer['function_evaluations']} evals)",
-             peer["one_step_simulations"], "-", f"{peer['final_cost']:.8g}",
-             f"{c.fmt_seconds(reach['seconds'])}, {reach['one_step_simulations']} sims" if reach else "never", peer["message"]]
+            [
+                label,
+                "L-BFGS-B",
+                c.fmt_seconds(peer["seconds"]),
+                peer["iterations"],
+                f"{peer['trajectories']} ({peer['function_evaluations']} evals)",
+                peer["one_step_simulations"],
+                "-",
+                f"{peer['final_cost']:.8g}",
+                f"{c.fmt_seconds(reach['seconds'])}, {reach['one_step_simulations']} sims" if reach else "never",
+                peer["message"],
+            ]
         )
     table = c.table(
-        ["problem", "method", "wall time", "iterations", "trajectories", "one-step sims", "perturb + fwd/line search", "final cost", "to RO-ILQR's cost", "stop"],
+        [
+            "problem",
+            "method",
+            "wall time",
+            "iterations",
+            "trajectories",
+            "one-step sims",
+            "perturb + fwd/line search",
+            "final cost",
+            "to RO-ILQR's cost",
+            "stop",
+        ],
         rows,
     )
     s = data["settings"]
@@ -128,8 +173,10 @@ def markdown(data: dict[str, Any]) -> str:
         [
             "# RO-ILQR vs L-BFGS-B (finite-difference gradients)",
             c.machine_line(data["machine"]),
-            f"Serial, seed {s['seed']}, init random (same initial guess). L-BFGS-B: `lbfgs_reference(max_iter={s['lbfgs_max_iter']}, gtol={s['gtol']:g})`, "
-            "central differences (step 1e-6), one batched rollout of 2 T n_u + 1 sequences per gradient. One-step simulations "
+            f"Serial, seed {s['seed']}, init random (same initial guess). L-BFGS-B: "
+            f"`lbfgs_reference(max_iter={s['lbfgs_max_iter']}, gtol={s['gtol']:g})`, "
+            "central differences (step 1e-6), one batched rollout of 2 T n_u + 1 sequences per gradient. One-step "
+            "simulations "
             "= rows passed to `problem.step` (a trajectory is T of them).",
             table,
             "Where each wins:",
@@ -147,8 +194,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-iter", type=int, help="RO-ILQR iteration cap (default: its preset's)")
     parser.add_argument("--lbfgs-max-iter", type=int, default=2000)
-    parser.add_argument("--gtol", type=float, default=1e-10, help="L-BFGS-B projected-gradient tolerance (lbfgs_reference's default)")
-    parser.add_argument("--keep-trace", action="store_true", help="keep L-BFGS-B's (seconds, simulations, cost) trace in the JSON")
+    parser.add_argument(
+        "--gtol", type=float, default=1e-10, help="L-BFGS-B projected-gradient tolerance (lbfgs_reference's default)"
+    )
+    parser.add_argument(
+        "--keep-trace", action="store_true", help="keep L-BFGS-B's (seconds, simulations, cost) trace in the JSON"
+    )
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
     sizes = _runs.SMOKE_SIZES if args.smoke else _runs.QUICK_SIZES if args.quick else _runs.PAPER_SIZES

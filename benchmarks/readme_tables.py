@@ -44,13 +44,23 @@ def paper_table(data: dict[str, Any]) -> str:
                 f"{r['problem']} ({r['size']})",
                 _seconds(fo["seconds"]) + (" (extrapolated)" if r.get("time_ratio_is_extrapolated") else ""),
                 _seconds(ro["seconds"]),
-                f"{_ratio(r['time_ratio_fo_over_ro'])} ({paper['ilqr_s']:.0f} s vs {paper['roilqr_s']:.0f} s: {_ratio(paper['ilqr_s'] / paper['roilqr_s'])})",
-                f"{fo['identification_dim_last']} vs {ro['identification_dim_last']} ({paper['dim_fo']} vs {paper['dim_ro']})",
+                f"{_ratio(r['time_ratio_fo_over_ro'])} ({paper['ilqr_s']:.0f} s vs {paper['roilqr_s']:.0f} s: "
+                f"{_ratio(paper['ilqr_s'] / paper['roilqr_s'])})",
+                f"{fo['identification_dim_last']} vs {ro['identification_dim_last']} ({paper['dim_fo']} vs "
+                f"{paper['dim_ro']})",
                 f"{r['cost_ratio_ro_over_fo']:.6f}",
                 _seconds(fo["seconds_per_iteration"]),
             ]
         )
-    header = ["problem", "ILQR time", "RO-ILQR time", "ratio (paper)", "ID dim n_x+n_u vs p+n_u (paper)", "cost RO / ILQR", "ILQR time per iteration"]
+    header = [
+        "problem",
+        "ILQR time",
+        "RO-ILQR time",
+        "ratio (paper)",
+        "ID dim n_x+n_u vs p+n_u (paper)",
+        "cost RO / ILQR",
+        "ILQR time per iteration",
+    ]
     return c.table(header, rows)
 
 
@@ -65,7 +75,8 @@ def peer_lbfgs(data: dict[str, Any]) -> str:
                 f"{_seconds(peer['seconds'])}, {peer['one_step_simulations']:,}, {peer['final_cost']:.8g}",
                 f"{_seconds(reach['seconds'])}, {reach['one_step_simulations']:,} sims" if reach else "never",
                 (
-                    f"{_ratio(reach['seconds'] / ro['seconds'])}, {_ratio(reach['one_step_simulations'] / ro['one_step_simulations'])}, "
+                    f"{_ratio(reach['seconds'] / ro['seconds'])}, "
+                    f"{_ratio(reach['one_step_simulations'] / ro['one_step_simulations'])}, "
                     if reach
                     else "–, –, "
                 )
@@ -117,7 +128,11 @@ def _size(problem: str, overrides: dict[str, Any], n_x: int | None = None) -> st
 
 def _load(info: dict[str, Any]) -> str:
     start, end = info.get("load_average_at_start"), info.get("load_average_at_end")
-    return f"1-minute load average {start[0]:.1f} at the start, {end[0]:.1f} at the end" if start and end else "load average not recorded"
+    return (
+        f"1-minute load average {start[0]:.1f} at the start, {end[0]:.1f} at the end"
+        if start and end
+        else "load average not recorded"
+    )
 
 
 def limits(data: dict[str, Any]) -> str:
@@ -204,9 +219,20 @@ def simulator(data: dict[str, Any]) -> str:
 
 def compile_cost(data: dict[str, Any]) -> str:
     rows = []
-    for backend, label in (("ray", "`roilqr run burgers` (embedded Ray, 2 workers)"), ("serial", "`roilqr run burgers --backend serial`")):
+    for backend, label in (
+        ("ray", "`roilqr run burgers` (embedded Ray, 2 workers)"),
+        ("serial", "`roilqr run burgers --backend serial`"),
+    ):
         s = data["compile_cost"][backend]["summary"]
-        rows.append([label, f"{_sig(s['cold_s'])} s", f"{_sig(s['warm_best_s'])} s", f"{_sig(s['numpy_best_s'])} s", f"{s['warm_minus_numpy_s']:+.2f} s"])
+        rows.append(
+            [
+                label,
+                f"{_sig(s['cold_s'])} s",
+                f"{_sig(s['warm_best_s'])} s",
+                f"{_sig(s['numpy_best_s'])} s",
+                f"{s['warm_minus_numpy_s']:+.2f} s",
+            ]
+        )
     return c.table(["command", "empty cache", "cache warm", "`--set kernel=numpy`", "warm − numpy"], rows)
 
 
@@ -266,21 +292,53 @@ def default_problems(data: dict[str, Any]) -> str:
                 "yes" if r["same_result"] else "**no**",
             ]
         )
-    header = ["problem", "solver time, compiled vs numpy", "speed-up", "CPU, compiled vs numpy", "CPU ratio", "runs", "same result, compiled and numpy"]
+    header = [
+        "problem",
+        "solver time, compiled vs numpy",
+        "speed-up",
+        "CPU, compiled vs numpy",
+        "CPU ratio",
+        "runs",
+        "same result, compiled and numpy",
+    ]
     return c.table(header, rows)
 
 
 def store_overhead(data: dict[str, Any]) -> str:
     s, o, reps = data["summary"], data["overhead"], data["settings"]["repeats"]
     rows = []
-    for key, label, per in (("local", "local disk", o["write_ms_per_file_local"]), ("s3", data["settings"]["store"].replace("moto_server", "S3 (moto server)"), o["write_ms_per_object_s3"])):
+    for key, label, per in (
+        ("local", "local disk", o["write_ms_per_file_local"]),
+        ("s3", data["settings"]["store"].replace("moto_server", "S3 (moto server)"), o["write_ms_per_object_s3"]),
+    ):
         t = s[key]
-        rows.append([label, f"{_sig(t['wall_seconds']['median'])} s", f"{_sig(t['wall_seconds']['best'])} s", t["writes"], f"{t['bytes'] / 1e6:.2f} MB", f"{per:.0f} ms"])
-    header = ["results written to", f"run, median of {reps}", f"best of {reps}", "writes", "written", "per write (median)"]
-    return c.table(header, rows) + f"\n\nS3 / local: {100 * (o['wall_ratio'] - 1):+.1f} % wall time (medians); {_load(data['machine'])}."
+        rows.append(
+            [
+                label,
+                f"{_sig(t['wall_seconds']['median'])} s",
+                f"{_sig(t['wall_seconds']['best'])} s",
+                t["writes"],
+                f"{t['bytes'] / 1e6:.2f} MB",
+                f"{per:.0f} ms",
+            ]
+        )
+    header = [
+        "results written to",
+        f"run, median of {reps}",
+        f"best of {reps}",
+        "writes",
+        "written",
+        "per write (median)",
+    ]
+    return (
+        c.table(header, rows)
+        + f"\n\nS3 / local: {100 * (o['wall_ratio'] - 1):+.1f} % wall time (medians); {_load(data['machine'])}."
+    )
 
 
 Renderer = Callable[[dict[str, Any]], str]
+
+
 #: README block name -> (result file stem in benchmarks/results/, renderer); one JSON may feed several tables.
 def scaling(data: dict[str, Any]) -> str:
     """Measured s/iteration beside the cost model's prediction, and the model's speed-up for W = 1 .. 64."""
@@ -290,14 +348,24 @@ def scaling(data: dict[str, Any]) -> str:
         for r in case["rows"]:
             cell = f"{r['seconds_per_iteration']:.3g}"
             if r["backend"] == "ray":
-                cell += f" ({r['predicted_seconds_per_iteration']:.3g}); util. {min(r['utilisation'].values()):.2f}–{max(r['utilisation'].values()):.2f}"
+                cell += (
+                    f" ({r['predicted_seconds_per_iteration']:.3g}); util. "
+                    f"{min(r['utilisation'].values()):.2f}–{max(r['utilisation'].values()):.2f}"
+                )
             cells.append(cell)
         cells.append("yes" if all(r.get("bit_identical_to_serial", True) for r in case["rows"]) else "**no**")
         measured.append(cells)
     workers = [r["workers"] for r in data["results"][0]["rows"]]
-    head = ["case"] + ["serial" if w == 0 else f"{w} worker{'s' if w > 1 else ''} (model)" for w in workers] + ["same bits as serial"]
+    head = (
+        ["case"]
+        + ["serial" if w == 0 else f"{w} worker{'s' if w > 1 else ''} (model)" for w in workers]
+        + ["same bits as serial"]
+    )
     predicted_w = [p["workers"] for p in data["results"][0]["predicted"]]
-    model = [[case["case"]] + [f"{p['speedup']:.2g}× / {p['efficiency_vs_1']:.2f}" for p in case["predicted"]] for case in data["results"]]
+    model = [
+        [case["case"]] + [f"{p['speedup']:.2g}× / {p['efficiency_vs_1']:.2f}" for p in case["predicted"]]
+        for case in data["results"]
+    ]
     return "\n\n".join(
         [
             c.table(head, measured),
@@ -340,7 +408,11 @@ def main(argv: list[str] | None = None) -> int:
     new = synced(text)
     if args.check:
         if new != text:
-            print("README.md's performance tables differ from benchmarks/results/; run python benchmarks/readme_tables.py", file=sys.stderr)
+            print(
+                "README.md's performance tables differ from benchmarks/results/; run python "
+                "benchmarks/readme_tables.py",
+                file=sys.stderr,
+            )
             return 1
         print(f"README.md: {len(BLOCK.findall(text))} tables match benchmarks/results/")
         return 0

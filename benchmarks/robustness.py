@@ -71,7 +71,14 @@ def traced_lbfgs(overrides: dict[str, Any]) -> dict[str, Any]:
         res = lbfgs.lbfgs_reference(problem, initial_controls(problem, run_config.solver))
     finally:
         lbfgs.trajectory_cost = original
-    return {"seconds": time.perf_counter() - started, "iterations": res.iterations, "final_cost": res.cost, "message": res.message, **counter.snapshot(), "trace": trace}
+    return {
+        "seconds": time.perf_counter() - started,
+        "iterations": res.iterations,
+        "final_cost": res.cost,
+        "message": res.message,
+        **counter.snapshot(),
+        "trace": trace,
+    }
 
 
 def first_reaching(trace, target: float) -> dict[str, Any] | None:
@@ -94,9 +101,17 @@ def run_size(n: int, init: str) -> dict[str, Any]:
     for label, extra in METHODS.items():
         out["methods"][label] = traced_solver({**base, **extra})
         m = out["methods"][label]
-        print(f"n={n} {init} {label:36s} {m['seconds']:7.1f} s {m['one_step_simulations']:8d} sims cost {m['final_cost']:.6f} {m['stop_reason']}", flush=True)
+        print(
+            f"n={n} {init} {label:36s} {m['seconds']:7.1f} s {m['one_step_simulations']:8d} sims cost "
+            f"{m['final_cost']:.6f} {m['stop_reason']}",
+            flush=True,
+        )
     out["methods"]["L-BFGS-B"] = peer = traced_lbfgs(base)
-    print(f"n={n} {init} {'L-BFGS-B':36s} {peer['seconds']:7.1f} s {peer['one_step_simulations']:8d} sims cost {peer['final_cost']:.6f}", flush=True)
+    print(
+        f"n={n} {init} {'L-BFGS-B':36s} {peer['seconds']:7.1f} s {peer['one_step_simulations']:8d} sims cost "
+        f"{peer['final_cost']:.6f}",
+        flush=True,
+    )
     compared = ["adaptive RO-ILQR", "full-order ILQR", "L-BFGS-B"]
     target = max(out["methods"][k]["final_cost"] for k in compared)
     out["target_cost"] = target
@@ -114,21 +129,52 @@ def markdown(data: dict[str, Any]) -> str:
         for label, m in r["methods"].items():
             reach = m.get("to_target")
             modes = m.get("modes")
-            rows.append([
-                f"n = {r['n']}", label, f"{m['final_cost']:.6f}", f"{(m['final_cost'] - best) / best:.1e}",
-                m.get("iterations", "-"), f"{min(modes)}-{max(modes)}" if modes else "-", c.fmt_seconds(m["seconds"]), m["one_step_simulations"],
-                f"{c.fmt_seconds(reach['seconds'])}, {reach['one_step_simulations']}" if reach else ("-" if "to_target" not in m else "never"),
-                m.get("stop_reason", m.get("message", "")),
-            ])
-    table = c.table(["size", "method", "final cost", "above best", "iterations", "modes p", "time", "one-step sims", "to the common cost: time, sims", "stop"], rows)
-    ratios = "; ".join(f"n = {r['n']}: {r['simulation_ratio_full_over_adaptive']:.1f}x (common cost {r['target_cost']:.6f})" for r in data["results"])
-    return "\n\n".join([
-        "# Cost of robustness on Kuramoto-Sivashinsky",
-        c.machine_line(data["machine"]),
-        f"Serial backend, seed 0, init {data['settings']['init']}; defaults of `kuramoto_sivashinsky` except n. L-BFGS-B: `lbfgs_reference` (gtol 1e-10).",
-        table,
-        f"Full-order ILQR needs this many times the one-step simulations of adaptive RO-ILQR to reach the common cost: {ratios}.",
-    ])
+            rows.append(
+                [
+                    f"n = {r['n']}",
+                    label,
+                    f"{m['final_cost']:.6f}",
+                    f"{(m['final_cost'] - best) / best:.1e}",
+                    m.get("iterations", "-"),
+                    f"{min(modes)}-{max(modes)}" if modes else "-",
+                    c.fmt_seconds(m["seconds"]),
+                    m["one_step_simulations"],
+                    f"{c.fmt_seconds(reach['seconds'])}, {reach['one_step_simulations']}"
+                    if reach
+                    else ("-" if "to_target" not in m else "never"),
+                    m.get("stop_reason", m.get("message", "")),
+                ]
+            )
+    table = c.table(
+        [
+            "size",
+            "method",
+            "final cost",
+            "above best",
+            "iterations",
+            "modes p",
+            "time",
+            "one-step sims",
+            "to the common cost: time, sims",
+            "stop",
+        ],
+        rows,
+    )
+    ratios = "; ".join(
+        f"n = {r['n']}: {r['simulation_ratio_full_over_adaptive']:.1f}x (common cost {r['target_cost']:.6f})"
+        for r in data["results"]
+    )
+    return "\n\n".join(
+        [
+            "# Cost of robustness on Kuramoto-Sivashinsky",
+            c.machine_line(data["machine"]),
+            f"Serial backend, seed 0, init {data['settings']['init']}; defaults of `kuramoto_sivashinsky` except n. "
+            "L-BFGS-B: `lbfgs_reference` (gtol 1e-10).",
+            table,
+            "Full-order ILQR needs this many times the one-step simulations of adaptive RO-ILQR to reach the common "
+            f"cost: {ratios}.",
+        ]
+    )
 
 
 REGRESSION = {"burgers": {}, "allen_cahn": {"N": 50}, "cahn_hilliard": {"N": 20}}
@@ -140,7 +186,10 @@ def regression(repeats: int) -> dict[str, Any]:
     """The three paper problems: defaults vs the pre-adaptation loop, interleaved, best time of ``repeats``."""
     import json
 
-    peer = {r["problem"]: r["lbfgs"]["final_cost"] for r in json.loads((c.DEFAULT_OUT / "peer_lbfgs.json").read_text())["results"]}
+    peer = {
+        r["problem"]: r["lbfgs"]["final_cost"]
+        for r in json.loads((c.DEFAULT_OUT / "peer_lbfgs.json").read_text())["results"]
+    }
     out = {}
     for name, size in REGRESSION.items():
         for init in ("random", "zeros"):
@@ -154,13 +203,22 @@ def regression(repeats: int) -> dict[str, Any]:
             for label, items in runs.items():
                 summary, result = items[0]
                 row[label] = {
-                    "seconds_best": min(s["seconds"] for s, _ in items), "final_cost": result.final_cost, "iterations": result.iterations,
-                    "modes": [r.modes for r in result.records], "stop_reason": result.stop_reason, "gap_to_lbfgs": (result.final_cost - peer[name]) / peer[name],
+                    "seconds_best": min(s["seconds"] for s, _ in items),
+                    "final_cost": result.final_cost,
+                    "iterations": result.iterations,
+                    "modes": [r.modes for r in result.records],
+                    "stop_reason": result.stop_reason,
+                    "gap_to_lbfgs": (result.final_cost - peer[name]) / peer[name],
                 }
             row["time_ratio"] = row["adaptive"]["seconds_best"] / row["before"]["seconds_best"]
             out[f"{name}/{init}"] = row
-            print(f"{name:14s} {init:6s} before {row['before']['seconds_best']:.3f} s adaptive {row['adaptive']['seconds_best']:.3f} s "
-                  f"ratio {row['time_ratio']:.2f} gap {row['adaptive']['gap_to_lbfgs']:.1e} modes {row['adaptive']['modes']}", flush=True)
+            print(
+                f"{name:14s} {init:6s} before {row['before']['seconds_best']:.3f} s adaptive "
+                f"{row['adaptive']['seconds_best']:.3f} s "
+                f"ratio {row['time_ratio']:.2f} gap {row['adaptive']['gap_to_lbfgs']:.1e} modes "
+                f"{row['adaptive']['modes']}",
+                flush=True,
+            )
     return {"lbfgs_costs": peer, "runs": out}
 
 
@@ -168,14 +226,42 @@ def regression_markdown(data: dict[str, Any]) -> str:
     rows = []
     for key, r in data["regression"]["runs"].items():
         a, b = r["adaptive"], r["before"]
-        rows.append([key, f"{a['final_cost']:.8g}", f"{a['gap_to_lbfgs']:.1e}", f"{min(a['modes'])}-{max(a['modes'])}", a["iterations"], a["stop_reason"],
-                     c.fmt_seconds(a["seconds_best"]), c.fmt_seconds(b["seconds_best"]), f"{r['time_ratio']:.2f}x"])
-    return "\n\n".join([
-        "# No regression: the paper problems with basis adaptation on (defaults) vs off (adapt = false, holdout = 0)",
-        c.machine_line(data["machine"]),
-        "Serial, seed 0, run interleaved in one process; best wall time of the repeats. L-BFGS-B costs from benchmarks/results/peer_lbfgs.json.",
-        c.table(["problem/init", "cost", "above L-BFGS-B", "modes p", "iterations", "stop", "time (adaptive)", "time (before)", "ratio"], rows),
-    ])
+        rows.append(
+            [
+                key,
+                f"{a['final_cost']:.8g}",
+                f"{a['gap_to_lbfgs']:.1e}",
+                f"{min(a['modes'])}-{max(a['modes'])}",
+                a["iterations"],
+                a["stop_reason"],
+                c.fmt_seconds(a["seconds_best"]),
+                c.fmt_seconds(b["seconds_best"]),
+                f"{r['time_ratio']:.2f}x",
+            ]
+        )
+    return "\n\n".join(
+        [
+            "# No regression: the paper problems with basis adaptation on (defaults) vs off (adapt = false, holdout = "
+            "0)",
+            c.machine_line(data["machine"]),
+            "Serial, seed 0, run interleaved in one process; best wall time of the repeats. L-BFGS-B costs from "
+            "benchmarks/results/peer_lbfgs.json.",
+            c.table(
+                [
+                    "problem/init",
+                    "cost",
+                    "above L-BFGS-B",
+                    "modes p",
+                    "iterations",
+                    "stop",
+                    "time (adaptive)",
+                    "time (before)",
+                    "ratio",
+                ],
+                rows,
+            ),
+        ]
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -183,13 +269,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="n = 64 only; writes to benchmarks/results/quick/")
     parser.add_argument("--sizes", type=int, nargs="+", default=None)
     parser.add_argument("--init", default="random", choices=["random", "zeros"])
-    parser.add_argument("--regression", action="store_true", help="instead: the three paper problems, adaptation on vs off, side by side")
+    parser.add_argument(
+        "--regression",
+        action="store_true",
+        help="instead: the three paper problems, adaptation on vs off, side by side",
+    )
     parser.add_argument("--repeats", type=int, default=3)
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
     sizes = args.sizes or ([64] if args.quick else [64, 256])
     out = args.out if not args.quick or args.out != c.DEFAULT_OUT else c.DEFAULT_OUT / "quick"
-    data: dict[str, Any] = {"benchmark": "robustness", "machine": c.machine(), "settings": {"sizes": sizes, "init": args.init}, "results": []}
+    data: dict[str, Any] = {
+        "benchmark": "robustness",
+        "machine": c.machine(),
+        "settings": {"sizes": sizes, "init": args.init},
+        "results": [],
+    }
     _runs.warm_up()
     if args.regression:
         data["regression"] = regression(args.repeats)

@@ -1,4 +1,5 @@
-"""Batched simulator throughput, compiled kernels beside the numpy ones and a memory-bandwidth probe, and the compile cost.
+"""Batched simulator throughput, compiled kernels beside the numpy ones and a memory-bandwidth probe, and the compile
+cost.
 
 For each problem and batch size B this times one control step (K substeps) on a
 [B, n_x] batch, in one run, interleaved:
@@ -49,8 +50,19 @@ import _common as c  # noqa: E402  (puts the project root on sys.path)
 from roilqr_dist.config import parse_value, resolve
 from roilqr_dist.problems import kernels
 
-DEFAULT_PROBLEMS = ["burgers", "allen_cahn:N=50", "cahn_hilliard:N=20", "allen_cahn:dim=3,N=16", "cahn_hilliard:dim=3,N=16,K=20"]
-SMOKE_PROBLEMS = ["burgers:n_nodes=20,K=5", "allen_cahn:N=10,K=2", "cahn_hilliard:N=8,K=2", "cahn_hilliard:dim=3,N=4,K=2"]
+DEFAULT_PROBLEMS = [
+    "burgers",
+    "allen_cahn:N=50",
+    "cahn_hilliard:N=20",
+    "allen_cahn:dim=3,N=16",
+    "cahn_hilliard:dim=3,N=16,K=20",
+]
+SMOKE_PROBLEMS = [
+    "burgers:n_nodes=20,K=5",
+    "allen_cahn:N=10,K=2",
+    "cahn_hilliard:N=8,K=2",
+    "cahn_hilliard:dim=3,N=4,K=2",
+]
 DEFAULT_BATCHES = [1, 4, 16, 64, 256]
 RTOL = 1e-12
 
@@ -92,7 +104,9 @@ def check(problem, states: np.ndarray, controls: np.ndarray, got: np.ndarray) ->
     return out
 
 
-def measure(spec: str, batches: list[int], min_seconds: float, repeats: int, with_original: bool) -> list[dict[str, Any]]:
+def measure(
+    spec: str, batches: list[int], min_seconds: float, repeats: int, with_original: bool
+) -> list[dict[str, Any]]:
     name, overrides = parse_problem(spec)
     problem = resolve(name, overrides).build_problem()
     substeps = problem.config.K
@@ -121,14 +135,19 @@ def measure(spec: str, batches: list[int], min_seconds: float, repeats: int, wit
         for kernel in ("compiled", "numpy", "original"):
             if kernel in best:
                 rate = cells * substeps / best[kernel]
-                result[kernel] = {"seconds_per_step": best[kernel], "cell_updates_per_s": rate, "ratio_to_limit": rate / result["limit_cell_updates_per_s"]}
+                result[kernel] = {
+                    "seconds_per_step": best[kernel],
+                    "cell_updates_per_s": rate,
+                    "ratio_to_limit": rate / result["limit_cell_updates_per_s"],
+                }
         result["speedup_vs_numpy"] = best["numpy"] / best["compiled"]
         rows.append(result)
         print(
             f"{spec:32s} B={batch:4d}  compiled {result['compiled']['cell_updates_per_s'] / 1e6:8.1f} Mcell/s"
-            f" (ratio {result['compiled']['ratio_to_limit']:.3f})  numpy {result['numpy']['cell_updates_per_s'] / 1e6:7.1f}"
-            f" (ratio {result['numpy']['ratio_to_limit']:.3f})  x{result['speedup_vs_numpy']:.2f}  copy {result['copy_gb_per_s']:6.1f} GB/s"
-            + ("" if result["check"]["ok"] else "  CHECK FAILED"),
+            f" (ratio {result['compiled']['ratio_to_limit']:.3f})  numpy "
+            f"{result['numpy']['cell_updates_per_s'] / 1e6:7.1f}"
+            f" (ratio {result['numpy']['ratio_to_limit']:.3f})  x{result['speedup_vs_numpy']:.2f}  copy "
+            f"{result['copy_gb_per_s']:6.1f} GB/s" + ("" if result["check"]["ok"] else "  CHECK FAILED"),
             flush=True,
         )
     return rows
@@ -136,14 +155,23 @@ def measure(spec: str, batches: list[int], min_seconds: float, repeats: int, wit
 
 def _wall(args: list[str], env: dict[str, str]) -> dict[str, Any]:
     started = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "driver", *args], cwd=c.ROOT, env=env, capture_output=True, text=True, check=False)
-    return {"seconds": time.perf_counter() - started, "returncode": proc.returncode, "stderr_tail": proc.stderr[-300:] if proc.returncode else ""}
+    proc = subprocess.run(
+        [sys.executable, "-m", "driver", *args], cwd=c.ROOT, env=env, capture_output=True, text=True, check=False
+    )
+    return {
+        "seconds": time.perf_counter() - started,
+        "returncode": proc.returncode,
+        "stderr_tail": proc.stderr[-300:] if proc.returncode else "",
+    }
 
 
 def compile_cost(repeats: int = 2) -> dict[str, Any]:
     """Cold-cache, warm-cache and numpy-kernel wall times of `roilqr run burgers`, each a fresh process."""
     out: dict[str, Any] = {}
-    with tempfile.TemporaryDirectory(prefix="roilqr-numba-") as cache, tempfile.TemporaryDirectory(prefix="roilqr-runs-") as runs:
+    with (
+        tempfile.TemporaryDirectory(prefix="roilqr-numba-") as cache,
+        tempfile.TemporaryDirectory(prefix="roilqr-runs-") as runs,
+    ):
         env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=str(c.ROOT), RAY_USAGE_STATS_ENABLED="0")
         for backend in ("ray", "serial"):
             base = ["run", "burgers", "--quiet", "--backend", backend]
@@ -151,18 +179,44 @@ def compile_cost(repeats: int = 2) -> dict[str, Any]:
             os.makedirs(cache)
             row = {"cold": _wall(base + ["--output", f"{runs}/{backend}-cold"], env)}
             row["warm"] = [_wall(base + ["--output", f"{runs}/{backend}-warm{i}"], env) for i in range(repeats)]
-            row["numpy"] = [_wall(base + ["--set", "kernel=numpy", "--output", f"{runs}/{backend}-numpy{i}"], env) for i in range(repeats)]
+            row["numpy"] = [
+                _wall(base + ["--set", "kernel=numpy", "--output", f"{runs}/{backend}-numpy{i}"], env)
+                for i in range(repeats)
+            ]
             best_warm = min(r["seconds"] for r in row["warm"])
             best_numpy = min(r["seconds"] for r in row["numpy"])
-            row["summary"] = {"cold_s": row["cold"]["seconds"], "warm_best_s": best_warm, "numpy_best_s": best_numpy, "warm_minus_numpy_s": best_warm - best_numpy}
+            row["summary"] = {
+                "cold_s": row["cold"]["seconds"],
+                "warm_best_s": best_warm,
+                "numpy_best_s": best_numpy,
+                "warm_minus_numpy_s": best_warm - best_numpy,
+            }
             out[backend] = row
-            print(f"compile cost, roilqr run burgers --backend {backend}: cold {row['cold']['seconds']:.2f} s, warm {best_warm:.2f} s, numpy kernels {best_numpy:.2f} s", flush=True)
+            print(
+                f"compile cost, roilqr run burgers --backend {backend}: cold {row['cold']['seconds']:.2f} s, warm "
+                f"{best_warm:.2f} s, numpy kernels {best_numpy:.2f} s",
+                flush=True,
+            )
     return out
 
 
 def markdown(data: dict[str, Any]) -> str:
-    header = ["problem", "n_x", "K", "B", "compiled ms / step", "compiled Mcell/s", "numpy Mcell/s", "original Mcell/s", "speed-up vs numpy",
-              "copy GB/s", "limit Mcell/s", "compiled ratio", "numpy ratio", "check"]
+    header = [
+        "problem",
+        "n_x",
+        "K",
+        "B",
+        "compiled ms / step",
+        "compiled Mcell/s",
+        "numpy Mcell/s",
+        "original Mcell/s",
+        "speed-up vs numpy",
+        "copy GB/s",
+        "limit Mcell/s",
+        "compiled ratio",
+        "numpy ratio",
+        "check",
+    ]
     body = []
     for r in data["results"]:
         chk = r["check"]
@@ -171,28 +225,47 @@ def markdown(data: dict[str, Any]) -> str:
         orig = r.get("original", {}).get("cell_updates_per_s", float("nan"))
         body.append(
             [
-                r["problem"], r["n_x"], r["K"], r["batch"], c.fmt(r["compiled"]["seconds_per_step"] * 1e3),
-                c.fmt(r["compiled"]["cell_updates_per_s"] / 1e6), c.fmt(r["numpy"]["cell_updates_per_s"] / 1e6), c.fmt(orig / 1e6),
-                c.fmt(r["speedup_vs_numpy"]), c.fmt(r["copy_gb_per_s"]), c.fmt(r["limit_cell_updates_per_s"] / 1e6),
-                c.fmt(r["compiled"]["ratio_to_limit"]), c.fmt(r["numpy"]["ratio_to_limit"]), verdict,
+                r["problem"],
+                r["n_x"],
+                r["K"],
+                r["batch"],
+                c.fmt(r["compiled"]["seconds_per_step"] * 1e3),
+                c.fmt(r["compiled"]["cell_updates_per_s"] / 1e6),
+                c.fmt(r["numpy"]["cell_updates_per_s"] / 1e6),
+                c.fmt(orig / 1e6),
+                c.fmt(r["speedup_vs_numpy"]),
+                c.fmt(r["copy_gb_per_s"]),
+                c.fmt(r["limit_cell_updates_per_s"] / 1e6),
+                c.fmt(r["compiled"]["ratio_to_limit"]),
+                c.fmt(r["numpy"]["ratio_to_limit"]),
+                verdict,
             ]
         )
     parts = [
         "# Batched simulator throughput",
-        c.machine_line(data["machine"]) + f" numba {data['settings'].get('numba')}, {data['settings'].get('threads')} threads.",
+        c.machine_line(data["machine"])
+        + f" numba {data['settings'].get('numba')}, {data['settings'].get('threads')} threads.",
         "Cell-updates per second = B * n_x * K / (seconds per control step), best of "
         f"{data['settings']['repeats']} interleaved samples. Limit = B * n_x / t_copy, with t_copy a "
         "`np.copyto` of B * n_x doubles (2 * 8 * B * n_x bytes moved) measured in the same run: one read and "
-        "one write of the state per substep. Ratio = throughput / limit. \"compiled\" = the numba kernels "
-        "(default, `kernel = \"numba\"`), \"numpy\" = the numpy formulas (`kernel = \"numpy\"`, the oracle, "
-        "the kernels before this change), \"original\" = the first kernels (`benchmarks/reference_kernels.py`); "
+        'one write of the state per substep. Ratio = throughput / limit. "compiled" = the numba kernels '
+        '(default, `kernel = "numba"`), "numpy" = the numpy formulas (`kernel = "numpy"`, the oracle, '
+        'the kernels before this change), "original" = the first kernels (`benchmarks/reference_kernels.py`); '
         "all timed side by side.",
         c.table(header, body),
     ]
     cost = data.get("compile_cost")
     if cost:
-        rows = [[f"`roilqr run burgers --backend {b}`", c.fmt_seconds(v["summary"]["cold_s"]), c.fmt_seconds(v["summary"]["warm_best_s"]),
-                 c.fmt_seconds(v["summary"]["numpy_best_s"]), f"{v['summary']['warm_minus_numpy_s']:+.2f} s"] for b, v in cost.items()]
+        rows = [
+            [
+                f"`roilqr run burgers --backend {b}`",
+                c.fmt_seconds(v["summary"]["cold_s"]),
+                c.fmt_seconds(v["summary"]["warm_best_s"]),
+                c.fmt_seconds(v["summary"]["numpy_best_s"]),
+                f"{v['summary']['warm_minus_numpy_s']:+.2f} s",
+            ]
+            for b, v in cost.items()
+        ]
         parts += [
             "## Compile cost",
             "Wall time of a fresh process (best of the warm and numpy repeats): cold = empty `NUMBA_CACHE_DIR`, every "
@@ -206,12 +279,20 @@ def markdown(data: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--problem", action="append", dest="problems", metavar="NAME[:KEY=VALUE,...]", help=f"repeatable; default {' '.join(DEFAULT_PROBLEMS)}")
+    parser.add_argument(
+        "--problem",
+        action="append",
+        dest="problems",
+        metavar="NAME[:KEY=VALUE,...]",
+        help=f"repeatable; default {' '.join(DEFAULT_PROBLEMS)}",
+    )
     parser.add_argument("--batches", type=int, nargs="+", default=DEFAULT_BATCHES)
     parser.add_argument("--min-time", type=float, default=1.0, help="seconds of timing per (problem, batch, kernel)")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--no-original", action="store_true", help="do not time the original kernels")
-    parser.add_argument("--no-compile-cost", action="store_true", help="skip the cold/warm-cache `roilqr run burgers` timings")
+    parser.add_argument(
+        "--no-compile-cost", action="store_true", help="skip the cold/warm-cache `roilqr run burgers` timings"
+    )
     parser.add_argument("--smoke", action="store_true", help="tiny problems and batches, for the smoke test")
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
@@ -220,12 +301,24 @@ def main(argv: list[str] | None = None) -> int:
     if args.smoke:
         problems, batches, min_time, repeats = args.problems or SMOKE_PROBLEMS, [1, 4], 0.02, 2
     else:
-        problems, batches, min_time, repeats = args.problems or DEFAULT_PROBLEMS, args.batches, args.min_time, args.repeats
+        problems, batches, min_time, repeats = (
+            args.problems or DEFAULT_PROBLEMS,
+            args.batches,
+            args.min_time,
+            args.repeats,
+        )
     data: dict[str, Any] = {
         "benchmark": "simulator",
         "machine": c.machine(),
-        "settings": {"problems": problems, "batches": batches, "min_time": min_time, "repeats": repeats, "smoke": args.smoke,
-                     "numba": numba.__version__, "threads": kernels.threads()},
+        "settings": {
+            "problems": problems,
+            "batches": batches,
+            "min_time": min_time,
+            "repeats": repeats,
+            "smoke": args.smoke,
+            "numba": numba.__version__,
+            "threads": kernels.threads(),
+        },
         "results": [],
     }
     for spec in problems:

@@ -78,7 +78,11 @@ print(json.dumps({n: b - a for n, a, b in zip(names, t[:-1], t[1:])}))
 
 def _env(tmp: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
-    env.update(RAY_USAGE_STATS_ENABLED="0", RAY_TMPDIR=tmp, PYTHONPATH=os.pathsep.join(filter(None, [str(c.ROOT), os.environ.get("PYTHONPATH")])))
+    env.update(
+        RAY_USAGE_STATS_ENABLED="0",
+        RAY_TMPDIR=tmp,
+        PYTHONPATH=os.pathsep.join(filter(None, [str(c.ROOT), os.environ.get("PYTHONPATH")])),
+    )
     return env
 
 
@@ -98,7 +102,9 @@ def measure(rounds: int) -> dict[str, Any]:
         with tempfile.TemporaryDirectory(prefix="rqs-", dir="/tmp") as tmp:
             wall, parts = _timed([sys.executable, "-c", BARE], tmp)
             runs["bare"].append({"wall": wall, **parts})
-            wall, _ = _timed([sys.executable, "-m", "driver", "run", "burgers", "--quiet", "--output", os.path.join(tmp, "cli")], tmp)
+            wall, _ = _timed(
+                [sys.executable, "-m", "driver", "run", "burgers", "--quiet", "--output", os.path.join(tmp, "cli")], tmp
+            )
             runs["cli"].append({"wall": wall})
             wall, parts = _timed([sys.executable, "-c", STEPS, os.path.join(tmp, "steps")], tmp)
             runs["steps"].append({"wall": wall, **parts})
@@ -107,14 +113,27 @@ def measure(rounds: int) -> dict[str, Any]:
 
 def markdown(data: dict[str, Any]) -> str:
     m = data["median"]
-    rows = [["bare ray.init + 2 actors", c.fmt(m["bare"]["wall"]), ", ".join(f"{k} {c.fmt(v)}" for k, v in m["bare"].items() if k != "wall")]]
+    rows = [
+        [
+            "bare ray.init + 2 actors",
+            c.fmt(m["bare"]["wall"]),
+            ", ".join(f"{k} {c.fmt(v)}" for k, v in m["bare"].items() if k != "wall"),
+        ]
+    ]
     rows.append(["`roilqr run burgers` (CLI)", c.fmt(m["cli"]["wall"]), "-"])
-    rows.append(["CLI steps in one process", c.fmt(m["steps"]["wall"]), ", ".join(f"{k} {c.fmt(v)}" for k, v in m["steps"].items() if k != "wall")])
+    rows.append(
+        [
+            "CLI steps in one process",
+            c.fmt(m["steps"]["wall"]),
+            ", ".join(f"{k} {c.fmt(v)}" for k, v in m["steps"].items() if k != "wall"),
+        ]
+    )
     return "\n\n".join(
         [
             "# Cold start of the embedded cluster",
             c.machine_line(data["machine"]),
-            f"Median of {data['rounds']} rounds; each line a fresh process (process wall, incl. interpreter start), measured "
+            f"Median of {data['rounds']} rounds; each line a fresh process (process wall, incl. interpreter start), "
+            "measured "
             "alternately in one run. CLI minus bare = what roilqr adds on top of Ray's own start.",
             c.table(["what", "wall s", "breakdown (s)"], rows),
             f"CLI - bare = {m['cli']['wall'] - m['bare']['wall']:.2f} s.",

@@ -72,7 +72,12 @@ def start_moto() -> tuple[subprocess.Popen, str]:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = subprocess.Popen([str(exe), "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        [str(exe), "-H", "127.0.0.1", "-p", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     deadline = time.monotonic() + 30
     while True:
         try:
@@ -83,10 +88,18 @@ def start_moto() -> tuple[subprocess.Popen, str]:
                 sys.exit("store_overhead: moto_server did not start")
             time.sleep(0.1)
     endpoint = f"http://127.0.0.1:{port}"
-    os.environ.update(AWS_ENDPOINT_URL=endpoint, AWS_ACCESS_KEY_ID="bench", AWS_SECRET_ACCESS_KEY="bench", AWS_REGION="us-east-1", AWS_EC2_METADATA_DISABLED="true")
+    os.environ.update(
+        AWS_ENDPOINT_URL=endpoint,
+        AWS_ACCESS_KEY_ID="bench",
+        AWS_SECRET_ACCESS_KEY="bench",
+        AWS_REGION="us-east-1",
+        AWS_EC2_METADATA_DISABLED="true",
+    )
     import pyarrow.fs as pafs
 
-    pafs.S3FileSystem(endpoint_override=f"127.0.0.1:{port}", scheme="http", region="us-east-1", allow_bucket_creation=True).create_dir("roilqr-bench")
+    pafs.S3FileSystem(
+        endpoint_override=f"127.0.0.1:{port}", scheme="http", region="us-east-1", allow_bucket_creation=True
+    ).create_dir("roilqr-bench")
     return proc, "s3://roilqr-bench/runs"
 
 
@@ -107,7 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--uri", help="s3://BUCKET/PREFIX of a real store (default: moto's server on loopback)")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--quick", action="store_true", help="N = 20, 2 repeats; results into benchmarks/results/quick/")
+    parser.add_argument(
+        "--quick", action="store_true", help="N = 20, 2 repeats; results into benchmarks/results/quick/"
+    )
     parser.add_argument("--smoke", action="store_true", help="N = 10, T = 3, 1 repeat (for the smoke test)")
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
@@ -126,12 +141,29 @@ def main(argv: list[str] | None = None) -> int:
     scratch = Path(tempfile.mkdtemp(prefix="rq-store-bench-"))
     rows: dict[str, list[dict[str, Any]]] = {"local": [], "s3": []}
     try:
-        roilqr(["run", "allen_cahn", "--backend", "serial", "--quiet", "--output", str(scratch / "warm"), "--set", "max_iter=1", *[x for s in sets for x in ("--set", s)]])
+        roilqr(
+            [
+                "run",
+                "allen_cahn",
+                "--backend",
+                "serial",
+                "--quiet",
+                "--output",
+                str(scratch / "warm"),
+                "--set",
+                "max_iter=1",
+                *[x for s in sets for x in ("--set", s)],
+            ]
+        )
         meter.totals.clear()  # the warm-up imports and compiles; it is not measured
         for i in range(args.repeats):
             rows["local"].append(one_run(str(scratch / f"local-{i}"), sets, meter, local=True))
             rows["s3"].append(one_run(f"{base}/{uuid.uuid4().hex[:8]}-{i}", sets, meter, local=False))
-            print(f"repeat {i + 1}: local {rows['local'][-1]['wall_seconds']:.2f} s, s3 {rows['s3'][-1]['wall_seconds']:.2f} s", flush=True)
+            print(
+                f"repeat {i + 1}: local {rows['local'][-1]['wall_seconds']:.2f} s, s3 "
+                f"{rows['s3'][-1]['wall_seconds']:.2f} s",
+                flush=True,
+            )
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
         if server is not None:
@@ -142,37 +174,66 @@ def main(argv: list[str] | None = None) -> int:
         values = [r[key] for r in rows[where]]
         return {"best": min(values), "median": statistics.median(values)}
 
-    summary = {w: {k: stats(k, w) for k in ("wall_seconds", "write_seconds")} | {"writes": rows[w][0]["writes"], "bytes": rows[w][0]["bytes"], "files": rows[w][0]["files"]} for w in rows}
+    summary = {
+        w: {k: stats(k, w) for k in ("wall_seconds", "write_seconds")}
+        | {"writes": rows[w][0]["writes"], "bytes": rows[w][0]["bytes"], "files": rows[w][0]["files"]}
+        for w in rows
+    }
     overhead = {
         "wall_seconds": summary["s3"]["wall_seconds"]["median"] - summary["local"]["wall_seconds"]["median"],
         "wall_ratio": summary["s3"]["wall_seconds"]["median"] / summary["local"]["wall_seconds"]["median"],
         "write_seconds": summary["s3"]["write_seconds"]["median"] - summary["local"]["write_seconds"]["median"],
         "write_ms_per_object_s3": 1e3 * summary["s3"]["write_seconds"]["median"] / max(summary["s3"]["writes"], 1),
-        "write_ms_per_file_local": 1e3 * summary["local"]["write_seconds"]["median"] / max(summary["local"]["writes"], 1),
+        "write_ms_per_file_local": 1e3
+        * summary["local"]["write_seconds"]["median"]
+        / max(summary["local"]["writes"], 1),
     }
     store_kind = "moto_server on loopback" if server is not None else storage.display_uri(base)
-    settings = {"problem": "allen_cahn", "sets": sets, "repeats": args.repeats, "store": store_kind, "backend": "serial"}
+    settings = {
+        "problem": "allen_cahn",
+        "sets": sets,
+        "repeats": args.repeats,
+        "store": store_kind,
+        "backend": "serial",
+    }
     data = {"settings": settings, "machine": info, "runs": rows, "summary": summary, "overhead": overhead}
     s, o = summary, overhead
     md = "\n".join(
         [
             "# Results to an object store vs local disk (allen_cahn)",
             "",
-            f"`roilqr run allen_cahn --backend serial --set {' --set '.join(sets)}`, {args.repeats} alternating repeats, store: {store_kind}.",
+            f"`roilqr run allen_cahn --backend serial --set {' --set '.join(sets)}`, {args.repeats} alternating "
+            f"repeats, store: {store_kind}.",
             "",
             c.table(
-                ["output", "run wall (median)", "run wall (best)", "time in writes (median)", "writes", "MB written", "files"],
+                [
+                    "output",
+                    "run wall (median)",
+                    "run wall (best)",
+                    "time in writes (median)",
+                    "writes",
+                    "MB written",
+                    "files",
+                ],
                 [
                     [
-                        w, c.fmt_seconds(s[w]["wall_seconds"]["median"]), c.fmt_seconds(s[w]["wall_seconds"]["best"]),
-                        c.fmt_seconds(s[w]["write_seconds"]["median"]), s[w]["writes"], f"{s[w]['bytes'] / 1e6:.2f}", s[w]["files"],
+                        w,
+                        c.fmt_seconds(s[w]["wall_seconds"]["median"]),
+                        c.fmt_seconds(s[w]["wall_seconds"]["best"]),
+                        c.fmt_seconds(s[w]["write_seconds"]["median"]),
+                        s[w]["writes"],
+                        f"{s[w]['bytes'] / 1e6:.2f}",
+                        s[w]["files"],
                     ]
                     for w in ("local", "s3")
                 ],
             ),
             "",
-            (f"Overhead of the store: {o['wall_seconds']:+.2f} s on the run ({100 * (o['wall_ratio'] - 1):+.1f} %), "
-            f"{o['write_seconds']:+.3f} s inside the writes ({o['write_ms_per_object_s3']:.1f} ms per object vs {o['write_ms_per_file_local']:.1f} ms per local file)."),
+            (
+                f"Overhead of the store: {o['wall_seconds']:+.2f} s on the run ({100 * (o['wall_ratio'] - 1):+.1f} %), "
+                f"{o['write_seconds']:+.3f} s inside the writes ({o['write_ms_per_object_s3']:.1f} ms per object vs "
+                f"{o['write_ms_per_file_local']:.1f} ms per local file)."
+            ),
             "",
             c.machine_line(info),
         ]

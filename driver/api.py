@@ -59,9 +59,25 @@ class RunResult:
 
 
 # RunResult.success, .final_cost, ... are those of its SolveResult.
-_DELEGATED = ("success", "stop_reason", "message", "final_cost", "initial_cost", "iterations", "simulations", "rollout_calls", "controls", "states", "records")
+_DELEGATED = (
+    "success",
+    "stop_reason",
+    "message",
+    "final_cost",
+    "initial_cost",
+    "iterations",
+    "simulations",
+    "rollout_calls",
+    "controls",
+    "states",
+    "records",
+)
 for _name in _DELEGATED:
-    setattr(RunResult, _name, property(lambda run, _n=_name: getattr(run.result, _n), doc=f"``result.{_name}`` (see SolveResult)"))
+    setattr(
+        RunResult,
+        _name,
+        property(lambda run, _n=_name: getattr(run.result, _n), doc=f"``result.{_name}`` (see SolveResult)"),
+    )
 
 
 # ---- resolving what to run ---------------------------------------------------
@@ -113,7 +129,9 @@ def _extend(run_config: RunConfig, changes: Mapping[str, Any], where: Any) -> Ru
         return run_config
     other = sorted(set(changes) - set(RESUME_FIELDS))
     if other:
-        raise ConfigError(f"resume: only {', '.join(RESUME_FIELDS)} may change when resuming {where}, not {', '.join(other)}")
+        raise ConfigError(
+            f"resume: only {', '.join(RESUME_FIELDS)} may change when resuming {where}, not {', '.join(other)}"
+        )
     data = run_config.to_dict()
     data["solver"] = {**data["solver"], **changes}
     return from_dict(data)
@@ -122,7 +140,17 @@ def _extend(run_config: RunConfig, changes: Mapping[str, Any], where: Any) -> Ru
 # ---- backends ----------------------------------------------------------------
 
 
-def _open_backend(backend: str, run_config: RunConfig, problem, address, num_cpus, workers, max_workers, worker_timeout=None, wait=False):
+def _open_backend(
+    backend: str,
+    run_config: RunConfig,
+    problem,
+    address,
+    num_cpus,
+    workers,
+    max_workers,
+    worker_timeout=None,
+    wait=False,
+):
     """The serial backend, or a Ray pool on an embedded or existing cluster; returns (backend, close, address)."""
     if backend == "serial":
         from roilqr_dist.backend import SerialBackend
@@ -220,7 +248,11 @@ def run(
         raise ConfigError(f"backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
     for name, value in (("workers", workers), ("max_workers", max_workers), ("num_cpus", num_cpus)):
         _check_count(name, value)
-    bad_timeout = isinstance(worker_timeout, bool) or not isinstance(worker_timeout, (int, float)) or not 0 < worker_timeout < float("inf")
+    bad_timeout = (
+        isinstance(worker_timeout, bool)
+        or not isinstance(worker_timeout, (int, float))
+        or not 0 < worker_timeout < float("inf")
+    )
     if worker_timeout is not None and bad_timeout:
         raise ConfigError(f"worker_timeout must be a number of seconds > 0, got {worker_timeout!r}")
     resume_state: LoopState | None = None
@@ -232,19 +264,30 @@ def run(
         output = resume if output is None else output
     else:
         if problem is None:
-            raise ConfigError("run needs a problem (burgers, allen_cahn, cahn_hilliard, module:Class or a model instance) or resume=DIR")
-        run_config = resolve_run(problem, set=set, config=config, preset=preset, basis=basis, seed=seed, backend=backend)
+            raise ConfigError(
+                "run needs a problem (burgers, allen_cahn, cahn_hilliard, module:Class or a model instance) or "
+                "resume=DIR"
+            )
+        run_config = resolve_run(
+            problem, set=set, config=config, preset=preset, basis=basis, seed=seed, backend=backend
+        )
     instance = problem if not isinstance(problem, str) and problem is not None and not set and config is None else None
     model = instance if instance is not None else run_config.build_problem()
     reporter = Progress(run_config.problem, run_config.solver.max_iter, quiet=not progress)
     if resume_state is None:
-        _, projected = projected_initial(model, run_config.solver)  # a bad init file fails here, before any cluster starts
+        _, projected = projected_initial(
+            model, run_config.solver
+        )  # a bad init file fails here, before any cluster starts
         if projected:
             box = run_limits(model, run_config.solver).describe()
-            reporter.note(f"initial guess projected into the actuator limits ({box}): {projected} control value(s) clamped")
+            reporter.note(
+                f"initial guess projected into the actuator limits ({box}): {projected} control value(s) clamped"
+            )
     out_dir, created = _prepare_output(output) if output is not None else (None, False)
     try:
-        rollouts, close, where = _open_backend(backend, run_config, model, address, num_cpus, workers, max_workers, worker_timeout, wait_for_workers)
+        rollouts, close, where = _open_backend(
+            backend, run_config, model, address, num_cpus, workers, max_workers, worker_timeout, wait_for_workers
+        )
     except BaseException:
         path = out_dir.local_path if out_dir is not None else None
         if created and path is not None and path.is_dir() and not any(path.iterdir()):
@@ -273,20 +316,29 @@ def run(
         artifacts.write_all(out_dir, run_config, model, result, policy, note)  # Parquet, npz, plots
         info["wall_seconds"] = time.perf_counter() - wall
         write_results(out_dir, run_config, result, info)  # summary.json last: the run is complete
-    reporter.finish(result.final_cost, result.initial_cost, result.iterations, result.stop_reason, result.seconds, out_dir)
+    reporter.finish(
+        result.final_cost, result.initial_cost, result.iterations, result.stop_reason, result.seconds, out_dir
+    )
     output_location = None if out_dir is None else (out_dir.local_path or out_dir.display)
-    return RunResult(result, run_config, policy, output_location, backend, where, workers_final, time.perf_counter() - wall)
+    return RunResult(
+        result, run_config, policy, output_location, backend, where, workers_final, time.perf_counter() - wall
+    )
 
 
 def load(run_dir: str | Path) -> RunResult:
-    """Read a results directory (a path or a store URI such as s3://BUCKET/PREFIX) back: config, records, trajectory, policy."""
+    """Read a results directory (a path or a store URI such as s3://BUCKET/PREFIX) back: config, records, trajectory,
+    policy."""
     directory = storage.open_run(run_dir)
-    summary = f.read_json(directory / f.SUMMARY_FILE, f"{directory} has no {f.SUMMARY_FILE} (not a finished run of `roilqr run`?)")
+    summary = f.read_json(
+        directory / f.SUMMARY_FILE, f"{directory} has no {f.SUMMARY_FILE} (not a finished run of `roilqr run`?)"
+    )
     try:
         run_config = from_dict(summary["config"])
         records = [IterationRecord(**r) for r in summary["records"]]
     except (KeyError, TypeError) as exc:
-        raise ConfigError(f"{directory / f.SUMMARY_FILE} is incomplete or damaged ({type(exc).__name__}: {exc})") from None
+        raise ConfigError(
+            f"{directory / f.SUMMARY_FILE} is incomplete or damaged ({type(exc).__name__}: {exc})"
+        ) from None
     files = artifacts.load(directory)
     policy = f.read_policy(directory / f.POLICY_FILE)
     gains = Gains(policy.feedforward, policy.feedback) if policy.has_feedback else None
@@ -307,7 +359,14 @@ def load(run_dir: str | Path) -> RunResult:
     )
     run = summary.get("run", {})
     return RunResult(
-        result, run_config, policy, directory.local_path or directory.display, str(run.get("backend", "")), run.get("address"), int(run.get("workers", 0) or 0), float(run.get("wall_seconds", 0.0))
+        result,
+        run_config,
+        policy,
+        directory.local_path or directory.display,
+        str(run.get("backend", "")),
+        run.get("address"),
+        int(run.get("workers", 0) or 0),
+        float(run.get("wall_seconds", 0.0)),
     )
 
 

@@ -65,8 +65,22 @@ def iterations_table(run_config, result) -> pa.Table:
     columns: dict[str, list] = {name: [] for name in schema.names}
     for r in records:
         for name in (
-            "iteration", "cost", "relative_decrease", "modes", "energy_captured", "pairs", "step", "mu", "workers", "clamped",
-            "trust_ratio", "predicted_decrease", "holdout_residual", "trusted", "basis_level", "memory",
+            "iteration",
+            "cost",
+            "relative_decrease",
+            "modes",
+            "energy_captured",
+            "pairs",
+            "step",
+            "mu",
+            "workers",
+            "clamped",
+            "trust_ratio",
+            "predicted_decrease",
+            "holdout_residual",
+            "trusted",
+            "basis_level",
+            "memory",
         ):
             columns[name].append(getattr(r, name))
         for phase in PHASES:
@@ -118,6 +132,7 @@ def trajectory_table(run_config, problem, result) -> pa.Table:
 
 # ---- the policy --------------------------------------------------------------
 
+
 def policy_from_result(run_config, problem, result) -> tuple[FeedbackPolicy, str | None]:
     """The feedback law around the final nominal, and a note when it carries no feedback.
 
@@ -133,7 +148,11 @@ def policy_from_result(run_config, problem, result) -> tuple[FeedbackPolicy, str
     note = None
     gains = result.gains
     if gains is None:
-        why = "no iteration was accepted" if not any(r.step > 0 for r in result.records) else "this session accepted no iteration (a resume with nothing left to do?)"
+        why = (
+            "no iteration was accepted"
+            if not any(r.step > 0 for r in result.records)
+            else "this session accepted no iteration (a resume with nothing left to do?)"
+        )
         note = f"{why}, so the policy has no feedback gains (K = 0)"
         if not identity:
             basis = np.zeros((n_x, 0))
@@ -157,7 +176,9 @@ def policy_from_result(run_config, problem, result) -> tuple[FeedbackPolicy, str
 # ---- writing -----------------------------------------------------------------
 
 
-def write_all(out_dir, run_config, problem, result, policy: FeedbackPolicy | None = None, note: str | None = None) -> dict[str, Path]:
+def write_all(
+    out_dir, run_config, problem, result, policy: FeedbackPolicy | None = None, note: str | None = None
+) -> dict[str, Path]:
     """Write iterations.parquet, trajectory.parquet, policy.npz and the plots into ``out_dir``."""
     out_dir = storage.open_dir(out_dir, create=True)
     written = {
@@ -172,13 +193,20 @@ def write_all(out_dir, run_config, problem, result, policy: FeedbackPolicy | Non
     try:
         from . import plots
     except ImportError:
-        log.warning("matplotlib is not installed: no plots (pip install 'roilqr-dist[plot]', then `roilqr plot %s`)", out_dir)
+        log.warning(
+            "matplotlib is not installed: no plots (pip install 'roilqr-dist[plot]', then `roilqr plot %s`)", out_dir
+        )
         return written
     try:
         for path in plots.draw_all(load(out_dir), out_dir):
             written[path.stem] = path
     except Exception as exc:  # noqa: BLE001 - a plot must never cost the run its results
-        log.warning("plots failed (%s: %s); the data files are written, retry with `roilqr plot %s`", type(exc).__name__, exc, out_dir)
+        log.warning(
+            "plots failed (%s: %s); the data files are written, retry with `roilqr plot %s`",
+            type(exc).__name__,
+            exc,
+            out_dir,
+        )
     return written
 
 

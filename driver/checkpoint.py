@@ -35,7 +35,9 @@ def save(out_dir: Path, run_config: RunConfig, state: LoopState) -> Path:
         "records": [r.to_dict() for r in state.records],
         "simulations": state.simulations,
         "rollout_calls": state.rollout_calls,
-        "feed_forward": None if state.feed_forward is None else state.feed_forward.tolist(),  # box-QP warm start (limits only)
+        "feed_forward": None
+        if state.feed_forward is None
+        else state.feed_forward.tolist(),  # box-QP warm start (limits only)
         "basis_memory": [m.tolist() for m in state.basis_state.memory],  # the adaptation's remembered trajectories
         "basis_level": state.basis_state.level,
     }
@@ -61,7 +63,10 @@ def load(out_dir: Path) -> tuple[RunConfig, LoopState]:
         state.rollout_calls = int(payload.get("rollout_calls", 0))
         if payload.get("feed_forward") is not None:
             state.feed_forward = np.asarray(payload["feed_forward"], dtype=float)
-        state.basis_state = BasisState(tuple(np.asarray(m, dtype=float) for m in payload.get("basis_memory", [])), int(payload.get("basis_level", 0)))
+        state.basis_state = BasisState(
+            tuple(np.asarray(m, dtype=float) for m in payload.get("basis_memory", [])),
+            int(payload.get("basis_level", 0)),
+        )
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"--resume: {path} is incomplete or damaged ({type(exc).__name__}: {exc})") from None
     return run_config, state

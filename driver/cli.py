@@ -65,19 +65,41 @@ def _positive_seconds(text: str) -> float:
 def add_run_options(p: argparse.ArgumentParser) -> None:
     """Options shared by `run` and `submit` (a submitted job runs `roilqr run` with them)."""
     p.add_argument("problem", nargs="?", help=PROBLEM_HELP)
-    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE", help="any problem or solver field, e.g. N=32, goal=checkerboard, max_iter=50")
+    p.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any problem or solver field, e.g. N=32, goal=checkerboard, max_iter=50",
+    )
     p.add_argument("--config", metavar="FILE.toml", help="TOML file of fields (flat, or under [problem] and [solver])")
     p.add_argument("--preset", choices=("default", "paper"), help="'paper' reproduces the paper's settings exactly")
     p.add_argument("--basis", choices=("pod", "identity"), help="pod: RO-ILQR; identity: full-order ILQR")
     p.add_argument("--seed", type=_non_negative_int, help="seed of the initial guess and all perturbations")
-    p.add_argument("--backend", choices=("ray", "serial"), default="ray", help="ray: worker pool (default); serial: in-process")
-    p.add_argument("--address", help="join an existing Ray cluster (auto or HOST:PORT); default: start an embedded local one")
-    p.add_argument("--num-cpus", type=_positive_int, help="CPUs of the embedded local cluster (default: this machine's)")
+    p.add_argument(
+        "--backend", choices=("ray", "serial"), default="ray", help="ray: worker pool (default); serial: in-process"
+    )
+    p.add_argument(
+        "--address", help="join an existing Ray cluster (auto or HOST:PORT); default: start an embedded local one"
+    )
+    p.add_argument(
+        "--num-cpus", type=_positive_int, help="CPUs of the embedded local cluster (default: this machine's)"
+    )
     p.add_argument("--workers", type=_positive_int, help="rollout workers (default: the cluster's CPUs)")
     p.add_argument("--max-workers", type=_positive_int, help="upper bound when the pool grows with the cluster")
-    p.add_argument("--worker-timeout", type=_positive_seconds, metavar="S",
-                   help="a rollout call running longer than this means a hung worker: it is killed and replaced (default 120)")
-    p.add_argument("--output", metavar="DIR|URI", help="results directory or store URI: s3://BUCKET/PREFIX, gs://..., file://... (default: runs/<time>-<problem>)")
+    p.add_argument(
+        "--worker-timeout",
+        type=_positive_seconds,
+        metavar="S",
+        help="a rollout call running longer than this means a hung worker: it is killed and replaced (default 120)",
+    )
+    p.add_argument(
+        "--output",
+        metavar="DIR|URI",
+        help="results directory or store URI: s3://BUCKET/PREFIX, gs://..., file://... (default: "
+        "runs/<time>-<problem>)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
@@ -93,28 +115,47 @@ def build_parser() -> argparse.ArgumentParser:
     submit = sub.add_parser("submit", help="submit a run to a remote cluster through the Ray Jobs API")
     add_run_options(submit)
     submit.add_argument("--wait", action="store_true", help="follow the job's logs and exit with its status")
-    submit.add_argument("--working-dir", help="runtime_env working_dir to upload (default: none; the package must be installed there)")
+    submit.add_argument(
+        "--working-dir", help="runtime_env working_dir to upload (default: none; the package must be installed there)"
+    )
     submit.add_argument("--pip", action="append", default=[], help="runtime_env pip requirement (repeatable)")
     submit.add_argument(
         "--send-credentials",
         action="store_true",
-        help="put this shell's AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY/AWS_SESSION_TOKEN into the job's runtime_env env vars "
+        help="put this shell's AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY/AWS_SESSION_TOKEN into the job's runtime_env "
+        "env vars "
         "(readable by anyone with access to the cluster's Jobs API; default: the cluster uses its own credentials)",
     )
 
     status = sub.add_parser("status", help="status of a submitted job")
     status.add_argument("job_id")
-    status.add_argument("--address", help="dashboard address, http://HEAD:8265 (default: $RAY_API_SERVER_ADDRESS, or $RAY_ADDRESS if it is an http URL)")
+    status.add_argument(
+        "--address",
+        help="dashboard address, http://HEAD:8265 (default: $RAY_API_SERVER_ADDRESS, or $RAY_ADDRESS if it is an "
+        "http URL)",
+    )
 
     logs = sub.add_parser("logs", help="logs of a submitted job")
     logs.add_argument("job_id")
-    logs.add_argument("--address", help="dashboard address, http://HEAD:8265 (default: $RAY_API_SERVER_ADDRESS, or $RAY_ADDRESS if it is an http URL)")
+    logs.add_argument(
+        "--address",
+        help="dashboard address, http://HEAD:8265 (default: $RAY_API_SERVER_ADDRESS, or $RAY_ADDRESS if it is an "
+        "http URL)",
+    )
     logs.add_argument("--follow", action="store_true", help="stream until the job ends")
 
-    fetch = sub.add_parser("fetch", help="copy a finished run from a store URI (or a submitted job's --output) to a local directory")
-    fetch.add_argument("source", metavar="URI|JOB", help="s3://BUCKET/PREFIX (any results location), or the id of a job submitted with --output URI")
+    fetch = sub.add_parser(
+        "fetch", help="copy a finished run from a store URI (or a submitted job's --output) to a local directory"
+    )
+    fetch.add_argument(
+        "source",
+        metavar="URI|JOB",
+        help="s3://BUCKET/PREFIX (any results location), or the id of a job submitted with --output URI",
+    )
     fetch.add_argument("dest", metavar="DEST", help="local directory to copy into")
-    fetch.add_argument("--partial", action="store_true", help="copy a run that has no summary.json yet (unfinished or failed)")
+    fetch.add_argument(
+        "--partial", action="store_true", help="copy a run that has no summary.json yet (unfinished or failed)"
+    )
     fetch.add_argument("--address", help="dashboard address, to look up a JOB (default: $RAY_API_SERVER_ADDRESS)")
 
     plot = sub.add_parser("plot", help="(re)draw the plots of a results directory")
@@ -157,8 +198,16 @@ def default_output(problem: str) -> Path:
 def cmd_run(args: argparse.Namespace) -> int:
     if args.resume:
         api.run(
-            args.problem, resume=args.resume, set=parse_set(args.sets), backend=args.backend, address=args.address, workers=args.workers,
-            max_workers=args.max_workers, num_cpus=args.num_cpus, output=args.output, progress=not args.quiet,
+            args.problem,
+            resume=args.resume,
+            set=parse_set(args.sets),
+            backend=args.backend,
+            address=args.address,
+            workers=args.workers,
+            max_workers=args.max_workers,
+            num_cpus=args.num_cpus,
+            output=args.output,
+            progress=not args.quiet,
             worker_timeout=args.worker_timeout,
         )
         return 0
@@ -167,9 +216,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     overrides = overrides_from_args(args)
     run_config = api.resolve_run(args.problem, set=overrides, backend=args.backend)
     api.run(
-        args.problem, set=overrides, backend=args.backend, address=args.address, workers=args.workers,
-        max_workers=args.max_workers, num_cpus=args.num_cpus,
-        output=args.output or default_output(run_config.problem), progress=not args.quiet, worker_timeout=args.worker_timeout,
+        args.problem,
+        set=overrides,
+        backend=args.backend,
+        address=args.address,
+        workers=args.workers,
+        max_workers=args.max_workers,
+        num_cpus=args.num_cpus,
+        output=args.output or default_output(run_config.problem),
+        progress=not args.quiet,
+        worker_timeout=args.worker_timeout,
     )
     return 0
 
@@ -200,8 +256,14 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     result = api.evaluate(
-        args.dir, noise=args.noise, episodes=args.episodes, seed=args.seed, backend=args.backend,
-        address=args.address, workers=args.workers, num_cpus=args.num_cpus,
+        args.dir,
+        noise=args.noise,
+        episodes=args.episodes,
+        seed=args.seed,
+        backend=args.backend,
+        address=args.address,
+        workers=args.workers,
+        num_cpus=args.num_cpus,
     )
     print(result.report())
     try:
@@ -211,12 +273,22 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "submit": cmd_remote, "status": cmd_remote, "logs": cmd_remote, "fetch": cmd_fetch, "plot": cmd_plot, "evaluate": cmd_evaluate}
+COMMANDS = {
+    "run": cmd_run,
+    "submit": cmd_remote,
+    "status": cmd_remote,
+    "logs": cmd_remote,
+    "fetch": cmd_fetch,
+    "plot": cmd_plot,
+    "evaluate": cmd_evaluate,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     try:
         return COMMANDS[args.command](args)

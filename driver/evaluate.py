@@ -35,18 +35,29 @@ def load_run(directory: Path) -> tuple[RunConfig, dict[str, Any], FeedbackPolicy
     """The run config (from summary.json), the summary and the policy of a results directory."""
     directory = open_run(directory)
     summary_path = directory / f.SUMMARY_FILE
-    summary = f.read_json(summary_path, f"{directory} has no {f.SUMMARY_FILE} (is it a results directory of `roilqr run`?)")
+    summary = f.read_json(
+        summary_path, f"{directory} has no {f.SUMMARY_FILE} (is it a results directory of `roilqr run`?)"
+    )
     if "config" not in summary:
         raise ConfigError(f"{summary_path} has no 'config'")
     return from_dict(summary["config"]), summary, f.read_policy(directory / f.POLICY_FILE)
 
 
-def run_serial(problem, policy: FeedbackPolicy, noise: float, seed: int, episodes: int) -> tuple[np.ndarray, np.ndarray]:
+def run_serial(
+    problem, policy: FeedbackPolicy, noise: float, seed: int, episodes: int
+) -> tuple[np.ndarray, np.ndarray]:
     return evaluate_episodes(problem, policy, noise, seed, range(episodes))
 
 
 def run_ray(
-    run_config: RunConfig, policy: FeedbackPolicy, noise: float, seed: int, episodes: int, address: str | None, num_cpus: int | None, workers: int | None
+    run_config: RunConfig,
+    policy: FeedbackPolicy,
+    noise: float,
+    seed: int,
+    episodes: int,
+    address: str | None,
+    num_cpus: int | None,
+    workers: int | None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Episodes as work units on the rollout pool (same faults-as-data, hand-out and sizing as a solve)."""
     from workers.cluster import connect
@@ -60,7 +71,15 @@ def run_ray(
         shutdown()
 
 
-def evaluation_table(problem_name: str, closed: np.ndarray, opened: np.ndarray, noise: float, seed: int, nominal_cost: float, feedback: bool) -> pa.Table:
+def evaluation_table(
+    problem_name: str,
+    closed: np.ndarray,
+    opened: np.ndarray,
+    noise: float,
+    seed: int,
+    nominal_cost: float,
+    feedback: bool,
+) -> pa.Table:
     schema = f.evaluation_schema().with_metadata(
         f.metadata(
             f.EVALUATION_FORMAT,
@@ -72,14 +91,22 @@ def evaluation_table(problem_name: str, closed: np.ndarray, opened: np.ndarray, 
             feedback=feedback,
         )
     )
-    arrays = [pa.array(np.arange(len(closed), dtype=np.int32)), pa.array(closed, pa.float64()), pa.array(opened, pa.float64())]
+    arrays = [
+        pa.array(np.arange(len(closed), dtype=np.int32)),
+        pa.array(closed, pa.float64()),
+        pa.array(opened, pa.float64()),
+    ]
     return pa.Table.from_arrays(arrays, schema=schema)
 
 
 def _stats(values: np.ndarray) -> str:
     finite = values[np.isfinite(values)]
     blown = len(values) - len(finite)
-    text = f"{finite.mean():.6e} \u00b1 {finite.std(ddof=1) if len(finite) > 1 else 0.0:.3e}" if len(finite) else "no finite episodes"
+    text = (
+        f"{finite.mean():.6e} \u00b1 {finite.std(ddof=1) if len(finite) > 1 else 0.0:.3e}"
+        if len(finite)
+        else "no finite episodes"
+    )
     return text + (f"  ({blown} of {len(values)} episodes blew up)" if blown else "")
 
 
@@ -115,11 +142,13 @@ class Evaluation:
         """The lines `roilqr evaluate` prints."""
         s = self.stats
         lines = [
-            f"{self.problem}: {len(self.closed_loop)} episodes, process noise sigma = {self.noise:g}, seed {self.seed} ({self.where})",
+            f"{self.problem}: {len(self.closed_loop)} episodes, process noise sigma = {self.noise:g}, seed "
+            f"{self.seed} ({self.where})",
             f"  nominal cost (no noise): {self.nominal_cost:.6e}",
             f"  closed loop (feedback):  {_stats(self.closed_loop)}",
             f"  open loop (u_bar):       {_stats(self.open_loop)}",
-            f"  median ratio closed/open: {s['median_ratio']:.6f}; closed loop cheaper in {s['closed_better']:.0%} of episodes",
+            f"  median ratio closed/open: {s['median_ratio']:.6f}; closed loop cheaper in {s['closed_better']:.0%} of "
+            "episodes",
         ]
         excess_closed, excess_open = s["closed_mean"] - self.nominal_cost, s["open_mean"] - self.nominal_cost
         if math.isfinite(excess_open) and excess_open > 0 and math.isfinite(excess_closed):
@@ -156,7 +185,9 @@ class EvaluationOptions:
             raise ConfigError(f"backend must be ray or serial, got {self.backend!r}")
 
 
-def evaluate_policy(run_config: RunConfig, policy: FeedbackPolicy, nominal_cost: float, options: EvaluationOptions) -> Evaluation:
+def evaluate_policy(
+    run_config: RunConfig, policy: FeedbackPolicy, nominal_cost: float, options: EvaluationOptions
+) -> Evaluation:
     """Closed and open loop of ``policy`` under the same noise draws, in memory (no files)."""
     o = options
     problem = run_config.build_problem()
@@ -165,9 +196,22 @@ def evaluate_policy(run_config: RunConfig, policy: FeedbackPolicy, nominal_cost:
         closed, opened = run_serial(problem, policy, o.noise, o.seed, o.episodes)
         where = "serial"
     else:
-        closed, opened, chunks = run_ray(run_config, policy, o.noise, o.seed, o.episodes, o.address, o.num_cpus, o.workers)
+        closed, opened, chunks = run_ray(
+            run_config, policy, o.noise, o.seed, o.episodes, o.address, o.num_cpus, o.workers
+        )
         where = f"ray, {chunks} unit{'s' if chunks != 1 else ''}"
-    return Evaluation(run_config.problem, o.noise, o.seed, closed, opened, nominal_cost, policy.has_feedback, where, None, summarize(closed, opened))
+    return Evaluation(
+        run_config.problem,
+        o.noise,
+        o.seed,
+        closed,
+        opened,
+        nominal_cost,
+        policy.has_feedback,
+        where,
+        None,
+        summarize(closed, opened),
+    )
 
 
 def evaluate_dir(directory: Path, options: EvaluationOptions) -> Evaluation:
@@ -176,7 +220,15 @@ def evaluate_dir(directory: Path, options: EvaluationOptions) -> Evaluation:
     run_config, summary, policy = load_run(directory)
     nominal = float(summary.get("final_cost", math.nan))
     result = evaluate_policy(run_config, policy, nominal, options)
-    table = evaluation_table(run_config.problem, result.closed_loop, result.open_loop, result.noise, result.seed, nominal, policy.has_feedback)
+    table = evaluation_table(
+        run_config.problem,
+        result.closed_loop,
+        result.open_loop,
+        result.noise,
+        result.seed,
+        nominal,
+        policy.has_feedback,
+    )
     result = dataclasses.replace(result, path=f.write_parquet(table, directory / f.EVALUATION_FILE))
     try:
         from . import plots
@@ -184,5 +236,9 @@ def evaluate_dir(directory: Path, options: EvaluationOptions) -> Evaluation:
         pass  # the CLI says so; the numbers are written
     else:
         meta = {"noise": result.noise, "problem": run_config.problem, "nominal_cost": nominal}
-        plots.evaluation({"cost_closed_loop": result.closed_loop, "cost_open_loop": result.open_loop, "meta": meta}, directory / f.EVALUATION_PLOT, run_config.problem)
+        plots.evaluation(
+            {"cost_closed_loop": result.closed_loop, "cost_open_loop": result.open_loop, "meta": meta},
+            directory / f.EVALUATION_PLOT,
+            run_config.problem,
+        )
     return result

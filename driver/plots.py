@@ -61,7 +61,11 @@ def _save(fig: Figure, path: Path) -> Path:
 
 def _title(files) -> str:
     shape = getattr(files, "grid_shape", None)
-    plane = f" (3-D; images: the plane i = {shape[0] // 2}, rows j, columns k)" if shape is not None and len(shape) == 3 else ""
+    plane = (
+        f" (3-D; images: the plane i = {shape[0] // 2}, rows j, columns k)"
+        if shape is not None and len(shape) == 3
+        else ""
+    )
     return (files.problem or "run") + plane
 
 
@@ -133,7 +137,14 @@ def _axis_names(shape) -> tuple[str, str]:
     return ("j", "k") if len(shape) == 3 else ("i", "j")
 
 
-def _image_row(fig: Figure, panels: list[tuple[str, np.ndarray]], norm: Normalize, cmap: str, label: str, axis_names: tuple[str, str] = ("i", "j")) -> None:
+def _image_row(
+    fig: Figure,
+    panels: list[tuple[str, np.ndarray]],
+    norm: Normalize,
+    cmap: str,
+    label: str,
+    axis_names: tuple[str, str] = ("i", "j"),
+) -> None:
     """Images side by side; ``axis_names``: the grid indices along rows and columns (j, k for a 3-D mid-plane)."""
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
     image = None
@@ -202,7 +213,9 @@ def modes(files, path: Path) -> Path | None:
             ax.set_ylabel("mode value")
             ax.grid(True, alpha=0.3)
             ax.legend(loc="best")
-        fig.suptitle(f"{_title(files)}: first {shown.shape[1]} of {files.modes.shape[1]} POD modes of the policy's basis")
+        fig.suptitle(
+            f"{_title(files)}: first {shown.shape[1]} of {files.modes.shape[1]} POD modes of the policy's basis"
+        )
         return _save(fig, path)
 
 
@@ -260,13 +273,21 @@ def evaluation(data: dict[str, Any], path: Path, problem: str = "") -> Path:
     finite_c, finite_o = closed[np.isfinite(closed)], opened[np.isfinite(opened)]
     paired = np.isfinite(closed) & np.isfinite(opened)
     ratio = closed[paired] / opened[paired]
-    labels = [f"closed loop (feedback)\n{len(finite_c)} finite of {len(closed)}", f"open loop (u_bar)\n{len(finite_o)} finite of {len(opened)}"]
+    labels = [
+        f"closed loop (feedback)\n{len(finite_c)} finite of {len(closed)}",
+        f"open loop (u_bar)\n{len(finite_o)} finite of {len(opened)}",
+    ]
     with _style():
         fig = Figure(figsize=(10, 4.2), layout="constrained")
         ax_box, ax_ratio = fig.subplots(1, 2)
         groups = [g if g.size else np.array([np.nan]) for g in (finite_c, finite_o)]
-        box = ax_box.boxplot(groups, patch_artist=True, showmeans=True, widths=0.5,
-                             meanprops={"marker": "D", "markerfacecolor": "black", "markeredgecolor": "black", "markersize": 5})
+        box = ax_box.boxplot(
+            groups,
+            patch_artist=True,
+            showmeans=True,
+            widths=0.5,
+            meanprops={"marker": "D", "markerfacecolor": "black", "markeredgecolor": "black", "markersize": 5},
+        )
         ax_box.set_xticks([1, 2], labels)
         for patch, colour in zip(box["boxes"], (CLOSED, OPEN)):
             patch.set_facecolor(colour)
@@ -288,11 +309,20 @@ def evaluation(data: dict[str, Any], path: Path, problem: str = "") -> Path:
             ax_ratio.text(0.5, 0.5, "no episode finite in both", ha="center", va="center", transform=ax_ratio.transAxes)
         ax_ratio.set_xlabel("cost ratio closed / open, per episode")
         ax_ratio.set_ylabel("episodes")
-        ax_ratio.set_title(f"Same noise, paired: closed loop cheaper in {np.mean(ratio < 1):.0%}" if ratio.size else "Paired ratio")
+        ax_ratio.set_title(
+            f"Same noise, paired: closed loop cheaper in {np.mean(ratio < 1):.0%}" if ratio.size else "Paired ratio"
+        )
         ax_ratio.grid(True, axis="y", alpha=0.3)
         sigma = meta.get("noise", "?")
         nominal = meta.get("nominal_cost")
-        extra = f", nominal cost (no noise) {nominal:.4g}" if isinstance(nominal, (int, float)) and np.isfinite(nominal) else ""
-        fig.suptitle(f"{problem or meta.get('problem', '')}: {len(closed)} episodes, process noise sigma = {sigma:g}{extra}" if isinstance(sigma, (int, float))
-                     else f"{problem or meta.get('problem', '')}: {len(closed)} episodes{extra}")
+        extra = (
+            f", nominal cost (no noise) {nominal:.4g}"
+            if isinstance(nominal, (int, float)) and np.isfinite(nominal)
+            else ""
+        )
+        fig.suptitle(
+            f"{problem or meta.get('problem', '')}: {len(closed)} episodes, process noise sigma = {sigma:g}{extra}"
+            if isinstance(sigma, (int, float))
+            else f"{problem or meta.get('problem', '')}: {len(closed)} episodes{extra}"
+        )
         return _save(fig, path)

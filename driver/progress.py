@@ -35,7 +35,10 @@ class Progress:
         cost = "" if initial_cost is None else f" initial cost {initial_cost:.6e}"
         live = f", workers {workers} live" if backend == "ray" else ""
         self._emit(f"{self.problem}: backend {backend}{live}{cost}")
-        self._emit(f"{'iter':>4} {'cost':>13} {'rel.decr':>9} {'modes':>5} {'step':>8} {'mu':>8} {'clamped':>7} {'live':>7} {'sec':>7}")
+        self._emit(
+            f"{'iter':>4} {'cost':>13} {'rel.decr':>9} {'modes':>5} {'step':>8} {'mu':>8} {'clamped':>7} {'live':>7} "
+            f"{'sec':>7}"
+        )
 
     def iteration(self, record: IterationRecord) -> None:
         seconds = sum(record.seconds.values())
@@ -50,10 +53,17 @@ class Progress:
             line += f"  [{'#' * filled}{'.' * (width - filled)}] {done}/{self.max_iter}"
         self._emit(line)
 
-    def finish(self, final_cost: float, initial_cost: float, iterations: int, reason: str, seconds: float, out_dir) -> None:
+    def finish(
+        self, final_cost: float, initial_cost: float, iterations: int, reason: str, seconds: float, out_dir
+    ) -> None:
         self._emit(
             f"{self.problem}: {reason} after {iterations} iterations, cost {initial_cost:.6e} -> {final_cost:.6e} "
             f"({final_cost / initial_cost:.3%} of initial), solver {seconds:.2f} s"
             + (f"; results in {out_dir}" if out_dir is not None else "")
-            + ("; NO TRUSTWORTHY MODEL at the end: the reduced model's predicted decreases did not come true, the answer may be above the optimum" if reason == "stalled" else "")
+            + (
+                "; NO TRUSTWORTHY MODEL at the end: the reduced model's predicted decreases did not come true, the "
+                "answer may be above the optimum"
+                if reason == "stalled"
+                else ""
+            )
         )

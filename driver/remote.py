@@ -40,9 +40,15 @@ def _address(args: argparse.Namespace) -> str:
     (RAY_ADDRESS usually holds the GCS address HOST:6379, which is not the Jobs API.)
     """
     ray_address = os.environ.get("RAY_ADDRESS", "")
-    address = args.address or os.environ.get("RAY_API_SERVER_ADDRESS") or (ray_address if ray_address.startswith("http") else "")
+    address = (
+        args.address
+        or os.environ.get("RAY_API_SERVER_ADDRESS")
+        or (ray_address if ray_address.startswith("http") else "")
+    )
     if not address:
-        raise ConfigError("--address is required (the dashboard, e.g. http://127.0.0.1:8265), or set RAY_API_SERVER_ADDRESS")
+        raise ConfigError(
+            "--address is required (the dashboard, e.g. http://127.0.0.1:8265), or set RAY_API_SERVER_ADDRESS"
+        )
     if "://" not in address:
         address = f"http://{address}"
     parsed = urlparse(address)
@@ -52,7 +58,9 @@ def _address(args: argparse.Namespace) -> str:
     try:
         socket.create_connection((parsed.hostname, port), timeout=CONNECT_TIMEOUT).close()
     except OSError as exc:
-        raise RoilqrError(f"cannot reach the Ray dashboard at {address} ({exc}); is the cluster up and the port right?") from None
+        raise RoilqrError(
+            f"cannot reach the Ray dashboard at {address} ({exc}); is the cluster up and the port right?"
+        ) from None
     return address
 
 
@@ -70,10 +78,12 @@ def client(args: argparse.Namespace):
     try:
         return JobSubmissionClient(address)
     except AuthenticationError as exc:
-        raise RoilqrError(f"authentication with {address} failed: {first_line(exc)} (set RAY_AUTH_TOKEN or RAY_AUTH_TOKEN_PATH to the cluster's token)") from None
+        raise RoilqrError(
+            f"authentication with {address} failed: {first_line(exc)} (set RAY_AUTH_TOKEN or RAY_AUTH_TOKEN_PATH to "
+            "the cluster's token)"
+        ) from None
     except (ConnectionError, RuntimeError) as exc:
         raise RoilqrError(f"cannot use the Ray Jobs API at {address}: {first_line(exc)}") from None
-
 
 
 def toml_value(value) -> str:
@@ -99,13 +109,24 @@ def entrypoint(args: argparse.Namespace) -> str:
         words += ["--set", pair]
     ignored = [flag for flag, default in (("backend", "ray"), ("num_cpus", None)) if getattr(args, flag) != default]
     if ignored:
-        print(f"roilqr: warning: {', '.join('--' + f.replace('_', '-') for f in ignored)} ignored by submit: the job runs on the cluster's Ray pool", file=sys.stderr)
+        print(
+            f"roilqr: warning: {', '.join('--' + f.replace('_', '-') for f in ignored)} ignored by submit: the job "
+            "runs on the cluster's Ray pool",
+            file=sys.stderr,
+        )
     if args.output and "://" in args.output:
         storage.check_uri(args.output)  # a typo fails here, not after the job has started
     elif args.output and not args.output.startswith("/"):
-        print(f"roilqr: warning: --output {args.output} is relative to the job's working directory on the cluster", file=sys.stderr)
+        print(
+            f"roilqr: warning: --output {args.output} is relative to the job's working directory on the cluster",
+            file=sys.stderr,
+        )
     elif args.output:
-        print(f"roilqr: warning: --output {args.output} is on the cluster's disk; use a store URI (s3://BUCKET/PREFIX) to fetch the results from here", file=sys.stderr)
+        print(
+            f"roilqr: warning: --output {args.output} is on the cluster's disk; use a store URI (s3://BUCKET/PREFIX) "
+            "to fetch the results from here",
+            file=sys.stderr,
+        )
     for flag in ("preset", "basis", "seed", "workers", "max_workers", "worker_timeout", "output"):
         value = getattr(args, flag)
         if value is not None:
@@ -198,7 +219,9 @@ def main(args: argparse.Namespace) -> int:
         info = _guarded(jobs.get_job_info, args.job_id)
         print(f"{args.job_id} {info.status.value}" + (f": {info.message}" if info.message else ""))
         output = (info.metadata or {}).get(OUTPUT_KEY)
-        print(f"output: {output}" if output else "output: default (runs/ in the job's working directory on the cluster)")
+        print(
+            f"output: {output}" if output else "output: default (runs/ in the job's working directory on the cluster)"
+        )
         return 0
     if args.command == "logs":
         if args.follow:

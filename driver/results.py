@@ -65,7 +65,9 @@ def _limits(result: SolveResult) -> dict[str, Any]:
     return {**result.limits.to_json(), "clamped": result.limits.at_limit(result.controls)}
 
 
-def write_results(out_dir: Path, run_config: RunConfig, result: SolveResult, run_info: dict[str, Any]) -> dict[str, Any]:
+def write_results(
+    out_dir: Path, run_config: RunConfig, result: SolveResult, run_info: dict[str, Any]
+) -> dict[str, Any]:
     """Write summary.json (and the files documented in the README) into ``out_dir``."""
     data = summary(run_config, result, run_info)
     write_json(open_dir(out_dir, create=True) / SUMMARY_FILE, data)

@@ -201,9 +201,12 @@ class RunStore:
 
     # ---- fetching ----
     def copy_to(self, dest_dir, partial: bool = False) -> list[Path]:
-        """Copy every file down to the local ``dest_dir``; summary.json last, so the copy is complete when it is there."""
+        """Copy every file down to the local ``dest_dir``; summary.json last, so the copy is complete when it is
+        there."""
         if not partial and not self.exists(SUMMARY):  # written last: its presence means the run is complete
-            raise ConfigError(f"{self.display} has no {SUMMARY} yet (the run is not finished); use --partial to copy what is there")
+            raise ConfigError(
+                f"{self.display} has no {SUMMARY} yet (the run is not finished); use --partial to copy what is there"
+            )
         names = self.list()
         if not names:
             raise ConfigError(f"{self.display} holds no files")
@@ -281,9 +284,14 @@ def check_uri(uri: str) -> str:
     parts = urlsplit(uri)
     shown = display_uri(uri)
     if parts.scheme.lower() not in KNOWN_SCHEMES:
-        raise ConfigError(f"{shown}: unknown storage scheme {parts.scheme!r} (use a path, file://, s3://BUCKET/PREFIX, gs://BUCKET/PREFIX, or {', '.join(KNOWN_SCHEMES[4:])})")
+        raise ConfigError(
+            f"{shown}: unknown storage scheme {parts.scheme!r} (use a path, file://, s3://BUCKET/PREFIX, "
+            f"gs://BUCKET/PREFIX, or {', '.join(KNOWN_SCHEMES[4:])})"
+        )
     if parts.username or parts.password:
-        raise ConfigError(f"{shown}: credentials in the URI are not accepted; use the store's standard credential chain")
+        raise ConfigError(
+            f"{shown}: credentials in the URI are not accepted; use the store's standard credential chain"
+        )
     if parts.scheme.lower() in ("s3", "s3a", "gs", "gcs") and not _bucket(parts):
         raise ConfigError(f"{shown}: a store URI needs a bucket, {parts.scheme}://BUCKET/PREFIX")
     return uri
@@ -306,7 +314,10 @@ def open_dir(uri, create: bool = False) -> RunStore:
     parts = urlsplit(text)
     shown = display_uri(text)
     if parts.username or parts.password:
-        raise ConfigError(f"{shown}: credentials in the URI are not accepted; use the store's standard credential chain (e.g. AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY)")
+        raise ConfigError(
+            f"{shown}: credentials in the URI are not accepted; use the store's standard credential chain (e.g. "
+            "AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY)"
+        )
     if scheme == "file":
         return _local(Path(parts.path), shown, create)
     probe = None
@@ -323,12 +334,17 @@ def open_dir(uri, create: bool = False) -> RunStore:
         try:
             fs, root = pafs.FileSystem.from_uri(text)
         except ValueError as exc:  # pyarrow's ArrowInvalid: unknown scheme, malformed URI
-            raise ConfigError(f"{shown}: not a results location ({_first_line(exc)}); use a path, file://, s3://bucket/prefix, gs://bucket/prefix") from None
+            raise ConfigError(
+                f"{shown}: not a results location ({_first_line(exc)}); use a path, file://, s3://bucket/prefix, "
+                "gs://bucket/prefix"
+            ) from None
         except OSError as exc:
             raise RoilqrError(f"cannot open {shown}: {_first_line(exc)}") from None
         if isinstance(fs, pafs.LocalFileSystem):
             return _local(Path(root), shown, create)
-        store = RunStore(fs, root.rstrip("/"), shown, None, object_store=type(fs).__name__ in ("S3FileSystem", "GcsFileSystem"))
+        store = RunStore(
+            fs, root.rstrip("/"), shown, None, object_store=type(fs).__name__ in ("S3FileSystem", "GcsFileSystem")
+        )
     _check_remote(store, create, probe)
     return store
 
@@ -353,20 +369,26 @@ def _local(path: Path, shown: str, create: bool) -> RunStore:
 
 
 def _s3(parts, shown: str) -> tuple[pafs.S3FileSystem, pafs.S3FileSystem, str]:
-    """S3FileSystems (for the work, for the check) from the standard environment; pyarrow does not read AWS_ENDPOINT_URL itself."""
+    """S3FileSystems (for the work, for the check) from the standard environment; pyarrow does not read AWS_ENDPOINT_URL
+    itself."""
     bucket = _bucket(parts)
     if not bucket:
         raise ConfigError(f"{shown}: an S3 URI needs a bucket, s3://BUCKET/PREFIX")
     query = dict(parse_qsl(parts.query))
     unknown = sorted(set(query) - set(S3_QUERY))
     if unknown:
-        raise ConfigError(f"{shown}: unsupported URI option(s) {', '.join(unknown)} (allowed: {', '.join(S3_QUERY)}; credentials come from the environment)")
+        raise ConfigError(
+            f"{shown}: unsupported URI option(s) {', '.join(unknown)} (allowed: {', '.join(S3_QUERY)}; credentials "
+            "come from the environment)"
+        )
     kwargs: dict = {
         # One PutObject per file instead of a three-request multipart upload (the bucket is checked up front,
         # so nothing is lost by the open reporting failures only at close).
         "allow_delayed_open": True,
     }
-    endpoint = query.get("endpoint_override") or os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+    endpoint = (
+        query.get("endpoint_override") or os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+    )
     if endpoint:
         ep = urlsplit(endpoint if "://" in endpoint else f"{query.get('scheme', 'https')}://{endpoint}")
         if ep.scheme not in ("http", "https") or not ep.hostname:
@@ -398,9 +420,27 @@ def _s3(parts, shown: str) -> tuple[pafs.S3FileSystem, pafs.S3FileSystem, str]:
 
 def _remote_error(shown: str, exc: OSError) -> RoilqrError:
     text = _first_line(exc)
-    if any(k in text for k in ("ACCESS_DENIED", "SIGNATURE_DOES_NOT_MATCH", "INVALID_ACCESS_KEY", "Forbidden", "credentials", "403")):
-        return RoilqrError(f"{shown}: the store refused the credentials ({text}); check AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY, AWS_PROFILE or the instance role")
-    if any(k in text for k in ("NETWORK_CONNECTION", "curlCode", "CURL error", "UNAVAILABLE", "resolve", "connect", "timed out", "Timeout")):
+    if any(
+        k in text
+        for k in ("ACCESS_DENIED", "SIGNATURE_DOES_NOT_MATCH", "INVALID_ACCESS_KEY", "Forbidden", "credentials", "403")
+    ):
+        return RoilqrError(
+            f"{shown}: the store refused the credentials ({text}); check AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY, "
+            "AWS_PROFILE or the instance role"
+        )
+    if any(
+        k in text
+        for k in (
+            "NETWORK_CONNECTION",
+            "curlCode",
+            "CURL error",
+            "UNAVAILABLE",
+            "resolve",
+            "connect",
+            "timed out",
+            "Timeout",
+        )
+    ):
         return RoilqrError(f"{shown}: cannot reach the store ({text}); check AWS_ENDPOINT_URL and the network")
     return RoilqrError(f"{shown}: {text}")
 
@@ -415,7 +455,9 @@ def _check_remote(store: RunStore, create: bool, probe: pafs.FileSystem | None =
     except OSError as exc:
         raise _remote_error(store.display, exc) from None
     if bucket_info is not None and bucket_info.type == pafs.FileType.NotFound:
-        raise ConfigError(f"{store.display}: bucket {bucket!r} does not exist (create it first; roilqr never creates buckets)")
+        raise ConfigError(
+            f"{store.display}: bucket {bucket!r} does not exist (create it first; roilqr never creates buckets)"
+        )
     if info is not None and info.type == pafs.FileType.File:
         raise ConfigError(f"{store.display} is a file, not a results directory")
     if create and not store.object_store:

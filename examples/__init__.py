@@ -1,1 +1,2 @@
-"""Example models for `roilqr run pkg.module:ClassName` (not installed with the package; run from the repository root)."""
+"""Example models for `roilqr run pkg.module:ClassName` (not installed with the package; run from the repository
+root)."""

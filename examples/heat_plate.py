@@ -60,7 +60,9 @@ class HeatPlateConfig:
         v.one_of("goal", self.goal, GOALS)
         if self.dt is not None:
             v.positive("dt", self.dt)
-            v.stable_dt(self.dt, self.stability_limit(), f"h^2 / (4 kappa) with h = {self.h:.6g}, kappa = {self.kappa:g}")
+            v.stable_dt(
+                self.dt, self.stability_limit(), f"h^2 / (4 kappa) with h = {self.h:.6g}, kappa = {self.kappa:g}"
+            )
             if self.dt > self.tau:
                 raise ConfigError(f"dt = {self.dt:g} is longer than the control step tau = {self.tau:g}")
 
@@ -100,10 +102,15 @@ class HeatPlate(Problem):
         self.n_x, self.n_u, self.horizon = n * n, len(HEATERS), config.T
         coords = (np.arange(n) + 1) * h
         y, x = np.meshgrid(coords, coords, indexing="ij")  # field[i, j] sits at (x_j, y_i)
-        bumps = np.stack([np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2.0 * config.heater_width**2)) for cx, cy in HEATERS])
+        bumps = np.stack(
+            [np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2.0 * config.heater_width**2)) for cx, cy in HEATERS]
+        )
         self.footprints = config.heater_gain * bumps  # [n_u, N, N] heating rate per unit control
         if config.goal == "diagonal":
-            wide = [np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2.0 * (1.5 * config.heater_width) ** 2)) for cx, cy in (HEATERS[0], HEATERS[3])]
+            wide = [
+                np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2.0 * (1.5 * config.heater_width) ** 2))
+                for cx, cy in (HEATERS[0], HEATERS[3])
+            ]
             goal = config.goal_temperature * (wide[0] + wide[1])
         else:
             goal = np.full((n, n), config.goal_temperature)

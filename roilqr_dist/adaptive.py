@@ -66,7 +66,9 @@ def unit_step_index(step_sizes: np.ndarray) -> int:
     return int(np.argmin(np.abs(np.log(np.asarray(step_sizes, dtype=float)))))
 
 
-def trust_ratio(cost: float, candidate_costs: np.ndarray, step_sizes: np.ndarray, backward: BackwardResult) -> tuple[float, float]:
+def trust_ratio(
+    cost: float, candidate_costs: np.ndarray, step_sizes: np.ndarray, backward: BackwardResult
+) -> tuple[float, float]:
     """(actual / predicted decrease, predicted relative decrease) at the step closest to eps = 1.
 
     The line search simulated every step size already, so this costs nothing.
@@ -113,14 +115,20 @@ def identify_with_holdout(batch, horizon: int, holdout: int) -> tuple[np.ndarray
     return a, b, residual
 
 
-def adapt(state: BasisState, linearised_at: np.ndarray, accepted: bool, trusted: bool, max_memory: int) -> tuple[BasisState, bool]:
+def adapt(
+    state: BasisState, linearised_at: np.ndarray, accepted: bool, trusted: bool, max_memory: int
+) -> tuple[BasisState, bool]:
     """The next BasisState, and whether anything changed (False: the ladder is exhausted).
 
     ``linearised_at`` is the nominal trajectory this iteration's model was built around.
     """
     if trusted and accepted:
         return BasisState(state.memory, POD), state.level != POD
-    if accepted and max_memory > 0 and not any(m is linearised_at or np.array_equal(m, linearised_at) for m in state.memory):
+    if (
+        accepted
+        and max_memory > 0
+        and not any(m is linearised_at or np.array_equal(m, linearised_at) for m in state.memory)
+    ):
         memory = (*state.memory, linearised_at)[-max_memory:]
         return BasisState(memory, state.level), True
     if state.level < FULL_ORDER:

@@ -15,7 +15,15 @@ import numpy as np
 import pyarrow as pa
 
 from .problems.base import Problem
-from .rollouts import Gains, Nominal, PerturbSpec, closed_loop_candidates, forward, perturbation_rollouts, reuse_candidate
+from .rollouts import (
+    Gains,
+    Nominal,
+    PerturbSpec,
+    closed_loop_candidates,
+    forward,
+    perturbation_rollouts,
+    reuse_candidate,
+)
 
 
 class RolloutBackend(ABC):
@@ -73,7 +81,9 @@ class SerialBackend(RolloutBackend):
         return perturbation_rollouts(self.problem, self._require(), spec, range(self.problem.horizon))
 
     def candidates(self, gains: Gains, step_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        costs, controls, states = closed_loop_candidates(self.problem, self._require(), gains, step_sizes, return_states=True)
+        costs, controls, states = closed_loop_candidates(
+            self.problem, self._require(), gains, step_sizes, return_states=True
+        )
         self._last_candidates = (controls, states)
         return costs, controls
 

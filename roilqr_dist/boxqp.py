@@ -38,7 +38,9 @@ INSIDE = "the unconstrained minimiser lies in the box"
 class BoxQPResult:
     x: np.ndarray  # [n] the minimiser, inside the box
     free: np.ndarray  # [n] bool: controls not held at a bound by the gradient
-    chol: np.ndarray | None  # lower-triangular L with L L^T = H[free][:, free] (None when no control is free or H is indefinite there)
+    chol: (
+        np.ndarray | None
+    )  # lower-triangular L with L L^T = H[free][:, free] (None when no control is free or H is indefinite there)
     iterations: int
     status: str
 

@@ -58,7 +58,8 @@ class SolverConfig:
     memory: int = 20  # most remembered trajectories in the snapshot set
     holdout: int = 1  # extra perturbation pairs per step held back to measure the identification residual
     preset: str = "default"
-    # Actuator limits (see roilqr_dist.limits): a number for every control or a list of n_u; None = the model's default (unbounded).
+    # Actuator limits (see roilqr_dist.limits): a number for every control or a list of n_u; None = the model's
+    # default (unbounded).
     u_min: float | tuple[float, ...] | None = None
     u_max: float | tuple[float, ...] | None = None
 
@@ -96,7 +97,9 @@ class SolverConfig:
         v.positive_int("memory", self.memory, 0)
         v.positive_int("holdout", self.holdout, 0)
         if self.init not in ("random", "zeros") and Path(self.init).suffix not in (".npy", ".npz"):
-            raise ConfigError(f"init must be random, zeros or a path to a .npy/.npz control sequence; got {self.init!r}")
+            raise ConfigError(
+                f"init must be random, zeros or a path to a .npy/.npz control sequence; got {self.init!r}"
+            )
 
 
 PRESET_VALUES: dict[str, dict[str, Any]] = {
@@ -126,7 +129,9 @@ class RunConfig:
 
     def limits(self, problem=None) -> lim.Limits:
         """The run's actuator limits: the u_min / u_max fields over the model's own defaults."""
-        return lim.resolve(problem if problem is not None else self.build_problem(), self.solver.u_min, self.solver.u_max)
+        return lim.resolve(
+            problem if problem is not None else self.build_problem(), self.solver.u_min, self.solver.u_max
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -217,14 +222,19 @@ def resolve(problem: str, overrides: Mapping[str, Any] = ()) -> RunConfig:
         custom = _custom
         problem_cls = custom.config_class(problem)
     elif problem not in PROBLEM_CONFIGS:
-        raise ConfigError(f"unknown problem {problem!r}; choose one of {', '.join(PROBLEM_CONFIGS)}, or give pkg.module:ClassName of your own model")
+        raise ConfigError(
+            f"unknown problem {problem!r}; choose one of {', '.join(PROBLEM_CONFIGS)}, or give pkg.module:ClassName "
+            "of your own model"
+        )
     else:
         problem_cls = PROBLEM_CONFIGS[problem]
     overrides = dict(overrides)
     try:
         problem_hints = _field_hints(problem_cls)
     except Exception as exc:  # a user's Config with unresolvable annotations
-        raise ConfigError(f"{problem}: cannot read the field types of {problem_cls.__name__} ({type(exc).__name__}: {exc})") from None
+        raise ConfigError(
+            f"{problem}: cannot read the field types of {problem_cls.__name__} ({type(exc).__name__}: {exc})"
+        ) from None
     solver_hints = _field_hints(SolverConfig)
     if custom is not None and set(problem_hints) & set(solver_hints):
         clash = ", ".join(sorted(set(problem_hints) & set(solver_hints)))
@@ -256,7 +266,10 @@ def resolve(problem: str, overrides: Mapping[str, Any] = ()) -> RunConfig:
         except ConfigError:
             raise
         except Exception as exc:  # the user's Config rejected a value (or lacks a default)
-            raise ConfigError(f"{problem}: {problem_cls.__name__}({', '.join(f'{k}={v!r}' for k, v in problem_kw.items())}) raised {type(exc).__name__}: {exc}") from None
+            raise ConfigError(
+                f"{problem}: {problem_cls.__name__}({', '.join(f'{k}={v!r}' for k, v in problem_kw.items())}) raised "
+                f"{type(exc).__name__}: {exc}"
+            ) from None
     memory.check(problem, problem_config, solver)  # from the declared size, before anything large exists
     run = RunConfig(problem, problem_config, solver)
     if custom is not None:

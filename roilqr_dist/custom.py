@@ -112,7 +112,9 @@ def load_class(spec: str) -> type:
             "(fields with defaults, and build() returning the model); see docs/results.md"
         )
     if not callable(getattr(config_cls, "build", None)):
-        raise ConfigError(f"problem {spec!r}: {attr}.Config has no build() method; add `def build(self): return {attr}(self)`")
+        raise ConfigError(
+            f"problem {spec!r}: {attr}.Config has no build() method; add `def build(self): return {attr}(self)`"
+        )
     if getattr(obj, "name", Problem.name) == Problem.name:
         obj.name = spec  # messages from the rollouts name the model by its import path
     return obj
@@ -180,7 +182,11 @@ def check_problem(problem: Any, spec: str) -> Any:
     cost = getattr(problem, "cost", None)
     for field_name, minimum in (("q", 0.0), ("q_terminal", 0.0), ("r", None), ("cell_volume", None)):
         value = getattr(cost, field_name, None)
-        ok = isinstance(value, numbers.Real) and math.isfinite(value) and (value >= minimum if minimum is not None else value > 0)
+        ok = (
+            isinstance(value, numbers.Real)
+            and math.isfinite(value)
+            and (value >= minimum if minimum is not None else value > 0)
+        )
         if not ok:
             bound = ">= 0" if minimum is not None else "> 0"
             raise ConfigError(

@@ -38,7 +38,8 @@ def coerce(name: str, value: Any) -> Bound | None:
 
 
 def json_safe(solver_fields: dict[str, Any]) -> dict[str, Any]:
-    """The u_min / u_max fields with infinities as the strings "inf" / "-inf" (JSON has no infinity; :func:`coerce` reads them back)."""
+    """The u_min / u_max fields with infinities as the strings "inf" / "-inf" (JSON has no infinity; :func:`coerce`
+    reads them back)."""
     out = dict(solver_fields)
     for name in FIELDS:
         value = out.get(name)
@@ -132,13 +133,17 @@ def _per_control(name: str, value: Bound | None, n_u: int, default: float, where
         return (default,) * n_u
     if isinstance(value, tuple):
         if len(value) != n_u:
-            raise ConfigError(f"{name}{where} has {len(value)} entries; the problem has n_u = {n_u} controls (give one number or {n_u})")
+            raise ConfigError(
+                f"{name}{where} has {len(value)} entries; the problem has n_u = {n_u} controls (give one number or "
+                f"{n_u})"
+            )
         return value
     return (value,) * n_u
 
 
 def resolve(problem: Any, u_min: Bound | None = None, u_max: Bound | None = None) -> Limits:
-    """The limits of a run: the fields ``u_min`` / ``u_max`` where set, else the model's own attributes, else unbounded."""
+    """The limits of a run: the fields ``u_min`` / ``u_max`` where set, else the model's own attributes, else
+    unbounded."""
     n_u = int(problem.n_u)
     sides = []
     for name, field_value, default in (("u_min", u_min, -math.inf), ("u_max", u_max, math.inf)):
@@ -150,8 +155,13 @@ def resolve(problem: Any, u_min: Bound | None = None, u_max: Bound | None = None
                 field_value = coerce(f"{name}{where}", field_value)
         sides.append(_per_control(name, field_value, n_u, default, where))
     lower, upper = sides
-    origin = {name: " (the model's default)" if value is None and getattr(problem, name, None) is not None else "" for name, value in (("u_min", u_min), ("u_max", u_max))}
+    origin = {
+        name: " (the model's default)" if value is None and getattr(problem, name, None) is not None else ""
+        for name, value in (("u_min", u_min), ("u_max", u_max))
+    }
     for i, (lo, hi) in enumerate(zip(lower, upper)):
         if not lo < hi:
-            raise ConfigError(f"u_min[{i}] = {lo:g}{origin['u_min']} must be below u_max[{i}] = {hi:g}{origin['u_max']} (control {i})")
+            raise ConfigError(
+                f"u_min[{i}] = {lo:g}{origin['u_min']} must be below u_max[{i}] = {hi:g}{origin['u_max']} (control {i})"
+            )
     return Limits(lower, upper)

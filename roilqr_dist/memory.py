@@ -56,7 +56,7 @@ _role = "driver"
 
 
 def set_role(role: str) -> None:
-    """"driver" (default: the whole solve in this process) or "worker" (a Ray worker's share)."""
+    """ "driver" (default: the whole solve in this process) or "worker" (a Ray worker's share)."""
     global _role
     if role not in ("driver", "worker"):
         raise ValueError(f"role must be driver or worker, got {role!r}")
@@ -102,7 +102,9 @@ def budget_bytes() -> tuple[float, str]:
     return BUDGET_FRACTION * avail, f"{BUDGET_FRACTION:.0%} of {source} {avail / GB:.3g} GB"
 
 
-def estimate(n_x: int, n_u: int, horizon: int, solver: Any, role: str = "driver", threads: int | None = None) -> Estimate:
+def estimate(
+    n_x: int, n_u: int, horizon: int, solver: Any, role: str = "driver", threads: int | None = None
+) -> Estimate:
     """Peak bytes of a solve with these sizes and solver settings (see the module docstring)."""
     # imported here: rollouts imports pyarrow, and this module is imported early by config
     from .rollouts import MAX_BATCH_ENTRIES

@@ -195,7 +195,9 @@ class FeedbackPolicy:
 
     # ---- rollouts ------------------------------------------------------------
 
-    def rollout(self, problem: Any, noise_sigma: float, episodes: int | Sequence[int], seed: int = 0, loop: str = "closed") -> Rollouts:
+    def rollout(
+        self, problem: Any, noise_sigma: float, episodes: int | Sequence[int], seed: int = 0, loop: str = "closed"
+    ) -> Rollouts:
         """Episodes against the full-order simulator: ``loop = "closed"`` (feedback) or ``"open"`` (u_bar).
 
         ``episodes`` is a count (episodes 0..E-1) or the episode indices.  The
@@ -207,7 +209,11 @@ class FeedbackPolicy:
         self.check_problem(problem)
         if loop not in ("closed", "open"):
             raise ConfigError(f"loop must be closed or open, got {loop!r}")
-        indices = np.arange(episodes) if isinstance(episodes, (int, np.integer)) else np.asarray(list(episodes), dtype=np.int64)
+        indices = (
+            np.arange(episodes)
+            if isinstance(episodes, (int, np.integer))
+            else np.asarray(list(episodes), dtype=np.int64)
+        )
         if not (np.isfinite(noise_sigma) and noise_sigma >= 0):
             raise ConfigError(f"noise must be a finite number >= 0, got {noise_sigma!r}")
         e, horizon, n_x = len(indices), self.horizon, self.n_x
@@ -219,14 +225,17 @@ class FeedbackPolicy:
             noise *= noise_sigma
         offsets = np.zeros((e, horizon, self.n_u))
         feedback = self.feedback if loop == "closed" else None
-        costs, controls, states = closed_loop(problem, self.nominal, feedback, offsets, noise, what=f"a {loop}-loop evaluation episode")
+        costs, controls, states = closed_loop(
+            problem, self.nominal, feedback, offsets, noise, what=f"a {loop}-loop evaluation episode"
+        )
         return Rollouts(indices, states, controls, costs)
 
     def check_problem(self, problem: Any) -> None:
         dims = (problem.horizon, problem.n_x, problem.n_u)
         if dims != (self.horizon, self.n_x, self.n_u):
             raise ConfigError(
-                f"policy{' of ' + self.problem if self.problem else ''} has (T, n_x, n_u) = {(self.horizon, self.n_x, self.n_u)}, "
+                f"policy{' of ' + self.problem if self.problem else ''} has (T, n_x, n_u) = "
+                f"{(self.horizon, self.n_x, self.n_u)}, "
                 f"the problem {problem.name} {dims}"
             )
 

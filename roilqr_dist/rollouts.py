@@ -98,7 +98,9 @@ def stream(seed: int, *key: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=key)))
 
 
-def draw_perturbations(spec: PerturbSpec, t: int, p: int, n_u: int, pairs: range | None = None) -> tuple[np.ndarray, np.ndarray]:
+def draw_perturbations(
+    spec: PerturbSpec, t: int, p: int, n_u: int, pairs: range | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(d_alpha [n, p], d_u [n, n_u]) of step t; ``pairs`` takes a slice of the step's draws.
 
     The whole step's block is drawn and sliced, so pair j gets the same numbers
@@ -149,7 +151,9 @@ def _blocks(time_steps: Sequence[int | Block], n_pairs: int) -> list[Block]:
     return [(int(s), 0, n_pairs) if np.ndim(s) == 0 else (int(s[0]), int(s[1]), int(s[2])) for s in time_steps]
 
 
-def perturbation_rollouts(problem: Problem, nominal: Nominal, spec: PerturbSpec, time_steps: Sequence[int | Block]) -> pa.RecordBatch:
+def perturbation_rollouts(
+    problem: Problem, nominal: Nominal, spec: PerturbSpec, time_steps: Sequence[int | Block]
+) -> pa.RecordBatch:
     """One-step antithetic rollouts, returned as reduced snapshots.
 
     ``time_steps`` lists time steps t (all pairs of t) or blocks (t, first, end) (pairs
@@ -268,7 +272,10 @@ def closed_loop(
             controls[:, t] = u
             x = _step(problem, x, u, f"{what} at t = {t}")
             if x.shape != (e, problem.n_x):
-                raise SimulationError(f"{problem.name}: step returned shape {x.shape} during {what} at t = {t}, expected {(e, problem.n_x)}")
+                raise SimulationError(
+                    f"{problem.name}: step returned shape {x.shape} during {what} at t = {t}, expected "
+                    f"{(e, problem.n_x)}"
+                )
             if noise is not None:
                 x = x + noise[:, t]
             alive &= np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(u), axis=1)
@@ -279,7 +286,9 @@ def closed_loop(
     return costs, controls, states
 
 
-def closed_loop_candidates(problem: Problem, nominal: Nominal, gains: Gains, step_sizes: np.ndarray, return_states: bool = False):
+def closed_loop_candidates(
+    problem: Problem, nominal: Nominal, gains: Gains, step_sizes: np.ndarray, return_states: bool = False
+):
     """The line search: :func:`closed_loop` with offsets eps k_t, one row per step size eps.
 
     Returns costs [E] (+inf where the simulation blew up) and the controls

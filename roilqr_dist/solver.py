@@ -35,9 +35,12 @@ MAX_ATTEMPTS = 6
 STOP_MESSAGES = {
     "converged": "the relative cost decrease fell below tol",
     "max_iter": "max_iter iterations were reached before the cost stalled",
-    "no admissible step": "no step size of the line search decreased the cost enough (Armijo), even with more regularisation",
-    "regularisation exhausted": "Q_uu + mu I stayed indefinite up to the largest regularisation tried (mu_max, or MAX_ATTEMPTS raises)",
-    "stalled": "the cost stopped decreasing but the reduced model's predicted decrease did not come true: no trustworthy model, the answer may be above the optimum",
+    "no admissible step": "no step size of the line search decreased the cost enough (Armijo), even with more "
+    "regularisation",
+    "regularisation exhausted": "Q_uu + mu I stayed indefinite up to the largest regularisation tried (mu_max, or "
+    "MAX_ATTEMPTS raises)",
+    "stalled": "the cost stopped decreasing but the reduced model's predicted decrease did not come true: no "
+    "trustworthy model, the answer may be above the optimum",
 }
 # One-step simulations are counted per phase of the loop.
 SIMULATION_PHASES = ("forward", "rollouts", "line_search")
@@ -170,7 +173,9 @@ def _raw_initial(problem: Problem, cfg: SolverConfig) -> np.ndarray:
     return np.array(controls, dtype=float)
 
 
-def _basis(problem: Problem, cfg: SolverConfig, states: np.ndarray, adapted: adaptive.BasisState) -> tuple[np.ndarray | None, int, float]:
+def _basis(
+    problem: Problem, cfg: SolverConfig, states: np.ndarray, adapted: adaptive.BasisState
+) -> tuple[np.ndarray | None, int, float]:
     if cfg.basis == "identity" or adapted.level == adaptive.FULL_ORDER:
         return None, problem.n_x, 1.0
     snapshots = adapted.snapshots(states, problem.goal if cfg.snapshots_include_goal else None)
@@ -247,14 +252,25 @@ def regularised_step(cfg, backend, a, b, derivatives, cost, mu, step_sizes, work
         ok = _admissible(cfg, cost, costs, step_sizes, bp)
         if ok.any():
             pick = _pick(cfg, costs, step_sizes, ok)
-            return Attempt(True, max(mu / cfg.mu_factor, cfg.mu_min), "", bp, mu, float(step_sizes[pick]), cand_controls[pick], costs)
+            return Attempt(
+                True,
+                max(mu / cfg.mu_factor, cfg.mu_min),
+                "",
+                bp,
+                mu,
+                float(step_sizes[pick]),
+                cand_controls[pick],
+                costs,
+            )
         if mu >= cfg.mu_max:
             break
         mu = _raise_mu(cfg, mu)
     return Attempt(False, mu, "no admissible step" if searched else "regularisation exhausted")
 
 
-def _forward(problem: Problem, backend: RolloutBackend, controls: np.ndarray, work: LoopState, simulated: bool) -> tuple[np.ndarray, float]:
+def _forward(
+    problem: Problem, backend: RolloutBackend, controls: np.ndarray, work: LoopState, simulated: bool
+) -> tuple[np.ndarray, float]:
     """States and cost of the nominal under ``controls``; ``simulated``: whether this costs simulations."""
     states = backend.forward(controls)
     work.rollout_calls += 1
@@ -263,7 +279,9 @@ def _forward(problem: Problem, backend: RolloutBackend, controls: np.ndarray, wo
     return states, float(trajectory_cost(problem.cost, problem.goal, states, controls))
 
 
-def _finish_iteration(state: LoopState, record: IterationRecord, on_iteration, elapsed_before: float, started: float) -> None:
+def _finish_iteration(
+    state: LoopState, record: IterationRecord, on_iteration, elapsed_before: float, started: float
+) -> None:
     state.records.append(record)
     state.seconds = elapsed_before + time.perf_counter() - started
     if on_iteration:
@@ -308,7 +326,10 @@ def solve(
         level = adaptive.LEVEL_NAMES[adaptive.FULL_ORDER if modes is None else adapted.level]
         n_pairs = (cfg.pairs or p + problem.n_u) + cfg.holdout
         if n_pairs - cfg.holdout < p + problem.n_u:
-            raise ConfigError(f"pairs = {cfg.pairs} is below p + n_u = {p + problem.n_u} at iteration {m}; use pairs = 0 (auto) or more")
+            raise ConfigError(
+                f"pairs = {cfg.pairs} is below p + n_u = {p + problem.n_u} at iteration {m}; use pairs = 0 (auto) or "
+                "more"
+            )
         nominal = Nominal(states, controls, modes, box)
         backend.set_nominal(nominal)
         lap("pod")
@@ -329,8 +350,20 @@ def solve(
             if adapting:
                 state.basis_state, changed = adaptive.adapt(adapted, states, False, False, cfg.memory)
             record = IterationRecord(
-                m, cost, 0.0, p, captured, n_pairs, 0.0, mu, backend.workers_alive(), sec, trusted=False, **diagnostics,
-                clamped=limits.at_limit(controls), pool=backend.phase_stats(),
+                m,
+                cost,
+                0.0,
+                p,
+                captured,
+                n_pairs,
+                0.0,
+                mu,
+                backend.workers_alive(),
+                sec,
+                trusted=False,
+                **diagnostics,
+                clamped=limits.at_limit(controls),
+                pool=backend.phase_stats(),
             )
             _finish_iteration(state, record, on_iteration, elapsed_before, started)
             if changed:
@@ -352,9 +385,22 @@ def solve(
         if adapting:
             state.basis_state, changed = adaptive.adapt(adapted, linearised_at, True, trusted, cfg.memory)
         record = IterationRecord(
-            m, cost, 1.0 - ratio, p, captured, n_pairs, attempt.step_size, attempt.mu_used, backend.workers_alive(), sec,
-            trust_ratio=trust, predicted_decrease=predicted, trusted=trusted, **diagnostics,
-            clamped=limits.at_limit(controls), pool=backend.phase_stats(),
+            m,
+            cost,
+            1.0 - ratio,
+            p,
+            captured,
+            n_pairs,
+            attempt.step_size,
+            attempt.mu_used,
+            backend.workers_alive(),
+            sec,
+            trust_ratio=trust,
+            predicted_decrease=predicted,
+            trusted=trusted,
+            **diagnostics,
+            clamped=limits.at_limit(controls),
+            pool=backend.phase_stats(),
         )
         _finish_iteration(state, record, on_iteration, elapsed_before, started)
         if ratio >= 1.0 - cfg.tol:

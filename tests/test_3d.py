@@ -1,4 +1,5 @@
-"""3-D Allen-Cahn and Cahn-Hilliard: geometry, an independent reference, the stability limits, conservation, a smoke run."""
+"""3-D Allen-Cahn and Cahn-Hilliard: geometry, an independent reference, the stability limits, conservation, a smoke
+run."""
 
 from __future__ import annotations
 
@@ -58,7 +59,13 @@ def test_3d_r_default_weighs_cells_as_2d():
     assert CahnHilliardConfig(dim=3, N=8).r == pytest.approx(3.0 * 512 / 400)
 
 
-@pytest.mark.parametrize("make", [lambda: AllenCahnConfig(dim=3, N=9, K=4, goal="checkerboard").build(), lambda: CahnHilliardConfig(dim=3, N=7, K=4).build()])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: AllenCahnConfig(dim=3, N=9, K=4, goal="checkerboard").build(),
+        lambda: CahnHilliardConfig(dim=3, N=7, K=4).build(),
+    ],
+)
 def test_3d_step_matches_independent_reference(make):
     prob = make()
     rng = np.random.default_rng(5)
@@ -112,7 +119,9 @@ def test_highest_mode_decays_below_and_grows_above_the_limit(model):
     ch = model == "cahn_hilliard"
     for factor, grows in ((0.99, False), (1.01, True)):
         dt = factor * limit
-        out = kernels.phase_field(mode.copy(), np.zeros((1, 4)), prob._mask, ch, substeps, gamma, -(m * dt) if ch else m * dt)
+        out = kernels.phase_field(
+            mode.copy(), np.zeros((1, 4)), prob._mask, ch, substeps, gamma, -(m * dt) if ch else m * dt
+        )
         ratio = out[0] / mode[0]
         per_step = 1 - dt * m * gamma * 144 if ch else 1 - dt * m * gamma * 12
         np.testing.assert_allclose(ratio, per_step**substeps, rtol=1e-6)  # linear: the mode keeps its shape

@@ -83,7 +83,11 @@ def test_load_round_trips_a_results_directory(tmp_path):
     assert back.config == ran.config
     assert back.records == ran.records
     assert back.final_cost == ran.final_cost and back.initial_cost == ran.initial_cost
-    assert back.stop_reason == ran.stop_reason and back.simulations == ran.simulations and back.rollout_calls == ran.rollout_calls
+    assert (
+        back.stop_reason == ran.stop_reason
+        and back.simulations == ran.simulations
+        and back.rollout_calls == ran.rollout_calls
+    )
     np.testing.assert_array_equal(back.states, ran.states)
     np.testing.assert_array_equal(back.controls, ran.controls)
     np.testing.assert_array_equal(back.policy.feedback, ran.policy.feedback)
@@ -138,7 +142,12 @@ class _NoStep(SerialBackend):
 def _quadratic_model(m: int = 2, p: int = 3, horizon: int = 4, curvature: float = 1.0):
     rng = np.random.default_rng(0)
     a, b = rng.standard_normal((horizon, p, p)) * 0.1, rng.standard_normal((horizon, p, m))
-    derivatives = (rng.standard_normal((horizon + 1, p)), np.ones(horizon + 1), rng.standard_normal((horizon, m)), curvature * np.eye(m))
+    derivatives = (
+        rng.standard_normal((horizon + 1, p)),
+        np.ones(horizon + 1),
+        rng.standard_normal((horizon, m)),
+        curvature * np.eye(m),
+    )
     return a, b, derivatives
 
 
@@ -148,7 +157,9 @@ def test_regularisation_stops_once_mu_is_pinned():
     backend = _NoStep(problem)
     a, b, derivatives = _quadratic_model()
     work = LoopState(0, np.zeros((problem.horizon, problem.n_u)), 1e10, 1.0)
-    attempt = regularised_step(run_config.solver, backend, a, b, derivatives, 1.0, 1e10, np.array([1.0, 0.5]), work, lambda _: None)
+    attempt = regularised_step(
+        run_config.solver, backend, a, b, derivatives, 1.0, 1e10, np.array([1.0, 0.5]), work, lambda _: None
+    )
     assert not attempt.accepted and attempt.reason == "no admissible step"
     assert backend.searches == 1  # a second search at the same mu would repeat the first exactly
 
@@ -159,7 +170,9 @@ def test_every_cholesky_failing_is_regularisation_exhausted():
     backend = _NoStep(problem)
     a, b, derivatives = _quadratic_model(curvature=-1e6)  # Q_uu far from positive definite for every mu <= mu_max
     work = LoopState(0, np.zeros((problem.horizon, problem.n_u)), 1e-6, 1.0)
-    attempt = regularised_step(run_config.solver, backend, a, b, derivatives, 1.0, 1e-6, np.array([1.0]), work, lambda _: None)
+    attempt = regularised_step(
+        run_config.solver, backend, a, b, derivatives, 1.0, 1e-6, np.array([1.0]), work, lambda _: None
+    )
     assert not attempt.accepted and attempt.reason == "regularisation exhausted" and backend.searches == 0
     assert attempt.mu <= 1.0 and MAX_ATTEMPTS >= 2
 
@@ -188,12 +201,14 @@ TWICE = textwrap.dedent(
         return found
 
     small = {"n_nodes": 20, "T": 8, "max_iter": 4}
-    costs = [api.run("burgers", set=small, backend="ray", num_cpus=2, workers=2, progress=False).final_cost for _ in range(2)]
+    ray_run = lambda: api.run("burgers", set=small, backend="ray", num_cpus=2, workers=2, progress=False)
+    costs = [ray_run().final_cost for _ in range(2)]
     serial = api.run("burgers", set=small, backend="serial", progress=False).final_cost
     deadline = time.monotonic() + 20
     while descendants(os.getpid()) and time.monotonic() < deadline:
         time.sleep(0.5)
-    print(json.dumps({"costs": [c.hex() for c in costs], "serial": serial.hex(), "left": len(descendants(os.getpid()))}))
+    left = len(descendants(os.getpid()))
+    print(json.dumps({"costs": [c.hex() for c in costs], "serial": serial.hex(), "left": left}))
     """
 )
 

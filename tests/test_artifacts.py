@@ -41,7 +41,18 @@ def test_iterations_parquet_matches_records(burgers_run):
     assert meta["format"] == "roilqr-iterations/1"
     assert meta["problem"] == "burgers"
     assert json.loads(meta["initial_cost"]) == result.initial_cost
-    fields = ["iteration", "cost", "relative_decrease", "modes", "energy_captured", "pairs", "step", "mu", "workers", "clamped"]
+    fields = [
+        "iteration",
+        "cost",
+        "relative_decrease",
+        "modes",
+        "energy_captured",
+        "pairs",
+        "step",
+        "mu",
+        "workers",
+        "clamped",
+    ]
     fields += ["trust_ratio", "predicted_decrease", "holdout_residual", "trusted", "basis_level", "memory"]
     expected = fields + [f"seconds_{p}" for p in PHASES]
     assert table.column_names == expected
@@ -49,7 +60,9 @@ def test_iterations_parquet_matches_records(burgers_run):
     assert table.schema.field("cost").type == pa.float64()
     assert table.num_rows == len(result.records) == 3
     for name in fields:  # NaN != NaN: compare as float.hex / repr
-        assert [repr(v) for v in table.column(name).to_pylist()] == [repr(getattr(r, name)) for r in result.records], name
+        assert [repr(v) for v in table.column(name).to_pylist()] == [repr(getattr(r, name)) for r in result.records], (
+            name
+        )
     for phase in PHASES:
         assert table.column(f"seconds_{phase}").to_pylist() == [r.seconds[phase] for r in result.records]
 
@@ -123,9 +136,32 @@ def test_plots_and_replot_from_files_alone(burgers_run, capsys):
 
 def test_cli_run_2d_problem_writes_everything(tmp_path):
     out = tmp_path / "ac"
-    code = main(["run", "allen_cahn", "--set", "N=16", "--set", "max_iter=3", "--backend", "serial", "--quiet", "--output", str(out)])
+    code = main(
+        [
+            "run",
+            "allen_cahn",
+            "--set",
+            "N=16",
+            "--set",
+            "max_iter=3",
+            "--backend",
+            "serial",
+            "--quiet",
+            "--output",
+            str(out),
+        ]
+    )
     assert code == 0
-    for name in ("summary.json", "iterations.parquet", "trajectory.parquet", "policy.npz", "convergence.png", "state.png", "modes.png", "controls.png"):
+    for name in (
+        "summary.json",
+        "iterations.parquet",
+        "trajectory.parquet",
+        "policy.npz",
+        "convergence.png",
+        "state.png",
+        "modes.png",
+        "controls.png",
+    ):
         assert (out / name).exists(), name
     meta = pq.read_schema(out / "trajectory.parquet").metadata
     assert json.loads(meta[b"grid_shape"]) == [16, 16]
@@ -150,7 +186,8 @@ def test_identity_basis_stores_a_flag_not_an_eye_matrix(tmp_path, caplog):
 
 
 def test_gains_are_paired_with_their_own_basis(tmp_path):
-    """A run ending on 'no admissible step' built one more basis after its last accepted gains: the policy must use the gains' basis."""
+    """A run ending on 'no admissible step' built one more basis after its last accepted gains: the policy must use the
+    gains' basis."""
     run_config, problem, result = _solve("burgers", max_iter=60, n_nodes=20, tol=0.0)
     assert result.stop_reason == "no admissible step"
     assert result.gain_modes is not None and result.gains.feedback.shape[2] == result.gain_modes.shape[1]

@@ -28,7 +28,12 @@ from reference_kernels import REFERENCE  # noqa: E402 - from benchmarks/, on the
 def run_script(name: str, out: Path, *extra: str, env: dict | None = None, timeout: float = 120) -> dict:
     proc = subprocess.run(
         [sys.executable, str(BENCH / name), "--smoke", "--out", str(out), *extra],
-        check=False, capture_output=True, text=True, timeout=timeout, cwd=ROOT, env={**os.environ, **(env or {})},
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+        env={**os.environ, **(env or {})},
     )
     assert proc.returncode == 0, f"{name} exited {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
     stem = name.removesuffix(".py")
@@ -43,7 +48,11 @@ def test_simulator_smoke(tmp_path):
     assert {r["name"] for r in data["results"]} == {"burgers", "allen_cahn", "cahn_hilliard"}
     for r in data["results"]:
         assert r["check"]["bit_identical_to_numpy"] and r["check"]["batch_invariant"]
-        assert r["compiled"]["cell_updates_per_s"] > 0 and r["compiled"]["ratio_to_limit"] > 0 and r["speedup_vs_numpy"] > 0
+        assert (
+            r["compiled"]["cell_updates_per_s"] > 0
+            and r["compiled"]["ratio_to_limit"] > 0
+            and r["speedup_vs_numpy"] > 0
+        )
         assert r["numpy"]["cell_updates_per_s"] > 0
 
 
@@ -98,7 +107,10 @@ def test_large_problem_smoke(tmp_path):
 
 @pytest.mark.ray
 def test_scaling_smoke(tmp_path):
-    env = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "disabled"}  # a throwaway embedded cluster, as in conftest.py
+    env = {
+        "RAY_USAGE_STATS_ENABLED": "0",
+        "RAY_AUTH_MODE": "disabled",
+    }  # a throwaway embedded cluster, as in conftest.py
     data = run_script("scaling.py", tmp_path, "--max-workers", "2", env=env, timeout=240)
     assert [case["case"] for case in data["results"]] == ["allen_cahn-256", "allen_cahn-512", "burgers"]
     assert data["all_bit_identical"]

@@ -26,7 +26,8 @@ def reference(h, g, lower, upper):
 
 
 def planted(rng, n):
-    """A convex QP whose minimiser has a chosen mix of free, lower- and upper-clamped controls (strict complementarity)."""
+    """A convex QP whose minimiser has a chosen mix of free, lower- and upper-clamped controls (strict
+    complementarity)."""
     h = spd(rng, n)
     lower = -rng.uniform(0.5, 2.0, n)
     upper = rng.uniform(0.5, 2.0, n)

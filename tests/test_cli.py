@@ -20,7 +20,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def run_cli(*argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
-    return subprocess.run([sys.executable, "-m", "driver", *argv], capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "driver", *argv], capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT
+    )
 
 
 @pytest.mark.parametrize(
@@ -54,7 +56,21 @@ def test_bad_input_is_one_line_and_exit_2(argv, needle, capsys):
 
 def test_run_writes_summary(tmp_path):
     out = tmp_path / "run"
-    code = main(["run", "allen_cahn", "--set", "N=16", "--set", "max_iter=4", "--backend", "serial", "--quiet", "--output", str(out)])
+    code = main(
+        [
+            "run",
+            "allen_cahn",
+            "--set",
+            "N=16",
+            "--set",
+            "max_iter=4",
+            "--backend",
+            "serial",
+            "--quiet",
+            "--output",
+            str(out),
+        ]
+    )
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["problem"] == "allen_cahn"
@@ -73,7 +89,14 @@ def test_run_writes_summary(tmp_path):
     assert summary["final_cost"] == summary["records"][-1]["cost"]
     costs = [r["cost"] for r in summary["records"]]
     assert all(b <= a for a, b in zip(costs, costs[1:]))
-    assert set(summary["seconds_by_phase"]) >= {"forward", "rollouts", "identification", "backward", "line_search", "overhead"}
+    assert set(summary["seconds_by_phase"]) >= {
+        "forward",
+        "rollouts",
+        "identification",
+        "backward",
+        "line_search",
+        "overhead",
+    }
     assert summary["seconds"] > 0
 
 
@@ -81,7 +104,23 @@ def test_toml_config_and_set_precedence(tmp_path):
     cfg = tmp_path / "run.toml"
     cfg.write_text("[problem]\nN = 12\ngoal = 'checkerboard'\n[solver]\nmax_iter = 2\nseed = 7\n")
     out = tmp_path / "run"
-    code = main(["run", "allen_cahn", "--config", str(cfg), "--set", "max_iter=3", "--seed", "9", "--backend", "serial", "--quiet", "--output", str(out)])
+    code = main(
+        [
+            "run",
+            "allen_cahn",
+            "--config",
+            str(cfg),
+            "--set",
+            "max_iter=3",
+            "--seed",
+            "9",
+            "--backend",
+            "serial",
+            "--quiet",
+            "--output",
+            str(out),
+        ]
+    )
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["config"]["problem_config"]["goal"] == "checkerboard"
@@ -98,7 +137,9 @@ def test_resume_after_killing_the_driver(tmp_path):
     assert full.returncode == 0, full.stderr
     killed_dir = tmp_path / "killed"
     env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
-    proc = subprocess.Popen([sys.executable, "-m", "driver", "run", *args, "--output", str(killed_dir)], env=env, cwd=ROOT)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "driver", "run", *args, "--output", str(killed_dir)], env=env, cwd=ROOT
+    )
     ckpt = killed_dir / "checkpoint.json"
     deadline = time.time() + 90
     try:
@@ -121,7 +162,10 @@ def test_resume_after_killing_the_driver(tmp_path):
     assert b["run"]["resumed"] is True
     assert [r["cost"] for r in a["records"]] == [r["cost"] for r in b["records"]]
     assert a["final_cost"] == b["final_cost"] and a["initial_cost"] == b["initial_cost"]
-    np.testing.assert_array_equal(np.array(json.loads((tmp_path / "full" / "checkpoint.json").read_text())["controls"]), np.array(json.loads(ckpt.read_text())["controls"]))
+    np.testing.assert_array_equal(
+        np.array(json.loads((tmp_path / "full" / "checkpoint.json").read_text())["controls"]),
+        np.array(json.loads(ckpt.read_text())["controls"]),
+    )
 
 
 def _free_port() -> int:
@@ -136,12 +180,16 @@ def _free_port() -> int:
 def test_default_backend_is_an_embedded_ray_cluster(tmp_path):
     """`roilqr run burgers` with no backend options: starts a local Ray cluster, solves on the pool, shuts it down."""
     out = tmp_path / "ray-run"
-    done = run_cli("run", "burgers", "--set", "max_iter=3", "--num-cpus", "2", "--quiet", "--output", str(out), timeout=180)
+    done = run_cli(
+        "run", "burgers", "--set", "max_iter=3", "--num-cpus", "2", "--quiet", "--output", str(out), timeout=180
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["run"]["backend"] == "ray" and summary["run"]["address"] == "embedded"
     assert summary["run"]["workers"] == 2
-    serial = run_cli("run", "burgers", "--set", "max_iter=3", "--backend", "serial", "--quiet", "--output", str(tmp_path / "serial"))
+    serial = run_cli(
+        "run", "burgers", "--set", "max_iter=3", "--backend", "serial", "--quiet", "--output", str(tmp_path / "serial")
+    )
     assert serial.returncode == 0, serial.stderr
     reference = json.loads((tmp_path / "serial" / "summary.json").read_text())
     assert [r["cost"] for r in summary["records"]] == [r["cost"] for r in reference["records"]]
@@ -149,7 +197,9 @@ def test_default_backend_is_an_embedded_ray_cluster(tmp_path):
 
 def test_unreachable_cluster_is_one_line_and_leaves_no_directory(tmp_path):
     out = tmp_path / "never"
-    done = run_cli("run", "burgers", "--address", f"127.0.0.1:{_free_port()}", "--quiet", "--output", str(out), timeout=60)
+    done = run_cli(
+        "run", "burgers", "--address", f"127.0.0.1:{_free_port()}", "--quiet", "--output", str(out), timeout=60
+    )
     assert done.returncode == 1
     err = done.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("roilqr: error: cannot reach the Ray cluster"), done.stderr

@@ -32,14 +32,22 @@ print(json.dumps({"modules": names, "ray": sorted(m for m in sys.modules if m ==
 
 
 def _probe(*extra: str) -> dict:
-    out = subprocess.run([sys.executable, "-c", PROBE, *extra], capture_output=True, text=True, timeout=120, check=True, cwd=ROOT)
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE, *extra], capture_output=True, text=True, timeout=120, check=True, cwd=ROOT
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def test_importing_every_core_module_does_not_import_ray():
     data = _probe()
     # the walk really covered the core (a silent empty walk would pass trivially)
-    for name in ("roilqr_dist.solver", "roilqr_dist.backend", "roilqr_dist.rollouts", "roilqr_dist.lbfgs", "roilqr_dist.problems.phase_field"):
+    for name in (
+        "roilqr_dist.solver",
+        "roilqr_dist.backend",
+        "roilqr_dist.rollouts",
+        "roilqr_dist.lbfgs",
+        "roilqr_dist.problems.phase_field",
+    ):
         assert name in data["modules"]
     assert data["ray"] == []
 

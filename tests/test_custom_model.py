@@ -177,7 +177,10 @@ def test_heat_plate_config_is_validated(monkeypatch):
     [
         ("WrongShape", ["roilqr_user_models:WrongShape", "step returned shape (1, 5)", "forward pass at t = 0"]),
         ("MakesNaN", ["roilqr_user_models:MakesNaN", "non-finite", "forward pass at t = 2"]),
-        ("Raises", ["roilqr_user_models:Raises", "RuntimeError: solver diverged inside the model", "forward pass at t = 2"]),
+        (
+            "Raises",
+            ["roilqr_user_models:Raises", "RuntimeError: solver diverged inside the model", "forward pass at t = 2"],
+        ),
     ],
 )
 def test_broken_model_fails_with_one_line_naming_model_and_step(cls, needles, on_path, tmp_path, capsys):
@@ -214,7 +217,10 @@ def test_set_keys_are_the_config_fields(on_path, capsys):
 
 def test_duck_typed_model_runs_and_is_named_by_its_path(on_path, tmp_path):
     out = tmp_path / "plain"
-    assert main(["run", f"{on_path}:Plain", "--set", "gain=0.8", "--backend", "serial", "--quiet", "--output", str(out)]) == 0
+    assert (
+        main(["run", f"{on_path}:Plain", "--set", "gain=0.8", "--backend", "serial", "--quiet", "--output", str(out)])
+        == 0
+    )
     summary = json.loads((out / "summary.json").read_text())
     assert summary["final_cost"] < summary["initial_cost"]
     assert resolve(f"{on_path}:Plain").build_problem().name == f"{on_path}:Plain"

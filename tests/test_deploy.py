@@ -168,7 +168,9 @@ def test_token_auth_on_every_ray_container_from_the_secret():
         assert token is not None, f"{where}: no RAY_AUTH_TOKEN"
         assert "value" not in token, f"{where}: RAY_AUTH_TOKEN is inline, not from a Secret"
         ref = token["valueFrom"]["secretKeyRef"]
-        assert (ref["name"], ref["key"]) == (name, key), f"{where}: RAY_AUTH_TOKEN from {ref}, not the Secret {name}/{key}"
+        assert (ref["name"], ref["key"]) == (name, key), (
+            f"{where}: RAY_AUTH_TOKEN from {ref}, not the Secret {name}/{key}"
+        )
     # And nowhere is authentication switched off.
     for doc in _all_docs():
         for path, _key, v in _walk(doc):

@@ -41,7 +41,9 @@ def test_serial_evaluate_is_reproducible_and_seeded(burgers_dir, capsys):
     assert not np.array_equal(first.column("cost_open_loop").to_numpy(), other.column("cost_open_loop").to_numpy())
     assert first.column_names == ["episode", "cost_closed_loop", "cost_open_loop"]
     meta = {k.decode(): v.decode() for k, v in first.schema.metadata.items()}
-    assert meta["format"] == "roilqr-evaluation/1" and json.loads(meta["noise"]) == 0.05 and json.loads(meta["seed"]) == 3
+    assert (
+        meta["format"] == "roilqr-evaluation/1" and json.loads(meta["noise"]) == 0.05 and json.loads(meta["seed"]) == 3
+    )
     assert (burgers_dir / "evaluation.png").exists()
     out = capsys.readouterr().out
     assert "closed loop (feedback)" in out and "median ratio closed/open" in out and "\u00b1" in out

@@ -64,7 +64,9 @@ def test_row_alone_is_bit_identical_to_row_in_batch(name, overrides):
     assert np.array_equal(problem.step(states[perm], controls[perm]), batch[perm])
 
 
-@pytest.mark.parametrize("name, overrides", [("burgers", {}), ("allen_cahn", {"N": 50}), ("cahn_hilliard", {"dim": 3, "N": 8, "K": 40})])
+@pytest.mark.parametrize(
+    "name, overrides", [("burgers", {}), ("allen_cahn", {"N": 50}), ("cahn_hilliard", {"dim": 3, "N": 8, "K": 40})]
+)
 def test_bits_do_not_depend_on_thread_count(name, overrides):
     problem = build(name, overrides)
     rows = 512
@@ -119,7 +121,13 @@ def test_thread_count_follows_omp_num_threads_unless_numba_num_threads_is_set():
 
     def threads(**env):
         base = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "NUMBA_NUM_THREADS")}
-        out = subprocess.run([sys.executable, "-c", code], env=dict(base, PYTHONPATH=str(root), **env), capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", code],
+            env=dict(base, PYTHONPATH=str(root), **env),
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         return int(out.stdout.strip())
 
     assert threads(OMP_NUM_THREADS="1") == 1
@@ -129,5 +137,11 @@ def test_thread_count_follows_omp_num_threads_unless_numba_num_threads_is_set():
 def test_prewarm_steps_every_problem_and_restores_the_threshold():
     before = kernels.PARALLEL_MIN_WORK
     done = kernels.prewarm()
-    assert done == ["burgers dim=1", "allen_cahn dim=2", "cahn_hilliard dim=2", "allen_cahn dim=3", "cahn_hilliard dim=3"]
+    assert done == [
+        "burgers dim=1",
+        "allen_cahn dim=2",
+        "cahn_hilliard dim=2",
+        "allen_cahn dim=3",
+        "cahn_hilliard dim=3",
+    ]
     assert kernels.PARALLEL_MIN_WORK == before

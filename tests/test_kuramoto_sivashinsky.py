@@ -83,7 +83,15 @@ def test_protocol_and_defaults():
     assert np.all(prob.goal == 0)
 
 
-@pytest.mark.parametrize("key, value, words", [("n", 63, "n must be an even"), ("dt", 0.0, "dt must be"), ("width", -1.0, "width"), ("actuators", 0, "actuators")])
+@pytest.mark.parametrize(
+    "key, value, words",
+    [
+        ("n", 63, "n must be an even"),
+        ("dt", 0.0, "dt must be"),
+        ("width", -1.0, "width"),
+        ("actuators", 0, "actuators"),
+    ],
+)
 def test_bad_config_is_one_line(key, value, words):
     with pytest.raises(ConfigError, match=words) as err:
         resolve("kuramoto_sivashinsky", {key: value})
@@ -130,7 +138,8 @@ def test_adaptive_roilqr_reaches_full_order_and_lbfgs_optimum(references, init):
 
 @pytest.mark.slow
 def test_fixed_basis_stalls_and_says_so(references):
-    """Without adaptation the POD basis of the nominal stops > 1 % above the optimum, and the run says it is not trustworthy."""
+    """Without adaptation the POD basis of the nominal stops > 1 % above the optimum, and the run says it is not
+    trustworthy."""
     lbfgs, _ = references
     res = _solve(init="random", adapt=False)
     assert res.final_cost > 1.01 * lbfgs

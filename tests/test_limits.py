@@ -52,7 +52,9 @@ def test_model_default_limits_and_field_override(monkeypatch):
     assert run.limits() == Limits((0.0,) * 4, (math.inf,) * 4)  # heaters cannot cool
     assert resolve(HEAT, {"N": 6, "u_min": -math.inf}).limits() == Limits.unbounded(4)
     assert resolve(HEAT, {"N": 6, "u_max": 2}).limits() == Limits((0.0,) * 4, (2.0,) * 4)
-    with pytest.raises(ConfigError, match=r"u_min\[0\] = 0 \(the model.s default\) must be below u_max\[0\] = -1 \(control 0\)"):
+    with pytest.raises(
+        ConfigError, match=r"u_min\[0\] = 0 \(the model.s default\) must be below u_max\[0\] = -1 \(control 0\)"
+    ):
         resolve(HEAT, {"N": 6, "u_max": -1})
 
 
@@ -148,7 +150,8 @@ def test_submit_sends_toml_limits_as_set_pairs_that_parse_back(tmp_path):
 
 
 def test_infinite_limits_are_strict_json_and_round_trip(tmp_path):
-    """summary.json / checkpoint.json carry the config: an infinite limit must not become JSON's non-standard Infinity."""
+    """summary.json / checkpoint.json carry the config: an infinite limit must not become JSON's non-standard
+    Infinity."""
     import json
 
     def strict(constant):

@@ -40,7 +40,9 @@ def bounded_optimum():
         limits = run_limits(problem, run.solver)
         ref = lbfgs_reference(problem, initial_controls(problem, run.solver), limits=limits)
         assert "CONVERGENCE" in ref.message, ref.message
-        assert limits.contains(ref.controls) and limits.at_limit(ref.controls) > 0  # the limits are active at the optimum
+        assert (
+            limits.contains(ref.controls) and limits.at_limit(ref.controls) > 0
+        )  # the limits are active at the optimum
         out[name] = ref.cost
     return out
 
@@ -56,7 +58,9 @@ def test_bounded_roilqr_reaches_the_bounded_lbfgs_optimum(bounded_optimum, name,
     costs = [res.initial_cost] + [r.cost for r in res.records]
     assert all(b <= a for a, b in itertools.pairwise(costs))
     gap = (res.final_cost - bounded_optimum[name]) / bounded_optimum[name]
-    assert -REL <= gap <= REL, f"{name}/{init}: RO-ILQR {res.final_cost!r} vs bounded L-BFGS-B {bounded_optimum[name]!r} (gap {gap:.3e})"
+    assert -REL <= gap <= REL, (
+        f"{name}/{init}: RO-ILQR {res.final_cost!r} vs bounded L-BFGS-B {bounded_optimum[name]!r} (gap {gap:.3e})"
+    )
     assert limits.contains(res.controls) and res.records[-1].clamped == limits.at_limit(res.controls) > 0
     files, _ = saved_controls(out)
     for file, u in files.items():  # every control in every saved file, exactly within the limits
@@ -87,7 +91,20 @@ def saved_controls(directory):
 @pytest.mark.slow
 def test_every_saved_and_replayed_control_is_inside_the_limits(tmp_path, capsys):
     out = tmp_path / "run"
-    args = ["run", "burgers", "--set", "u_min=[-1.5, -1.0]", "--set", "u_max=1.5", "--set", "init_std=3", "--backend", "serial", "--output", str(out)]
+    args = [
+        "run",
+        "burgers",
+        "--set",
+        "u_min=[-1.5, -1.0]",
+        "--set",
+        "u_max=1.5",
+        "--set",
+        "init_std=3",
+        "--backend",
+        "serial",
+        "--output",
+        str(out),
+    ]
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "initial guess projected into the actuator limits" in printed  # N(0, 3^2) leaves the box
@@ -101,7 +118,9 @@ def test_every_saved_and_replayed_control_is_inside_the_limits(tmp_path, capsys)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["limits"]["u_min"] == [-1.5, -1.0] and summary["limits"]["u_max"] == [1.5, 1.5]
     assert summary["limits"]["clamped"] == summary["records"][-1]["clamped"] > 0
-    assert pq.read_table(out / "iterations.parquet").column("clamped").to_pylist() == [r["clamped"] for r in summary["records"]]
+    assert pq.read_table(out / "iterations.parquet").column("clamped").to_pylist() == [
+        r["clamped"] for r in summary["records"]
+    ]
     # replay of policy.npz under process noise: closed loop and open loop stay in the box
     policy = f.read_policy(out / "policy.npz")
     problem = resolve("burgers", {}).build_problem()
@@ -118,7 +137,19 @@ def test_every_saved_and_replayed_control_is_inside_the_limits(tmp_path, capsys)
 @pytest.mark.slow
 def test_resume_with_limits_is_bit_identical(tmp_path):
     """Stop a bounded run after 3 iterations (checkpoint as the CLI writes it), resume through the CLI: same run."""
-    overrides = ["allen_cahn", "--set", "N=20", "--set", "u_min=-4", "--set", "u_max=4", "--set", "tol=0", "--set", "max_iter=7"]
+    overrides = [
+        "allen_cahn",
+        "--set",
+        "N=20",
+        "--set",
+        "u_min=-4",
+        "--set",
+        "u_max=4",
+        "--set",
+        "tol=0",
+        "--set",
+        "max_iter=7",
+    ]
     full = tmp_path / "full"
     assert main(["run", *overrides, "--backend", "serial", "--quiet", "--output", str(full)]) == 0
     run = resolve("allen_cahn", {"N": 20, "u_min": -4, "u_max": 4, "tol": 0, "max_iter": 7})
@@ -160,7 +191,9 @@ def test_ray_pool_with_limits_is_bit_identical_to_serial(workers):
         result = solve(problem, run.solver, pool)
     assert [r.cost for r in result.records] == [r.cost for r in reference.records]
     assert [r.clamped for r in result.records] == [r.clamped for r in reference.records]
-    assert np.array_equal(result.controls, reference.controls) and np.array_equal(result.gains.feedback, reference.gains.feedback)
+    assert np.array_equal(result.controls, reference.controls) and np.array_equal(
+        result.gains.feedback, reference.gains.feedback
+    )
     assert reference.records[-1].clamped > 0
     # the law of the run evaluated on Ray tasks (public API, in memory): the same costs as in this process
     ran = api.run("burgers", set=overrides, backend="serial", progress=False)
@@ -206,7 +239,13 @@ def test_unbounded_fields_give_the_unbounded_run():
 def test_python_api_with_limits(tmp_path):
     """driver.api.run(..., set={"u_max": ...}), then load and evaluate: the limits hold throughout."""
     out = tmp_path / "api"
-    res = api.run("burgers", set={"u_max": 1.5, "u_min": -1.5, "T": 8, "max_iter": 5}, backend="serial", output=out, progress=False)
+    res = api.run(
+        "burgers",
+        set={"u_max": 1.5, "u_min": -1.5, "T": 8, "max_iter": 5},
+        backend="serial",
+        output=out,
+        progress=False,
+    )
     assert res.result.limits.upper == (1.5, 1.5)
     assert np.all(np.abs(res.controls) <= 1.5) and res.records[-1].clamped == res.result.limits.at_limit(res.controls)
     loaded = api.load(out)

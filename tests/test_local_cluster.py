@@ -88,7 +88,13 @@ class Head:
 
     def script(self, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
         return subprocess.run(
-            ["bash", str(SCRIPT), *args], check=False, env=self.env, cwd=self.base, capture_output=True, text=True, timeout=timeout
+            ["bash", str(SCRIPT), *args],
+            check=False,
+            env=self.env,
+            cwd=self.base,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
         )
 
     def client_env(self) -> dict[str, str]:
@@ -98,7 +104,7 @@ class Head:
         env = _clean_env(self.home)
         for line in out.stdout.splitlines():
             if line.startswith("export "):
-                key, _, value = line[len("export "):].partition("=")
+                key, _, value = line[len("export ") :].partition("=")
                 env[key] = value
         return env
 
@@ -113,7 +119,14 @@ def running_head(prefix: str, num_cpus: int, store_mb: int, start_timeout: float
     base = Path(tempfile.mkdtemp(prefix=prefix, dir="/tmp"))  # short: Ray's unix socket paths < 107 chars
     h = Head(base)
     try:
-        started = h.script("start", "--num-cpus", str(num_cpus), "--object-store-memory", str(store_mb * 1024 * 1024), timeout=start_timeout)
+        started = h.script(
+            "start",
+            "--num-cpus",
+            str(num_cpus),
+            "--object-store-memory",
+            str(store_mb * 1024 * 1024),
+            timeout=start_timeout,
+        )
         assert started.returncode == 0, f"start failed:\n{started.stdout}\n{started.stderr}"
         h.start_output = started.stdout + started.stderr
         h.pids = h.recorded_pids()
@@ -205,7 +218,9 @@ def test_jobs_api_with_the_token_and_a_job_runs(head):
 
 
 def _roilqr(env: dict[str, str], *args: str, timeout: float = 180) -> subprocess.CompletedProcess:
-    return subprocess.run([str(BIN / "roilqr"), *args], check=False, env=env, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [str(BIN / "roilqr"), *args], check=False, env=env, capture_output=True, text=True, timeout=timeout
+    )
 
 
 def test_submit_burgers_job_end_to_end(head, tmp_path):
@@ -234,7 +249,9 @@ def test_submit_to_a_store_then_fetch(head, s3_env, tmp_path):
     """`roilqr submit burgers --output s3://...` on the head, `status` names the URI, `fetch JOB` copies it down:
     the summary.json of a local run with the same seed (wall times and the run info excluded)."""
     env = head.client_env()  # carries the AWS_* variables of s3_env; the head itself has no credentials
-    done = _roilqr(env, "submit", "burgers", "--address", head.dashboard, "--wait", "--send-credentials", "--output", s3_env.uri)
+    done = _roilqr(
+        env, "submit", "burgers", "--address", head.dashboard, "--wait", "--send-credentials", "--output", s3_env.uri
+    )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     job_id = done.stdout.splitlines()[0].strip()
     status = _roilqr(env, "status", job_id, "--address", head.dashboard, timeout=60)
@@ -243,7 +260,9 @@ def test_submit_to_a_store_then_fetch(head, s3_env, tmp_path):
     dest = tmp_path / "fetched"
     fetched = _roilqr(env, "fetch", job_id, str(dest), "--address", head.dashboard, timeout=60)
     assert fetched.returncode == 0, fetched.stderr
-    local = _roilqr(env, "run", "burgers", "--backend", "serial", "--quiet", "--output", str(tmp_path / "local"), timeout=180)
+    local = _roilqr(
+        env, "run", "burgers", "--backend", "serial", "--quiet", "--output", str(tmp_path / "local"), timeout=180
+    )
     assert local.returncode == 0, local.stderr
     volatile = ("seconds", "seconds_by_phase", "run")  # wall times, and the run info (backend, address, workers)
 
@@ -251,13 +270,17 @@ def test_submit_to_a_store_then_fetch(head, s3_env, tmp_path):
         doc = json.loads(path.read_text())
         doc = {k: v for k, v in doc.items() if k not in volatile}
         # per record: wall times, and what only a pool has (its live workers, per-phase units and utilisation)
-        doc["records"] = [{k: v for k, v in r.items() if k not in ("seconds", "workers", "pool")} for r in doc["records"]]
+        doc["records"] = [
+            {k: v for k, v in r.items() if k not in ("seconds", "workers", "pool")} for r in doc["records"]
+        ]
         return doc
 
     remote, here = stable(dest / "summary.json"), stable(tmp_path / "local" / "summary.json")
     assert remote == here
     assert json.loads((dest / "summary.json").read_text())["run"]["address"] == "auto"  # it really ran on the head
-    assert {"checkpoint.json", "iterations.parquet", "trajectory.parquet", "policy.npz"} <= {p.name for p in dest.iterdir()}
+    assert {"checkpoint.json", "iterations.parquet", "trajectory.parquet", "policy.npz"} <= {
+        p.name for p in dest.iterdir()
+    }
 
 
 def test_submit_with_a_wrong_token_is_one_clear_line(head):
@@ -267,7 +290,9 @@ def test_submit_with_a_wrong_token_is_one_clear_line(head):
     assert out.returncode == 1
     assert time.monotonic() - t0 < 30
     err = out.stderr.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("roilqr: error: authentication") and "token" in err[0].lower(), out.stderr
+    assert len(err) == 1 and err[0].startswith("roilqr: error: authentication") and "token" in err[0].lower(), (
+        out.stderr
+    )
 
 
 def test_submit_to_a_closed_port_is_one_clear_line(head):

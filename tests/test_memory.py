@@ -28,7 +28,15 @@ TOO_LARGE = [
 
 def cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     full_env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0", **(env or {}))
-    return subprocess.run([sys.executable, "-m", "driver", *args], cwd=ROOT, env=full_env, capture_output=True, text=True, timeout=120, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "driver", *args],
+        cwd=ROOT,
+        env=full_env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
 
 
 @pytest.mark.parametrize("problem, sets", TOO_LARGE, ids=[f"{p}-{'-'.join(s)}" for p, s in TOO_LARGE])
@@ -76,7 +84,11 @@ def test_budget_env_var_overrides_and_is_validated(monkeypatch):
 
 
 def test_large_demonstration_problems_fit_this_budget():
-    for problem, overrides in (("allen_cahn", {"N": 512}), ("allen_cahn", {"dim": 3, "N": 64}), ("cahn_hilliard", {"dim": 3, "N": 64})):
+    for problem, overrides in (
+        ("allen_cahn", {"N": 512}),
+        ("allen_cahn", {"dim": 3, "N": 64}),
+        ("cahn_hilliard", {"dim": 3, "N": 64}),
+    ):
         run = resolve(problem, overrides)
         est = memory.check(problem, run.problem_config, run.solver)
         assert est is not None and est.total < 4e9  # 262 144 states: about 1-2 GB
@@ -96,11 +108,14 @@ def test_worker_share_is_smaller_than_the_driver_estimate():
 
 
 def test_estimate_bounds_the_measured_peak_of_a_solve():
-    """tracemalloc sees every numpy array the loop allocates; the estimate must cover their peak, without being absurd."""
+    """tracemalloc sees every numpy array the loop allocates; the estimate must cover their peak, without being
+    absurd."""
     run = resolve("allen_cahn", {"N": 96, "max_iter": 2})
     prob = run.build_problem()
     est = memory.estimate(prob.n_x, prob.n_u, prob.horizon, run.solver, threads=1)
-    prob.step(np.repeat(prob.x0[None], 2, axis=0), np.zeros((2, 4)))  # compile (or load) the kernels outside the measurement
+    prob.step(
+        np.repeat(prob.x0[None], 2, axis=0), np.zeros((2, 4))
+    )  # compile (or load) the kernels outside the measurement
     tracemalloc.start()
     try:
         with SerialBackend(prob) as backend:

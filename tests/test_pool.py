@@ -56,7 +56,11 @@ class KillDuringPerturb:
     def __call__(self, phase, dispatched):
         if phase != "perturb" or len(self.killed) >= self.times:
             return
-        victims = [d for d in dispatched if (self.wid is None or d["wid"] == self.wid) and d["pid"] not in {k["pid"] for k in self.killed}]
+        victims = [
+            d
+            for d in dispatched
+            if (self.wid is None or d["wid"] == self.wid) and d["pid"] not in {k["pid"] for k in self.killed}
+        ]
         if victims:
             os.kill(victims[0]["pid"], signal.SIGKILL)
             self.killed.append(victims[0])

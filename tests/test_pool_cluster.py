@@ -27,13 +27,19 @@ MANY = {"N": 24, "T": 10, "max_iter": 3}
 
 @pytest.fixture(scope="module")
 def scenarios():
-    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", PYTHONPATH=os.pathsep.join(filter(None, [os.getcwd(), os.environ.get("PYTHONPATH")])))
+    env = dict(
+        os.environ,
+        RAY_USAGE_STATS_ENABLED="0",
+        PYTHONPATH=os.pathsep.join(filter(None, [os.getcwd(), os.environ.get("PYTHONPATH")])),
+    )
     env.pop("RAY_ADDRESS", None)
     with tempfile.TemporaryDirectory(prefix="rqc-", dir="/tmp") as temp_dir:  # short: unix socket paths
         env["RAY_TMPDIR"] = temp_dir
         proc = subprocess.run([sys.executable, __file__], env=env, capture_output=True, text=True, timeout=420)
     lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
-    assert proc.returncode == 0 and lines, f"cluster script failed (rc {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    assert proc.returncode == 0 and lines, (
+        f"cluster script failed (rc {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    )
     return json.loads(lines[-1])
 
 
@@ -114,7 +120,11 @@ def _main() -> None:
                         time.sleep(0.05)
 
             result = solve(problem, rc.solver, pool, on_iteration=add_node)
-            out["grow"] = {**compare(result, ref), "nodes_used": len({w["node_id"] for w in pool.workers()}), "failures": pool.failures}
+            out["grow"] = {
+                **compare(result, ref),
+                "nodes_used": len({w["node_id"] for w in pool.workers()}),
+                "failures": pool.failures,
+            }
 
         # (b) Shrink: 3 nodes, one (not the head) is killed while its worker runs a perturb chunk.
         rc, problem, ref = reference(SHRINK)
@@ -133,7 +143,9 @@ def _main() -> None:
             # The GCS notices a killed node only after its health checks fail (seconds); wait for
             # that here, so the scenario does not depend on how fast the rest of the run is.
             deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and any(n["NodeID"] == victim["node_id"] and n["Alive"] for n in ray.nodes()):
+            while time.monotonic() < deadline and any(
+                n["NodeID"] == victim["node_id"] and n["Alive"] for n in ray.nodes()
+            ):
                 time.sleep(0.2)
 
         with WorkerPool(rc.to_dict(), on_dispatch=remove_node) as pool:

@@ -50,7 +50,10 @@ def test_any_split_below_a_time_step_gives_the_same_bits(parts):
     nominal = _nominal(problem, rc)
     spec = PerturbSpec(seed=5, iteration=2, n_pairs=7, sigma=1e-4)
     whole = perturbation_rollouts(problem, nominal, spec, range(problem.horizon))
-    pieces = [perturbation_rollouts(problem, nominal, spec, pair_blocks(r, spec.n_pairs)) for r in split(problem.horizon * 7, parts)]
+    pieces = [
+        perturbation_rollouts(problem, nominal, spec, pair_blocks(r, spec.n_pairs))
+        for r in split(problem.horizon * 7, parts)
+    ]
     assert pa.Table.from_batches(pieces).combine_chunks().to_batches()[0].equals(whole)
     # The old call (whole steps) and blocks of whole steps agree too.
     assert perturbation_rollouts(problem, nominal, spec, [(t, 0, 7) for t in range(problem.horizon)]).equals(whole)
@@ -114,7 +117,14 @@ def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cl
 
     from workers.pool import WorkerPool
 
-    overrides = {"N": 48, "T": 10, "max_iter": 10, "K": 100, "tol": 0.0, "kernel": "numpy"}  # numpy kernels: units long enough to stop one mid-unit
+    overrides = {
+        "N": 48,
+        "T": 10,
+        "max_iter": 10,
+        "K": 100,
+        "tol": 0.0,
+        "kernel": "numpy",
+    }  # numpy kernels: units long enough to stop one mid-unit
     rc = resolve("allen_cahn", overrides)
     ref = _serial(overrides)
     timeout = 2.0

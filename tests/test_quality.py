@@ -54,7 +54,9 @@ def test_roilqr_default_reaches_lbfgs_optimum(optimum, name, init):
     res = run(name, init=init)
     assert_monotone(res)
     gap = relative_gap(res.final_cost, optimum[name])
-    assert -REL <= gap <= REL, f"{name}/{init}: RO-ILQR {res.final_cost!r} vs L-BFGS-B {optimum[name]!r} (gap {gap:.3e})"
+    assert -REL <= gap <= REL, (
+        f"{name}/{init}: RO-ILQR {res.final_cost!r} vs L-BFGS-B {optimum[name]!r} (gap {gap:.3e})"
+    )
     assert res.final_cost < 0.5 * res.initial_cost  # it actually optimised
     assert all(r.modes < res.states.shape[1] for r in res.records)  # and in a reduced space
 

@@ -16,7 +16,16 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import readme_tables  # noqa: E402
 
 #: Every table the README must carry generated (the scaling table is hand-written while scaling.json is reworked).
-GENERATED = {"paper_table", "peer_lbfgs", "limits", "simulator", "compile_cost", "large_problem", "default_problems", "store_overhead"}
+GENERATED = {
+    "paper_table",
+    "peer_lbfgs",
+    "limits",
+    "simulator",
+    "compile_cost",
+    "large_problem",
+    "default_problems",
+    "store_overhead",
+}
 
 
 def _readme() -> str:

@@ -19,7 +19,8 @@ from roilqr_dist.riccati import backward_pass
 
 
 def backward_pass_before_limits(a, b, l_a, l_aa, l_u, l_uu, mu):
-    """roilqr_dist.riccati.backward_pass as it was before actuator limits (commit 14fd10a), verbatim but for the inlined solve."""
+    """roilqr_dist.riccati.backward_pass as it was before actuator limits (commit 14fd10a), verbatim but for the inlined
+    solve."""
     horizon, p, m = b.shape
     v, vv = l_a[horizon].copy(), l_aa[horizon] * np.eye(p)
     k_all = np.empty((horizon, m))
@@ -49,7 +50,8 @@ def backward_pass_before_limits(a, b, l_a, l_aa, l_u, l_uu, mu):
 
 
 class BoxLQ:
-    """x_{t+1} = A_t x_t + B_t u_t, J = sum_{t<T} w_t |x_t - g|^2 + r |u_t|^2 + w_T |x_T - g|^2, lower <= u_t <= upper."""
+    """x_{t+1} = A_t x_t + B_t u_t, J = sum_{t<T} w_t |x_t - g|^2 + r |u_t|^2 + w_T |x_T - g|^2, lower <= u_t <=
+    upper."""
 
     def __init__(self, seed, p=4, m=3, horizon=8, r=0.05):
         rng = np.random.default_rng(seed)
@@ -68,7 +70,9 @@ class BoxLQ:
         applied = np.array(u, dtype=float)
         for t in range(self.T):
             if gains is not None:
-                applied[t] = np.clip(ubar[t] + gains.feedforward[t] + gains.feedback[t] @ (x[t] - xbar[t]), lower, upper)
+                applied[t] = np.clip(
+                    ubar[t] + gains.feedforward[t] + gains.feedback[t] @ (x[t] - xbar[t]), lower, upper
+                )
             x[t + 1] = self.a[t] @ x[t] + self.b[t] @ applied[t]
         return x, applied
 
@@ -77,7 +81,12 @@ class BoxLQ:
         return float(np.sum(self.weights * np.sum((x - self.g) ** 2, axis=1)) + self.r * np.sum(u * u))
 
     def derivatives(self, xbar, ubar):
-        return 2.0 * self.weights[:, None] * (xbar - self.g), 2.0 * self.weights, 2.0 * self.r * ubar, 2.0 * self.r * np.eye(self.m)
+        return (
+            2.0 * self.weights[:, None] * (xbar - self.g),
+            2.0 * self.weights,
+            2.0 * self.r * ubar,
+            2.0 * self.r * np.eye(self.m),
+        )
 
     def least_squares(self):
         """J(U) = |M U - c|^2 with the trajectory affine in the stacked controls U."""
@@ -117,7 +126,12 @@ def test_infinite_limits_run_todays_pass_bit_for_bit(seed, mu):
     l_uu = 0.1 * np.eye(m)
     k0, gain0, lin0, quad0 = backward_pass_before_limits(a, b, l_a, l_aa, l_u, l_uu, mu)
     inf = np.full((horizon, m), np.inf)
-    for kwargs in ({}, {"lower": -inf, "upper": inf}, {"lower": -inf, "upper": inf, "warm_start": rng.standard_normal((horizon, m))}, {"upper": np.inf}):
+    for kwargs in (
+        {},
+        {"lower": -inf, "upper": inf},
+        {"lower": -inf, "upper": inf, "warm_start": rng.standard_normal((horizon, m))},
+        {"upper": np.inf},
+    ):
         res = backward_pass(a, b, l_a, l_aa, l_u, l_uu, mu, **kwargs)
         assert np.array_equal(res.gains.feedforward, k0) and np.array_equal(res.gains.feedback, gain0)
         assert res.expected_linear == lin0 and res.expected_quadratic == quad0
@@ -140,7 +154,9 @@ def solve_by_constrained_ilqr(lq, lower, upper, max_iter=100):
     xbar, _ = lq.rollout(ubar)
     warm = None
     for it in range(1, max_iter + 1):
-        res = backward_pass(lq.a, lq.b, *lq.derivatives(xbar, ubar), mu=0.0, lower=lower - ubar, upper=upper - ubar, warm_start=warm)
+        res = backward_pass(
+            lq.a, lq.b, *lq.derivatives(xbar, ubar), mu=0.0, lower=lower - ubar, upper=upper - ubar, warm_start=warm
+        )
         x_new, u_new = lq.rollout(ubar, xbar, ubar, res.gains, lower, upper)
         assert lq.cost(u_new) <= lq.cost(ubar) * (1 + 1e-12)  # never worse: the step is exact on the model
         change = np.max(np.abs(u_new - ubar))

@@ -34,8 +34,20 @@ def test_three_jobs_at_once_all_succeed_equal_serial_and_none_waits_for_a_worker
     procs = []
     for i in range(3):
         out_dir = tmp_path / f"job{i}"
-        argv = [str(BIN / "roilqr"), "submit", "allen_cahn", *sets, "--address", head2.dashboard, "--wait", "--output", str(out_dir)]
-        procs.append((out_dir, subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)))
+        argv = [
+            str(BIN / "roilqr"),
+            "submit",
+            "allen_cahn",
+            *sets,
+            "--address",
+            head2.dashboard,
+            "--wait",
+            "--output",
+            str(out_dir),
+        ]
+        procs.append(
+            (out_dir, subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        )
     deadline = time.monotonic() + 420
     outs = []
     for out_dir, proc in procs:

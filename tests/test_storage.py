@@ -22,7 +22,13 @@ FAST_S = 10.0  # "within a few seconds": generous for a loaded 2-core machine, f
 
 def _raw_s3(server) -> pafs.S3FileSystem:
     host = server.endpoint.split("://", 1)[1]
-    return pafs.S3FileSystem(access_key=server.access_key, secret_key=server.secret_key, endpoint_override=host, scheme="http", region="us-east-1")
+    return pafs.S3FileSystem(
+        access_key=server.access_key,
+        secret_key=server.secret_key,
+        endpoint_override=host,
+        scheme="http",
+        region="us-east-1",
+    )
 
 
 # ---- round trips -------------------------------------------------------------
@@ -87,7 +93,9 @@ def test_copy_to_refuses_unfinished_run_unless_partial(s3_env, tmp_path):
 # ---- atomicity ---------------------------------------------------------------
 
 
-def _reader_sees_only_whole_versions(store, name: str, versions: list[bytes], writes: int, pause: float = 0.0) -> set[bytes]:
+def _reader_sees_only_whole_versions(
+    store, name: str, versions: list[bytes], writes: int, pause: float = 0.0
+) -> set[bytes]:
     """Rewrite ``name`` alternately with each version while a thread reads it; return what the reader saw."""
     store.write_bytes(name, versions[0])
     seen: set[bytes] = set()

@@ -48,7 +48,10 @@ def test_submit_sends_the_endpoint_not_the_secrets(s3_env):
 
 def test_send_credentials_is_an_explicit_opt_in(s3_env, monkeypatch):
     env = remote.runtime_env(_submit_args("--output", s3_env.uri, "--send-credentials"))["env_vars"]
-    assert env["AWS_ACCESS_KEY_ID"] == s3_env.server.access_key and env["AWS_SECRET_ACCESS_KEY"] == s3_env.server.secret_key
+    assert (
+        env["AWS_ACCESS_KEY_ID"] == s3_env.server.access_key
+        and env["AWS_SECRET_ACCESS_KEY"] == s3_env.server.secret_key
+    )
     monkeypatch.delenv("AWS_ACCESS_KEY_ID")
     monkeypatch.delenv("AWS_SECRET_ACCESS_KEY")
     with pytest.raises(ConfigError, match="--send-credentials"):
@@ -62,7 +65,11 @@ def test_job_metadata_never_holds_uri_secrets():
 
 @pytest.mark.parametrize(
     "uri, needle",
-    [("nosuch://bucket/run", "unknown storage scheme"), ("s3://KEY:SECRETVALUE@bucket/run", "credentials in the URI"), ("s3:///run", "needs a bucket")],
+    [
+        ("nosuch://bucket/run", "unknown storage scheme"),
+        ("s3://KEY:SECRETVALUE@bucket/run", "credentials in the URI"),
+        ("s3:///run", "needs a bucket"),
+    ],
 )
 def test_submit_rejects_a_bad_uri_before_contacting_anything(uri, needle, capsys):
     code = main(["submit", "burgers", "--output", uri, "--address", "http://127.0.0.1:9"])
@@ -104,7 +111,13 @@ VOLATILE_RECORD = ("seconds",)
 
 def _raw(server) -> pafs.S3FileSystem:
     """pyarrow alone, with the test server's key: the independent reader."""
-    return pafs.S3FileSystem(access_key=server.access_key, secret_key=server.secret_key, endpoint_override=server.endpoint.split("://", 1)[1], scheme="http", region="us-east-1")
+    return pafs.S3FileSystem(
+        access_key=server.access_key,
+        secret_key=server.secret_key,
+        endpoint_override=server.endpoint.split("://", 1)[1],
+        scheme="http",
+        region="us-east-1",
+    )
 
 
 def _raw_bytes(fs: pafs.S3FileSystem, key: str) -> bytes:
@@ -113,7 +126,11 @@ def _raw_bytes(fs: pafs.S3FileSystem, key: str) -> bytes:
 
 
 def _raw_names(fs: pafs.S3FileSystem, prefix: str) -> list[str]:
-    return sorted(i.base_name for i in fs.get_file_info(pafs.FileSelector(prefix, allow_not_found=True)) if i.type == pafs.FileType.File)
+    return sorted(
+        i.base_name
+        for i in fs.get_file_info(pafs.FileSelector(prefix, allow_not_found=True))
+        if i.type == pafs.FileType.File
+    )
 
 
 def _stable(doc: dict) -> dict:
@@ -125,7 +142,15 @@ def _stable(doc: dict) -> dict:
 
 def _cli(*argv: str, env: dict | None = None, timeout: float = 240) -> subprocess.CompletedProcess:
     full = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0", **(env or {}))
-    return subprocess.run([sys.executable, "-m", "driver", *argv], check=False, capture_output=True, text=True, timeout=timeout, env=full, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "driver", *argv],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=full,
+        cwd=ROOT,
+    )
 
 
 @pytest.mark.slow
@@ -136,16 +161,32 @@ def test_run_to_s3_writes_every_artifact_equal_to_a_local_run(s3_env, tmp_path):
     fs, prefix = _raw(s3_env.server), s3_env.uri.removeprefix("s3://")
     names = _raw_names(fs, prefix)
     assert names == sorted(p.name for p in local.iterdir())
-    assert {"summary.json", "checkpoint.json", "iterations.parquet", "trajectory.parquet", "policy.npz", "convergence.png", "state.png", "controls.png"} <= set(names)
+    assert {
+        "summary.json",
+        "checkpoint.json",
+        "iterations.parquet",
+        "trajectory.parquet",
+        "policy.npz",
+        "convergence.png",
+        "state.png",
+        "controls.png",
+    } <= set(names)
     for name in ("summary.json", "checkpoint.json"):
-        assert _stable(json.loads(_raw_bytes(fs, f"{prefix}/{name}"))) == _stable(json.loads((local / name).read_text())), name
+        assert _stable(json.loads(_raw_bytes(fs, f"{prefix}/{name}"))) == _stable(
+            json.loads((local / name).read_text())
+        ), name
     iterations = pq.read_table(f"{prefix}/iterations.parquet", filesystem=fs)
     reference = pq.read_table(local / "iterations.parquet")
     assert iterations.schema == reference.schema and iterations.schema.metadata == reference.schema.metadata
     for column in (c for c in reference.column_names if not c.startswith("seconds_")):
         assert iterations.column(column).equals(reference.column(column)), column
-    assert pq.read_table(f"{prefix}/trajectory.parquet", filesystem=fs).equals(pq.read_table(local / "trajectory.parquet"), check_metadata=True)
-    with np.load(io.BytesIO(_raw_bytes(fs, f"{prefix}/policy.npz")), allow_pickle=False) as a, np.load(local / "policy.npz", allow_pickle=False) as b:
+    assert pq.read_table(f"{prefix}/trajectory.parquet", filesystem=fs).equals(
+        pq.read_table(local / "trajectory.parquet"), check_metadata=True
+    )
+    with (
+        np.load(io.BytesIO(_raw_bytes(fs, f"{prefix}/policy.npz")), allow_pickle=False) as a,
+        np.load(local / "policy.npz", allow_pickle=False) as b,
+    ):
         assert sorted(a.files) == sorted(b.files)
         for key in b.files:
             np.testing.assert_array_equal(a[key], b[key], err_msg=key)
@@ -183,7 +224,10 @@ def test_resume_from_the_store_after_killing_the_driver(s3_env, tmp_path):
     assert b["run"]["resumed"] is True
     assert [r["cost"] for r in a["records"]] == [r["cost"] for r in b["records"]]
     assert a["final_cost"] == b["final_cost"] and a["initial_cost"] == b["initial_cost"]
-    np.testing.assert_array_equal(np.array(json.loads((tmp_path / "full" / "checkpoint.json").read_text())["controls"]), np.array(json.loads(store.read_text("checkpoint.json"))["controls"]))
+    np.testing.assert_array_equal(
+        np.array(json.loads((tmp_path / "full" / "checkpoint.json").read_text())["controls"]),
+        np.array(json.loads(store.read_text("checkpoint.json"))["controls"]),
+    )
 
 
 @pytest.mark.slow
@@ -259,7 +303,9 @@ def test_cli_unreachable_endpoint_exit_1(s3_env):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    line = _bad_run(s3_env.uri, 1, env={"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}"}, secrets=(s3_env.server.secret_key,))
+    line = _bad_run(
+        s3_env.uri, 1, env={"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}"}, secrets=(s3_env.server.secret_key,)
+    )
     assert "cannot reach the store" in line
 
 

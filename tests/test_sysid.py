@@ -147,9 +147,9 @@ def test_parquet_round_trip(tmp_path):
     pq.write_table(table, compliant)
     back2 = pq.read_table(compliant)
     assert back2.schema.metadata == schema.metadata
-    assert [(f.name, f.nullable, f.type.list_size if pa.types.is_fixed_size_list(f.type) else None) for f in back2.schema] == [
-        (f.name, f.nullable, f.type.list_size if pa.types.is_fixed_size_list(f.type) else None) for f in schema
-    ]
+    assert [
+        (f.name, f.nullable, f.type.list_size if pa.types.is_fixed_size_list(f.type) else None) for f in back2.schema
+    ] == [(f.name, f.nullable, f.type.list_size if pa.types.is_fixed_size_list(f.type) else None) for f in schema]
     assert back2.cast(schema).equals(table, check_metadata=True)
 
     for got in (identify(back, T), identify(back2, T)):

@@ -29,7 +29,16 @@ import ray
 
 from roilqr_dist import config, memory
 from roilqr_dist.policy import evaluate_episodes
-from roilqr_dist.rollouts import Block, Gains, Nominal, PerturbSpec, closed_loop_candidates, forward, perturbation_rollouts, reuse_candidate
+from roilqr_dist.rollouts import (
+    Block,
+    Gains,
+    Nominal,
+    PerturbSpec,
+    closed_loop_candidates,
+    forward,
+    perturbation_rollouts,
+    reuse_candidate,
+)
 
 
 class RolloutWorkerImpl:
@@ -63,11 +72,15 @@ class RolloutWorkerImpl:
 
     def candidates(self, nominal: Nominal, gains: Gains, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closed-loop costs [E] and applied controls [E, T, n_u] for the step sizes ``steps``."""
-        costs, controls, states = closed_loop_candidates(self.problem, nominal, gains, np.asarray(steps, dtype=float), return_states=True)
+        costs, controls, states = closed_loop_candidates(
+            self.problem, nominal, gains, np.asarray(steps, dtype=float), return_states=True
+        )
         self._last_candidates = (controls, states)
         return costs, controls
 
-    def evaluate(self, policy_arrays: Mapping[str, Any], noise: float, seed: int, episodes: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(
+        self, policy_arrays: Mapping[str, Any], noise: float, seed: int, episodes: Sequence[int]
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Closed- and open-loop costs of the noisy ``episodes`` (see roilqr_dist.policy.evaluate_episodes)."""
         return evaluate_episodes(self.problem, policy_arrays, noise, seed, list(episodes))
 

@@ -79,8 +79,15 @@ class PhaseStats:
         return self.busy_s / (self.workers * self.wall_s) if self.workers and self.wall_s > 0 else 0.0
 
     def to_dict(self) -> dict:
-        return {"units": self.units, "workers": self.workers, "wall_s": self.wall_s, "busy_s": self.busy_s,
-                "utilisation": self.utilisation, "duplicates": self.duplicates, "hung": self.hung}
+        return {
+            "units": self.units,
+            "workers": self.workers,
+            "wall_s": self.wall_s,
+            "busy_s": self.busy_s,
+            "utilisation": self.utilisation,
+            "duplicates": self.duplicates,
+            "hung": self.hung,
+        }
 
 
 def _clean_error(cause: BaseException) -> BaseException:

@@ -36,7 +36,9 @@ def _init(where: str, **kwargs) -> None:
     except AuthenticationError as exc:
         raise RoilqrError(f"Ray at {where} refused the authentication token: {first_line(exc)}") from None
     except (ConnectionError, TimeoutError, RuntimeError, ValueError) as exc:
-        raise RoilqrError(f"cannot {'start' if where == 'embedded' else 'connect to'} Ray ({where}): {first_line(exc)}") from None
+        raise RoilqrError(
+            f"cannot {'start' if where == 'embedded' else 'connect to'} Ray ({where}): {first_line(exc)}"
+        ) from None
 
 
 # Seconds to wait for a cluster's GCS port before calling it unreachable
@@ -54,15 +56,18 @@ def _reachable(address: str) -> None:
     try:
         socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT).close()
     except OSError as exc:
-        raise RoilqrError(f"cannot reach the Ray cluster at {address} ({exc.strerror or exc}); is it up and the port right?") from None
-
+        raise RoilqrError(
+            f"cannot reach the Ray cluster at {address} ({exc.strerror or exc}); is it up and the port right?"
+        ) from None
 
 
 def _noop() -> None:
     pass
 
 
-def connect(address: str | None = None, num_cpus: int | None = None, *, log_to_driver: bool = False) -> Callable[[], None]:
+def connect(
+    address: str | None = None, num_cpus: int | None = None, *, log_to_driver: bool = False
+) -> Callable[[], None]:
     """Connect this process to Ray and return the matching shutdown function.
 
     Args:
@@ -75,7 +80,9 @@ def connect(address: str | None = None, num_cpus: int | None = None, *, log_to_d
     if ray.is_initialized():
         return _noop
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    quiet = dict(include_dashboard=False, log_to_driver=log_to_driver, logging_level=logging.WARNING, configure_logging=True)
+    quiet = dict(
+        include_dashboard=False, log_to_driver=log_to_driver, logging_level=logging.WARNING, configure_logging=True
+    )
     if address is None:
         if num_cpus is not None and (isinstance(num_cpus, bool) or not isinstance(num_cpus, int) or num_cpus < 1):
             raise ValueError(f"num_cpus must be an integer >= 1, got {num_cpus!r}")

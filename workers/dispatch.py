@@ -34,7 +34,9 @@ logger = logging.getLogger("workers.slots")  # one logger for the pool's machine
 class PhaseRun:
     """The state of one :meth:`ActorSlots.run` call."""
 
-    def __init__(self, slots: ActorSlots, phase: str, units: list[Unit], bind: Callable | None, on_lost: Callable | None) -> None:
+    def __init__(
+        self, slots: ActorSlots, phase: str, units: list[Unit], bind: Callable | None, on_lost: Callable | None
+    ) -> None:
         self.s, self.phase, self.units, self.bind, self.on_lost = slots, phase, units, bind, on_lost
         n = len(units)
         self.results: list[Any] = [None] * n
@@ -78,7 +80,13 @@ class PhaseRun:
             if self.idle and not self.done[u] and u not in self.dup and now - t0 > self._straggle_limit(u):
                 self.dup.add(u)
                 self.duplicates += 1
-                logger.info("%s unit %d on %s is straggling (%.2f s); sending a copy to another worker", self.phase, u, slot.describe(), now - t0)
+                logger.info(
+                    "%s unit %d on %s is straggling (%.2f s); sending a copy to another worker",
+                    self.phase,
+                    u,
+                    slot.describe(),
+                    now - t0,
+                )
                 sent.append(self._submit(u, self.idle.pop(0), True))
         return sent
 
@@ -140,13 +148,23 @@ class PhaseRun:
                 self.results[u], self.owners[u], self.done[u] = out.value, slot.wid, True
                 self.durations.append((self.units[u].rows, now - t0))
             self.idle.append(slot)
-        elif isinstance(out.error, ObjectLostError) and self.on_lost is not None and self.republish > 0 and self.on_lost(out.error):
+        elif (
+            isinstance(out.error, ObjectLostError)
+            and self.on_lost is not None
+            and self.republish > 0
+            and self.on_lost(out.error)
+        ):
             self.republish -= 1
             logger.info("a shared object was lost during %s; published it again", self.phase)
             self._requeue(u)
             self.idle.append(slot)
         else:
-            logger.info("%s failed during %s (%s); its unit will run again", slot.describe(), self.phase, type(out.error).__name__)
+            logger.info(
+                "%s failed during %s (%s); its unit will run again",
+                slot.describe(),
+                self.phase,
+                type(out.error).__name__,
+            )
             self._requeue(u)
             s._fault(slot)
 
@@ -170,7 +188,13 @@ class PhaseRun:
         s.hung += self.hung
         s.duplicates += self.duplicates
         wall = time.monotonic() - started
-        return self.results, self.owners, PhaseStats(len(self.units), len(s.live) or 1, wall, self.busy, self.duplicates, self.hung, tuple(self.durations))
+        return (
+            self.results,
+            self.owners,
+            PhaseStats(
+                len(self.units), len(s.live) or 1, wall, self.busy, self.duplicates, self.hung, tuple(self.durations)
+            ),
+        )
 
 
 __all__ = ["PhaseRun"]

@@ -107,9 +107,17 @@ class WorkerPool(RolloutBackend):
         for name, value in (("num_workers", num_workers), ("max_workers", max_workers)):
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
                 raise ValueError(f"{name} must be an integer >= 1 or None, got {value!r}")
-        if isinstance(max_failures_per_worker, bool) or not isinstance(max_failures_per_worker, int) or max_failures_per_worker < 0:
+        if (
+            isinstance(max_failures_per_worker, bool)
+            or not isinstance(max_failures_per_worker, int)
+            or max_failures_per_worker < 0
+        ):
             raise ValueError(f"max_failures_per_worker must be an integer >= 0, got {max_failures_per_worker!r}")
-        for name, value in (("worker_cpus", worker_cpus), ("worker_timeout_s", worker_timeout_s), ("spawn_timeout_s", spawn_timeout_s)):
+        for name, value in (
+            ("worker_cpus", worker_cpus),
+            ("worker_timeout_s", worker_timeout_s),
+            ("spawn_timeout_s", spawn_timeout_s),
+        ):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise ValueError(f"{name} must be a number > 0, got {value!r}")
         self._run_config = dict(run_config_dict)
@@ -120,13 +128,22 @@ class WorkerPool(RolloutBackend):
             return RolloutWorker.options(num_cpus=cpus).remote(run_config)
 
         self.slots = ActorSlots(
-            factory, num_workers, max_workers=max_workers, max_failures=max_failures_per_worker, worker_cpus=worker_cpus,
-            spawn_timeout_s=spawn_timeout_s, placement_wait_s=placement_wait_s, worker_timeout_s=worker_timeout_s, on_dispatch=on_dispatch,
+            factory,
+            num_workers,
+            max_workers=max_workers,
+            max_failures=max_failures_per_worker,
+            worker_cpus=worker_cpus,
+            spawn_timeout_s=spawn_timeout_s,
+            placement_wait_s=placement_wait_s,
+            worker_timeout_s=worker_timeout_s,
+            on_dispatch=on_dispatch,
         )
         self.model = CostModel()
         self._nominal: Nominal | None = None
         self._nominal_ref: ray.ObjectRef | None = None
-        self._candidate_owners: list[tuple[np.ndarray, int]] = []  # (applied controls, worker id) of the last line search
+        self._candidate_owners: list[
+            tuple[np.ndarray, int]
+        ] = []  # (applied controls, worker id) of the last line search
         self._stats: dict[str, list[PhaseStats]] = {}
         try:
             self.slots.start()
@@ -142,7 +159,9 @@ class WorkerPool(RolloutBackend):
     hung = property(lambda self: self.slots.hung)
     duplicates = property(lambda self: self.slots.duplicates)
     node_losses = property(lambda self: self.slots.node_losses)  # idle workers dropped because their node left
-    first_worker_seconds = property(lambda self: self.slots.first_worker_s)  # how long the start waited for its first worker
+    first_worker_seconds = property(
+        lambda self: self.slots.first_worker_s
+    )  # how long the start waited for its first worker
 
     def wait_for_workers(self, timeout_s: float = 60.0) -> int:
         """Block until the pool has its target number of workers (or ``timeout_s``); the number live.
@@ -171,7 +190,9 @@ class WorkerPool(RolloutBackend):
         self._require()
         rows = self.problem.horizon * spec.n_pairs
         parts = self.model.units("perturb", rows, len(self.slots.live), rows, self._row_s("perturb", 2.0))
-        units = [Unit("perturb", (_NOMINAL, spec, pair_blocks(r, spec.n_pairs)), rows=len(r)) for r in split(rows, parts)]
+        units = [
+            Unit("perturb", (_NOMINAL, spec, pair_blocks(r, spec.n_pairs)), rows=len(r)) for r in split(rows, parts)
+        ]
         batches, _ = self._run("perturb", units)
         return _concat_batches(batches)
 
@@ -179,21 +200,31 @@ class WorkerPool(RolloutBackend):
         self._require()
         step_sizes = np.asarray(step_sizes, dtype=float)
         e = step_sizes.shape[0]
-        parts = self.model.units("candidates", e, len(self.slots.live), e, self._row_s("candidates", float(self.problem.horizon)))
-        units = [Unit("candidates", (_NOMINAL, gains, step_sizes[r.start : r.stop]), rows=len(r)) for r in split(e, parts)]
+        parts = self.model.units(
+            "candidates", e, len(self.slots.live), e, self._row_s("candidates", float(self.problem.horizon))
+        )
+        units = [
+            Unit("candidates", (_NOMINAL, gains, step_sizes[r.start : r.stop]), rows=len(r)) for r in split(e, parts)
+        ]
         parts_out, owners = self._run("candidates", units)
         costs = np.concatenate([np.asarray(c) for c, _ in parts_out])
         controls = np.concatenate([np.asarray(u) for _, u in parts_out])
         self._candidate_owners = [(u, wid) for (_, chunk), wid in zip(parts_out, owners) for u in np.asarray(chunk)]
         return costs, controls
 
-    def evaluate(self, policy_arrays: Mapping[str, Any], noise: float, seed: int, episodes: int) -> tuple[np.ndarray, np.ndarray, int]:
+    def evaluate(
+        self, policy_arrays: Mapping[str, Any], noise: float, seed: int, episodes: int
+    ) -> tuple[np.ndarray, np.ndarray, int]:
         """Closed- and open-loop costs of ``episodes`` noisy episodes (see roilqr_dist.policy), and the units used."""
         arrays = ray.put(dict(policy_arrays))
         parts = self.model.units("evaluate", episodes, len(self.slots.live), episodes)
         units = [Unit("evaluate", (arrays, noise, seed, list(r)), rows=len(r)) for r in split(episodes, parts)]
         out, _ = self._run("evaluate", units)
-        return np.concatenate([np.asarray(c) for c, _ in out]), np.concatenate([np.asarray(o) for _, o in out]), len(units)
+        return (
+            np.concatenate([np.asarray(c) for c, _ in out]),
+            np.concatenate([np.asarray(o) for _, o in out]),
+            len(units),
+        )
 
     def workers_alive(self) -> int:
         return len(self.slots.live)
@@ -205,9 +236,13 @@ class WorkerPool(RolloutBackend):
             wall, busy = sum(s.wall_s for s in runs), sum(s.busy_s for s in runs)
             workers = max(s.workers for s in runs)
             out[phase] = {
-                "units": sum(s.units for s in runs), "workers": workers, "wall_s": wall, "busy_s": busy,
+                "units": sum(s.units for s in runs),
+                "workers": workers,
+                "wall_s": wall,
+                "busy_s": busy,
                 "utilisation": busy / (workers * wall) if wall > 0 else 0.0,
-                "duplicates": sum(s.duplicates for s in runs), "hung": sum(s.hung for s in runs),
+                "duplicates": sum(s.duplicates for s in runs),
+                "hung": sum(s.hung for s in runs),
                 "call_overhead_s": self.model.overhead_s,
             }
         return out
@@ -231,7 +266,8 @@ class WorkerPool(RolloutBackend):
             raise RuntimeError("set_nominal must be called before perturb or candidates")
 
     def _row_s(self, phase: str, steps_per_row: float) -> float | None:
-        """The phase's measured per-row time; before its first run, guessed from the forward pass (one simulated step per row)."""
+        """The phase's measured per-row time; before its first run, guessed from the forward pass (one simulated step
+        per row)."""
         s = self.model.row_s.get(phase)
         if s is None and "forward" in self.model.row_s:
             s = self.model.row_s["forward"] * steps_per_row

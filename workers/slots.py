@@ -44,6 +44,7 @@ from .dispatch import PhaseRun
 
 logger = logging.getLogger(__name__)
 
+
 @dataclass(eq=False)
 class Slot:
     wid: int  # a replacement keeps the id (and the failure count) of the worker it replaces
@@ -99,7 +100,9 @@ class ActorSlots:
         self.live: list[Slot] = []  # answered ping, idle between phases
         self._vacant: list[Slot] = []  # slots whose worker died and was not replaced yet
         self._pending: dict[ray.ObjectRef, tuple[Slot, float]] = {}  # starting: ping ref -> (slot, deadline)
-        self._orphans: dict[ray.ObjectRef, tuple[Slot, float]] = {}  # losing duplicates still running: ref -> (slot, t0)
+        self._orphans: dict[
+            ray.ObjectRef, tuple[Slot, float]
+        ] = {}  # losing duplicates still running: ref -> (slot, t0)
         self._next_wid = 0
         self.closed = False
         self.failures = self.dropped = self.reruns = self.hung = self.duplicates = self.node_losses = 0
@@ -280,7 +283,10 @@ class ActorSlots:
             self.dropped += 1
             logger.warning(
                 "rollout %s failed %d times (more than max_failures_per_worker = %d); dropping it, %d worker(s) left",
-                slot.describe(), slot.failures, self.max_failures, len(self.live) + len(self._pending),
+                slot.describe(),
+                slot.failures,
+                self.max_failures,
+                len(self.live) + len(self._pending),
             )
             return
         # Replace it at once: its CPU frees as soon as Ray sees the process gone (or, if its
@@ -338,7 +344,10 @@ class ActorSlots:
     def _hung(self, slot: Slot, phase: str, seconds: float) -> None:
         logger.warning(
             "%s is hung: a call of %s ran %.1f s > worker_timeout_s = %g; killing and replacing it",
-            slot.describe(), phase, seconds, self.worker_timeout_s,
+            slot.describe(),
+            phase,
+            seconds,
+            self.worker_timeout_s,
         )
         # ray.kill asks the process to exit first and only SIGKILLs it ~5 s later; a stopped
         # process holds its CPU until then.  Where it runs on this host, SIGKILL it now.

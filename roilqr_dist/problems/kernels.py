@@ -3,7 +3,8 @@
 Why compiled: numpy makes one memory pass per arithmetic operation (13-19 per
 substep), so the numpy kernels run at a few per cent of a streaming copy.  Here
 each row of a batch is advanced through all K substeps while its grid stays in
-cache (where it fits: two grids of a 50 x 50 field are 40 KB), and each substep is one loop over the cells (Cahn-Hilliard: two, since
+cache (where it fits: two grids of a 50 x 50 field are 40 KB), and each substep is one loop over the cells
+(Cahn-Hilliard: two, since
 its update is a Laplacian of the chemical potential).
 
 Reproducibility: ``fastmath`` is off and every cell sees exactly the
@@ -53,7 +54,8 @@ def _initial_threads() -> None:
 
 
 def set_threads(n: int) -> int:
-    """Use ``n`` threads (clipped to 1 .. NUMBA_NUM_THREADS) for batched steps in this process; returns the count set."""
+    """Use ``n`` threads (clipped to 1 .. NUMBA_NUM_THREADS) for batched steps in this process; returns the count
+    set."""
     n = max(1, min(int(n), _numba_config.NUMBA_NUM_THREADS))
     _set_num_threads(n)
     return n
@@ -68,7 +70,8 @@ _initial_threads()
 
 
 def prewarm() -> list[str]:
-    """Compile (or load from the cache) every kernel variant: each built-in problem in 2-D and 3-D, one row and a threaded batch.
+    """Compile (or load from the cache) every kernel variant: each built-in problem in 2-D and 3-D, one row and a
+    threaded batch.
 
     The deploy files run this once at image or node set-up time
     (``python -c "from roilqr_dist.problems.kernels import prewarm; prewarm()"``)
@@ -80,7 +83,13 @@ def prewarm() -> list[str]:
     saved, PARALLEL_MIN_WORK = PARALLEL_MIN_WORK, 0  # tiny batches, but through the threaded variants too
     done = []
     try:
-        for name, overrides in (("burgers", {}), ("allen_cahn", {}), ("cahn_hilliard", {}), ("allen_cahn", {"dim": 3, "N": 4}), ("cahn_hilliard", {"dim": 3, "N": 4})):
+        for name, overrides in (
+            ("burgers", {}),
+            ("allen_cahn", {}),
+            ("cahn_hilliard", {}),
+            ("allen_cahn", {"dim": 3, "N": 4}),
+            ("cahn_hilliard", {"dim": 3, "N": 4}),
+        ):
             problem = resolve(name, overrides).build_problem()
             for rows in (1, 2):
                 problem.step(np.repeat(problem.x0[None], rows, axis=0), np.zeros((rows, problem.n_u)))
@@ -192,7 +201,9 @@ def _laplacian_step_2d(src, dst, rate):
         for j in range(1, n - 1):
             out[j] = out[j] + (((((-4.0 * here[j]) + up[j]) + down[j]) + here[j - 1]) + here[j + 1]) * rate
         for j in (0, n - 1):
-            lap = ((((-4.0 * here[j]) + up[j]) + down[j]) + here[j - 1 if j > 0 else n - 1]) + here[j + 1 if j < n - 1 else 0]
+            lap = ((((-4.0 * here[j]) + up[j]) + down[j]) + here[j - 1 if j > 0 else n - 1]) + here[
+                j + 1 if j < n - 1 else 0
+            ]
             out[j] = out[j] + lap * rate
 
 
@@ -212,7 +223,9 @@ def _potential_3d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode):
                 out[k] = _cell(p, lap, m[k], ta, ha, tb, hb, gamma, rate, mode)
             for k in (0, n - 1):
                 p = here[k]
-                lap = ((((((-6.0 * p) + xm[k]) + xp[k]) + ym[k]) + yp[k]) + here[k - 1 if k > 0 else n - 1]) + here[k + 1 if k < n - 1 else 0]
+                lap = ((((((-6.0 * p) + xm[k]) + xp[k]) + ym[k]) + yp[k]) + here[k - 1 if k > 0 else n - 1]) + here[
+                    k + 1 if k < n - 1 else 0
+                ]
                 out[k] = _cell(p, lap, m[k], ta, ha, tb, hb, gamma, rate, mode)
 
 
@@ -226,9 +239,14 @@ def _laplacian_step_3d(src, dst, rate):
             ym, yp = plane[j - 1 if j > 0 else n - 1], plane[j + 1 if j < n - 1 else 0]
             out = dst[i, j]
             for k in range(1, n - 1):
-                out[k] = out[k] + (((((((-6.0 * here[k]) + xm[k]) + xp[k]) + ym[k]) + yp[k]) + here[k - 1]) + here[k + 1]) * rate
+                out[k] = (
+                    out[k]
+                    + (((((((-6.0 * here[k]) + xm[k]) + xp[k]) + ym[k]) + yp[k]) + here[k - 1]) + here[k + 1]) * rate
+                )
             for k in (0, n - 1):
-                lap = ((((((-6.0 * here[k]) + xm[k]) + xp[k]) + ym[k]) + yp[k]) + here[k - 1 if k > 0 else n - 1]) + here[k + 1 if k < n - 1 else 0]
+                lap = (
+                    (((((-6.0 * here[k]) + xm[k]) + xp[k]) + ym[k]) + yp[k]) + here[k - 1 if k > 0 else n - 1]
+                ) + here[k + 1 if k < n - 1 else 0]
                 out[k] = out[k] + lap * rate
 
 

@@ -42,7 +42,8 @@ KERNELS = ("numba", "numpy")
 
 
 def goal_pattern(kind: str, n: int, width: int, dim: int = 2) -> np.ndarray:
-    """+1/-1 goal field [N]*dim: bands of ``width`` along the last axis, or blocks (squares, cubes) of side ``width``."""
+    """+1/-1 goal field [N]*dim: bands of ``width`` along the last axis, or blocks (squares, cubes) of side
+    ``width``."""
     index = np.indices((n,) * dim)
     if kind == "bands":
         plus = (index[-1] // width) % 2 == 0
@@ -166,7 +167,9 @@ class PhaseField(Problem):
         (x * 1 + y * 0 = x exactly), negated.
         """
         for out, col_a, col_b, scale in ((block.neg_two_t, 0, 2, -2.0), (block.neg_h, 1, 3, -1.0)):
-            full = np.where(self._padded_a, scale * controls[:, col_a : col_a + 1], scale * controls[:, col_b : col_b + 1])
+            full = np.where(
+                self._padded_a, scale * controls[:, col_a : col_a + 1], scale * controls[:, col_b : col_b + 1]
+            )
             out[...] = full.reshape(-1)[block.span]
 
     def _neg_potential(self, block: _Block, out: np.ndarray) -> None:
@@ -298,7 +301,9 @@ class PhaseFieldConfig:
         p, dim = self.LAPLACIAN_POWER, self.dim
         d = (4 * dim) ** p // 2
         what = "Laplacian" if p == 1 else "biharmonic"
-        return 1.0 / (d * self.M * self.gamma), f"{what} ({dim}-D): 1 / ({d} M gamma) with M = {self.M:g}, gamma = {self.gamma:g}"
+        return 1.0 / (
+            d * self.M * self.gamma
+        ), f"{what} ({dim}-D): 1 / ({d} M gamma) with M = {self.M:g}, gamma = {self.gamma:g}"
 
 
 @dataclass(frozen=True)
