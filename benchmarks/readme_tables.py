@@ -1,13 +1,13 @@
-"""The README's performance tables, generated from the committed results in benchmarks/results/.
+"""The performance tables of the docs, generated from the committed results in benchmarks/results/.
 
-A table in README.md sits between ``<!-- table: NAME -->`` and ``<!-- end table -->``;
-its rows are rendered here from a result file in ``benchmarks/results/`` (``RENDERERS`` maps
-NAME to the file's stem and a renderer; one file may feed several tables), so the README cannot
-drift from the measurements (``tests/test_readme_tables.py`` checks it). Figures are rounded
-here as the tables show them; the prose around a table cites its columns, not numbers.
+A table in docs/performance.md (or any other page in ``PAGES``) sits between ``<!-- table: NAME -->``
+and ``<!-- end table -->``; its rows are rendered here from a result file in ``benchmarks/results/``
+(``RENDERERS`` maps NAME to the file's stem and a renderer; one file may feed several tables), so
+the pages cannot drift from the measurements (``tests/test_readme_tables.py`` checks it). Figures
+are rounded here as the tables show them; the prose around a table cites its columns, not numbers.
 
-    python benchmarks/readme_tables.py           # rewrite the tables in README.md
-    python benchmarks/readme_tables.py --check   # exit 1 if README.md differs from the results
+    python benchmarks/readme_tables.py           # rewrite the tables in every page
+    python benchmarks/readme_tables.py --check   # exit 1 if a page differs from the results
 """
 
 from __future__ import annotations
@@ -23,7 +23,15 @@ from typing import Any
 
 import _common as c
 
-README = c.ROOT / "README.md"
+#: The page that carries the measured tables.
+PERFORMANCE = c.ROOT / "docs" / "performance.md"
+
+
+def pages() -> list[Path]:
+    """The pages whose ``<!-- table: NAME -->`` blocks are rendered: the README and every page under docs/."""
+    return [c.ROOT / "README.md", *sorted((c.ROOT / "docs").glob("*.md"))]
+
+
 BLOCK = re.compile(r"(<!-- table: (?P<name>[a-z_]+) -->\n)(?P<body>.*?)(<!-- end table -->)", re.S)
 
 
@@ -104,7 +112,7 @@ def _sig(x: float, digits: int = 3) -> str:
 
 
 def _int(x: float) -> str:
-    """An integer with a space between thousands, as the README writes them (667 017)."""
+    """An integer with a space between thousands, as the tables write them (667 017)."""
     return f"{round(x):,}".replace(",", " ")
 
 
@@ -339,7 +347,6 @@ def store_overhead(data: dict[str, Any]) -> str:
 Renderer = Callable[[dict[str, Any]], str]
 
 
-#: README block name -> (result file stem in benchmarks/results/, renderer); one JSON may feed several tables.
 def scaling(data: dict[str, Any]) -> str:
     """Measured s/iteration beside the cost model's prediction, and the model's speed-up for W = 1 .. 64."""
     measured = []
@@ -375,6 +382,7 @@ def scaling(data: dict[str, Any]) -> str:
     )
 
 
+#: Block name -> (result file stem in benchmarks/results/, renderer); one JSON may feed several tables.
 RENDERERS: dict[str, tuple[str, Renderer]] = {
     "paper_table": ("paper_table", paper_table),
     "peer_lbfgs": ("peer_lbfgs", peer_lbfgs),
@@ -390,34 +398,39 @@ RENDERERS: dict[str, tuple[str, Renderer]] = {
 
 def render(name: str, results: Path = c.DEFAULT_OUT) -> str:
     if name not in RENDERERS:
-        raise KeyError(f"README names table {name!r}; known: {', '.join(RENDERERS)}")
+        raise KeyError(f"a page names table {name!r}; known: {', '.join(RENDERERS)}")
     stem, renderer = RENDERERS[name]
     return renderer(json.loads((results / f"{stem}.json").read_text())).rstrip() + "\n"
 
 
 def synced(text: str, results: Path = c.DEFAULT_OUT) -> str:
-    """README text with every marked table rendered afresh from the results."""
+    """A page's text with every marked table rendered afresh from the results."""
     return BLOCK.sub(lambda m: m.group(1) + render(m.group("name"), results) + m.group(4), text)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--check", action="store_true", help="exit 1 if README.md differs from the results")
+    parser.add_argument("--check", action="store_true", help="exit 1 if a page differs from the results")
     args = parser.parse_args(argv)
-    text = README.read_text()
-    new = synced(text)
-    if args.check:
-        if new != text:
-            print(
-                "README.md's performance tables differ from benchmarks/results/; run python "
-                "benchmarks/readme_tables.py",
-                file=sys.stderr,
-            )
-            return 1
-        print(f"README.md: {len(BLOCK.findall(text))} tables match benchmarks/results/")
-        return 0
-    README.write_text(new)
-    print(f"README.md: {len(BLOCK.findall(new))} tables rendered from benchmarks/results/")
+    stale = []
+    for page in pages():
+        text = page.read_text()
+        new = synced(text)
+        name, count = page.relative_to(c.ROOT), len(BLOCK.findall(text))
+        if new == text:
+            print(f"{name}: {count} tables match benchmarks/results/")
+        elif args.check:
+            stale.append(str(name))
+        else:
+            page.write_text(new)
+            print(f"{name}: {count} tables rendered from benchmarks/results/")
+    if stale:
+        print(
+            f"{', '.join(stale)}: performance tables differ from benchmarks/results/; run python "
+            "benchmarks/readme_tables.py",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

@@ -34,7 +34,7 @@ def _readme_block(heading: str) -> str:
 @pytest.mark.slow
 def test_readme_python_api_example_runs_verbatim(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    exec(compile(_readme_block("### Python API"), "README.md", "exec"), {})
+    exec(compile(_readme_block("## Python API"), "README.md", "exec"), {})
     out = capsys.readouterr().out
     assert out.startswith("True converged ")
     assert (tmp_path / "runs" / "api-burgers" / "summary.json").exists()

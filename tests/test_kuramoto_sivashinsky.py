@@ -3,7 +3,7 @@
 Truth: the exact solution of the linear part for one small Fourier mode, the
 conserved mean of the unforced equation, the exact growth of the mean under a
 constant forcing, fourth-order convergence in dt, and bit-identical rows in any
-batch.  The solver test is the issue-9 acceptance: the adaptive basis reaches
+batch.  The solver test: on this chaotic problem the adaptive basis reaches
 the full-order optimum, where the paper's fixed-energy basis stalls.
 """
 
@@ -98,7 +98,7 @@ def test_bad_config_is_one_line(key, value, words):
     assert "\n" not in str(err.value)
 
 
-# --------------------------------------------------------------------------- the solver on KS (issue 9)
+# --------------------------------------------------------------------------- the solver on KS
 
 REL = 1e-3
 

@@ -1,4 +1,4 @@
-"""The README's performance tables are the committed benchmark results, rendered (benchmarks/readme_tables.py)."""
+"""The docs' performance tables are the committed benchmark results, rendered (benchmarks/readme_tables.py)."""
 
 from __future__ import annotations
 
@@ -11,11 +11,11 @@ from typing import Any
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT / "benchmarks"))  # readme_tables is a script there, not a package
 
 import readme_tables  # noqa: E402
 
-#: Every table the README must carry generated (the scaling table is hand-written while scaling.json is reworked).
+#: Every table docs/performance.md must carry generated.
 GENERATED = {
     "paper_table",
     "peer_lbfgs",
@@ -25,11 +25,12 @@ GENERATED = {
     "large_problem",
     "default_problems",
     "store_overhead",
+    "scaling",
 }
 
 
-def _readme() -> str:
-    return (ROOT / "README.md").read_text()
+def _performance() -> str:
+    return readme_tables.PERFORMANCE.read_text()
 
 
 def _doubled(x: Any) -> Any:
@@ -41,24 +42,28 @@ def _doubled(x: Any) -> Any:
     return 2 * x if isinstance(x, float) else x
 
 
-def test_readme_tables_match_the_committed_results():
-    text = _readme()
-    assert readme_tables.synced(text) == text, "README tables are stale: run python benchmarks/readme_tables.py"
+@pytest.mark.parametrize("page", readme_tables.pages(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_pages_tables_match_the_committed_results(page):
+    text = page.read_text()
+    assert readme_tables.synced(text) == text, f"{page.name}: tables are stale: run python benchmarks/readme_tables.py"
 
 
 def test_every_measured_table_is_a_generated_block():
-    names = [m.group("name") for m in readme_tables.BLOCK.finditer(_readme())]
+    names = [m.group("name") for m in readme_tables.BLOCK.finditer(_performance())]
     assert len(names) == len(set(names)), names
     assert GENERATED <= set(names) <= set(readme_tables.RENDERERS), names
+    elsewhere = [p for p in readme_tables.pages() if p != readme_tables.PERFORMANCE]
+    assert not [p.name for p in elsewhere if readme_tables.BLOCK.search(p.read_text())]
 
 
-def test_a_changed_result_makes_the_check_fail(tmp_path):
+def test_the_check_passes_and_fails_as_the_pages_do(tmp_path, capsys):
+    assert readme_tables.main(["--check"]) == 0
     results = tmp_path / "results"
     shutil.copytree(ROOT / "benchmarks" / "results", results)
     data = json.loads((results / "paper_table.json").read_text())
     data["results"][0]["roilqr"]["seconds"] *= 2
     (results / "paper_table.json").write_text(json.dumps(data))
-    text = _readme()
+    text = _performance()
     assert readme_tables.synced(text, results) != text
 
 
