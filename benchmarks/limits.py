@@ -7,7 +7,7 @@ on the serial backend and side by side in this one process:
   native bounds) from the same projected initial guess: final costs, their gap,
   iterations, wall time, and the share of the T n_u controls at a limit;
 * RO-ILQR on the same problem without limits: the bounded / unbounded time
-  ratio (best of ``--repeats`` interleaved runs each; the goal is <= 2x) and the
+  ratio (best of ``--repeats`` interleaved runs each) and the
   ratio per iteration (the iteration counts differ).
 
 ``--hex`` only prints the final costs of the unbounded runs as float.hex, for a

@@ -191,7 +191,7 @@ def _simulator_row_label(r: dict[str, Any]) -> str:
 
 
 def simulator(data: dict[str, Any]) -> str:
-    """Ranges over the batches of at least 16; a ratio of 0.5 or more (the goal) in bold."""
+    """Ranges over the batches of at least 16; a ratio of 0.5 or more (half a streaming copy) in bold."""
     groups: dict[str, list[dict[str, Any]]] = {}
     for r in data["results"]:
         groups.setdefault(r["problem"], []).append(r)

@@ -40,6 +40,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from functools import partial
 from typing import Any
 
 import numba
@@ -119,12 +120,12 @@ def measure(
         result["check"] = check(problem, states, controls, got)
         src, dst = np.ones_like(states), np.empty_like(states)
         timings = {
-            "compiled": lambda: problem.step(states, controls),
-            "numpy": lambda: problem.step_numpy(states, controls),
-            "copy": lambda: np.copyto(dst, src),
+            "compiled": partial(problem.step, states, controls),
+            "numpy": partial(problem.step_numpy, states, controls),
+            "copy": partial(np.copyto, dst, src),
         }
         if original is not None:
-            timings["original"] = lambda: original(problem, states, controls)
+            timings["original"] = partial(original, problem, states, controls)
         times = c.best_times(timings, min_seconds, repeats)
         best = {key: t["best"] for key, t in times.items()}
         result["median_seconds"] = {key: t["median"] for key, t in times.items()}

@@ -148,7 +148,7 @@ def _image_row(
     """Images side by side; ``axis_names``: the grid indices along rows and columns (j, k for a 3-D mid-plane)."""
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
     image = None
-    for ax, (title, data) in zip(axes, panels):
+    for ax, (title, data) in zip(axes, panels, strict=True):
         image = ax.imshow(data, norm=norm, cmap=cmap, interpolation="nearest", origin="lower")
         ax.set_title(title)
         ax.set_xticks([])
@@ -176,7 +176,7 @@ def state(files, path: Path) -> Path:
             coords = files.grid if files.grid is not None else np.arange(states.shape[1])
             times = _times(horizon, 5)
             colours = matplotlib.colormaps["viridis"](np.linspace(0.0, 0.9, len(times)))
-            for t, colour in zip(times, colours):
+            for t, colour in zip(times, colours, strict=True):
                 ax.plot(coords, states[t], color=colour, lw=1.8, label=f"t = {t}")
             if files.goal is not None:
                 ax.plot(coords, files.goal, "k--", lw=1.8, label="goal")
@@ -289,7 +289,7 @@ def evaluation(data: dict[str, Any], path: Path, problem: str = "") -> Path:
             meanprops={"marker": "D", "markerfacecolor": "black", "markeredgecolor": "black", "markersize": 5},
         )
         ax_box.set_xticks([1, 2], labels)
-        for patch, colour in zip(box["boxes"], (CLOSED, OPEN)):
+        for patch, colour in zip(box["boxes"], (CLOSED, OPEN), strict=True):
             patch.set_facecolor(colour)
             patch.set_alpha(0.5)
         for median in box["medians"]:

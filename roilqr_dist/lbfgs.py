@@ -68,7 +68,7 @@ def lbfgs_reference(
     if limits is not None and limits.bounded:
         lower = np.broadcast_to(limits.lower_array, shape).ravel()
         upper = np.broadcast_to(limits.upper_array, shape).ravel()
-        bounds = list(zip(lower, upper))
+        bounds = list(zip(lower, upper, strict=True))
         initial = limits.clip(initial)
     options = {"maxiter": max_iter, "gtol": gtol, "ftol": 1e-15}
     res = minimize(fun_grad, initial.ravel(), jac=True, method="L-BFGS-B", bounds=bounds, options=options)

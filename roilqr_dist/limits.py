@@ -159,7 +159,7 @@ def resolve(problem: Any, u_min: Bound | None = None, u_max: Bound | None = None
         name: " (the model's default)" if value is None and getattr(problem, name, None) is not None else ""
         for name, value in (("u_min", u_min), ("u_max", u_max))
     }
-    for i, (lo, hi) in enumerate(zip(lower, upper)):
+    for i, (lo, hi) in enumerate(zip(lower, upper, strict=True)):
         if not lo < hi:
             raise ConfigError(
                 f"u_min[{i}] = {lo:g}{origin['u_min']} must be below u_max[{i}] = {hi:g}{origin['u_max']} (control {i})"

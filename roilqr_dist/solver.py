@@ -318,7 +318,7 @@ def solve(
         def lap(phase: str) -> None:
             nonlocal clock
             now = time.perf_counter()
-            sec[phase] += now - clock
+            sec[phase] += now - clock  # noqa: B023 - lap is called only within the iteration that made it
             clock = now
 
         adapted = state.basis_state

@@ -47,7 +47,9 @@ def _linear_batch(a, b, n_pairs, noise_rows=()):
         y = da @ a[t].T + du @ b[t].T
         for i in noise_rows:
             y[i] += 0.1
-        for col, block in zip(cols, (np.full(n_pairs, t, np.int32), np.arange(n_pairs, dtype=np.int32), da, du, y)):
+        for col, block in zip(
+            cols, (np.full(n_pairs, t, np.int32), np.arange(n_pairs, dtype=np.int32), da, du, y), strict=True
+        ):
             col.append(block)
     return snapshots_to_arrow(p, n_u, *cols)
 

@@ -88,7 +88,7 @@ def test_run_writes_summary(tmp_path):
     assert summary["final_cost"] < summary["initial_cost"]
     assert summary["final_cost"] == summary["records"][-1]["cost"]
     costs = [r["cost"] for r in summary["records"]]
-    assert all(b <= a for a, b in zip(costs, costs[1:]))
+    assert all(b <= a for a, b in zip(costs, costs[1:], strict=False))
     assert set(summary["seconds_by_phase"]) >= {
         "forward",
         "rollouts",

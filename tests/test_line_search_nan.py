@@ -61,7 +61,7 @@ def test_nan_candidates_cost_inf_and_are_never_chosen():
     assert np.isfinite(res.final_cost)
     assert res.final_cost == pytest.approx(opt.final_cost, rel=1e-8)
     costs_seen = [res.initial_cost] + [r.cost for r in res.records]
-    assert all(b <= a for a, b in zip(costs_seen, costs_seen[1:]))
+    assert all(b <= a for a, b in zip(costs_seen, costs_seen[1:], strict=False))
     assert np.all(np.abs(res.controls) <= prob.blow_up_above)
 
 

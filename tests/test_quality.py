@@ -40,7 +40,7 @@ def run(name: str, **overrides):
 def assert_monotone(res):
     costs = [res.initial_cost] + [r.cost for r in res.records]
     assert all(np.isfinite(costs))
-    assert all(b <= a for a, b in zip(costs, costs[1:])), costs
+    assert all(b <= a for a, b in zip(costs, costs[1:], strict=False)), costs
     assert res.final_cost == costs[-1]
 
 

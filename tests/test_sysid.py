@@ -83,7 +83,7 @@ def test_snapshot_arrays_sorts_by_t_then_pair():
     batch = noise_free_batch(a, b, [P + NU] * T)
     perm = np.random.default_rng(6).permutation(batch.num_rows)
     data = snapshot_arrays(batch.take(pa.array(perm)))
-    keys = list(zip(data["t"].tolist(), data["pair"].tolist()))
+    keys = list(zip(data["t"].tolist(), data["pair"].tolist(), strict=True))
     assert keys == sorted(keys)
     # rows stay intact: d_alpha_next still matches its own d_alpha, d_u
     for t in range(T):

@@ -55,7 +55,7 @@ def split(n: int, parts: int) -> list[range]:
     """``range(n)`` as ``parts`` (at most n) contiguous, non-empty, nearly equal runs."""
     parts = max(1, min(parts, n))
     bounds = [round(i * n / parts) for i in range(parts + 1)]
-    return [range(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+    return [range(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
 
 __all__ = ["CostModel", "split"]

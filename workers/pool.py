@@ -209,7 +209,9 @@ class WorkerPool(RolloutBackend):
         parts_out, owners = self._run("candidates", units)
         costs = np.concatenate([np.asarray(c) for c, _ in parts_out])
         controls = np.concatenate([np.asarray(u) for _, u in parts_out])
-        self._candidate_owners = [(u, wid) for (_, chunk), wid in zip(parts_out, owners) for u in np.asarray(chunk)]
+        self._candidate_owners = [
+            (u, wid) for (_, chunk), wid in zip(parts_out, owners, strict=True) for u in np.asarray(chunk)
+        ]
         return costs, controls
 
     def evaluate(
