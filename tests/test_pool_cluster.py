@@ -30,7 +30,9 @@ def scenarios():
     env = dict(
         os.environ,
         RAY_USAGE_STATS_ENABLED="0",
-        PYTHONPATH=os.pathsep.join(filter(None, [os.getcwd(), os.environ.get("PYTHONPATH")])),
+        PYTHONPATH=os.pathsep.join(
+            filter(None, [os.path.dirname(os.path.dirname(os.path.abspath(__file__))), os.environ.get("PYTHONPATH")])
+        ),
     )
     env.pop("RAY_ADDRESS", None)
     with tempfile.TemporaryDirectory(prefix="rqc-", dir="/tmp") as temp_dir:  # short: unix socket paths
