@@ -66,11 +66,11 @@ def roilqr(problem_name: str, overrides: dict[str, Any]) -> dict[str, Any]:
 
 def lbfgs_bounded(problem_name: str, overrides: dict[str, Any], max_iter: int = 2000) -> dict[str, Any]:
     from roilqr_dist.lbfgs import lbfgs_reference
-    from roilqr_dist.solver import initial_controls, run_limits
+    from roilqr_dist.solver import initial_controls
 
     run = resolve(problem_name, overrides)
     problem = run.build_problem()
-    limits = run_limits(problem, run.solver)
+    limits = run.solver.limits(problem)
     started = time.perf_counter()
     ref = lbfgs_reference(problem, initial_controls(problem, run.solver), max_iter=max_iter, limits=limits)
     return {

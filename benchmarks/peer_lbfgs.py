@@ -1,10 +1,11 @@
 """The black-box peer: scipy L-BFGS-B over the T * n_u controls vs RO-ILQR, on the paper's three problems.
 
-L-BFGS-B (``roilqr_dist.lbfgs.lbfgs_reference``) takes central finite-difference
-gradients from one batched rollout of 2 T n_u + 1 control sequences per
-gradient; RO-ILQR runs with its defaults.  Both start from the same initial
+L-BFGS-B (``roilqr_dist.lbfgs.lbfgs_reference``) takes the certificate's
+central finite-difference gradients (a forward pass, then every difference's
+tail t..T in one batched rollout: T + n_u T (T + 1) one-step simulations per
+gradient); RO-ILQR runs with its defaults.  Both start from the same initial
 guess (init = random, the same seed) on the serial backend.  Reported: wall
-time, simulator work (trajectories, and one-step simulations = rows passed to
+time, simulator work (one-step simulations = rows passed to
 ``problem.step``, counted on the problem instance), final cost, and the time
 and simulations L-BFGS-B needed to first reach RO-ILQR's final cost.
 
@@ -44,8 +45,7 @@ def run_lbfgs(name: str, size: dict[str, Any], seed: int, max_iter: int, gtol: f
         "seconds": seconds,
         "iterations": result.iterations,
         "function_evaluations": len(trace),
-        "trajectories": result.simulations,
-        "one_step_simulations": result.simulations * problem.horizon,
+        "one_step_simulations": result.simulations,
         "final_cost": result.cost,
         "message": result.message,
         "trace": trace,
@@ -145,7 +145,7 @@ def markdown(data: dict[str, Any]) -> str:
                 "L-BFGS-B",
                 c.fmt_seconds(peer["seconds"]),
                 peer["iterations"],
-                f"{peer['trajectories']} ({peer['function_evaluations']} evals)",
+                f"{peer['function_evaluations']} evals",
                 peer["one_step_simulations"],
                 "-",
                 f"{peer['final_cost']:.8g}",
@@ -159,7 +159,7 @@ def markdown(data: dict[str, Any]) -> str:
             "method",
             "wall time",
             "iterations",
-            "trajectories",
+            "function evaluations",
             "one-step sims",
             "perturb + fwd/line search",
             "final cost",

@@ -31,13 +31,13 @@ from roilqr_dist.custom import SEPARATOR
 from roilqr_dist.errors import ConfigError
 from roilqr_dist.policy import FeedbackPolicy
 from roilqr_dist.rollouts import Gains
-from roilqr_dist.solver import IterationRecord, LoopState, SolveResult, projected_initial, run_limits, solve
+from roilqr_dist.solver import IterationRecord, LoopState, SolveResult, projected_initial, solve
 
 from . import artifacts, checkpoint, storage
 from . import formats as f
 from .evaluate import Evaluation, EvaluationOptions, evaluate_dir, evaluate_policy
 from .progress import Progress
-from .results import write_results
+from .results import certificate_from_summary, write_results
 
 BACKENDS = ("ray", "serial")
 
@@ -120,11 +120,11 @@ def resolve_run(problem: Any, *, backend: str = "ray", **layers: Any) -> RunConf
 
 
 # Fields a resumed run may change: they decide when to stop, not what an iteration computes.
-RESUME_FIELDS = ("max_iter", "tol")
+RESUME_FIELDS = ("max_iter", "tol", "gtol")
 
 
 def _extend(run_config: RunConfig, changes: Mapping[str, Any], where: Any) -> RunConfig:
-    """The checkpoint's config with new stopping rules (``max_iter``, ``tol``) and nothing else changed."""
+    """The checkpoint's config with new stopping rules (``max_iter``, ``tol``, ``gtol``) and nothing else changed."""
     if not changes:
         return run_config
     other = sorted(set(changes) - set(RESUME_FIELDS))
@@ -279,7 +279,7 @@ def run(
             model, run_config.solver
         )  # a bad init file fails here, before any cluster starts
         if projected:
-            box = run_limits(model, run_config.solver).describe()
+            box = run_config.solver.limits(model).describe()
             reporter.note(
                 f"initial guess projected into the actuator limits ({box}): {projected} control value(s) clamped"
             )
@@ -317,7 +317,13 @@ def run(
         info["wall_seconds"] = time.perf_counter() - wall
         write_results(out_dir, run_config, result, info)  # summary.json last: the run is complete
     reporter.finish(
-        result.final_cost, result.initial_cost, result.iterations, result.stop_reason, result.seconds, out_dir
+        result.final_cost,
+        result.initial_cost,
+        result.iterations,
+        result.stop_reason,
+        result.seconds,
+        out_dir,
+        result.certificate,
     )
     output_location = None if out_dir is None else (out_dir.local_path or out_dir.display)
     return RunResult(
@@ -356,6 +362,7 @@ def load(run_dir: str | Path) -> RunResult:
         simulations=dict(summary.get("simulations", {})),
         rollout_calls=int(summary.get("rollout_calls", 0)),
         limits=policy.limits,
+        certificate=certificate_from_summary(summary.get("certificate")),
     )
     run = summary.get("run", {})
     return RunResult(

@@ -81,6 +81,10 @@ def iterations_table(run_config, result) -> pa.Table:
             "trusted",
             "basis_level",
             "memory",
+            "certificate",
+            "certified",
+            "gradient_norm",
+            "refine_step",
         ):
             columns[name].append(getattr(r, name))
         for phase in PHASES:

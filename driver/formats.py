@@ -171,6 +171,11 @@ def iterations_schema(phases: tuple[str, ...]) -> pa.Schema:
         pa.field("trusted", pa.bool_(), nullable=False),
         pa.field("basis_level", pa.string(), nullable=False),
         pa.field("memory", pa.int32(), nullable=False),
+        # the full-order certificate (roilqr_dist.certificate): null where the iteration did not check
+        pa.field("certificate", pa.float64(), nullable=True),
+        pa.field("certified", pa.bool_(), nullable=False),
+        pa.field("gradient_norm", pa.float64(), nullable=True),
+        pa.field("refine_step", pa.float64(), nullable=False),
     ]
     fields += [pa.field(f"seconds_{phase}", pa.float64(), nullable=False) for phase in phases]
     return pa.schema(fields)

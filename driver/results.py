@@ -7,6 +7,9 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from roilqr_dist.certificate import Certificate
 from roilqr_dist.config import RunConfig
 from roilqr_dist.solver import PHASES, SolveResult
 
@@ -45,6 +48,7 @@ def summary(run_config: RunConfig, result: SolveResult, run_info: dict[str, Any]
         "stop_reason": result.stop_reason,
         "success": result.success,
         "message": result.message,
+        "certificate": certificate_summary(result),
         "simulations": result.simulations,
         "rollout_calls": result.rollout_calls,
         "final_modes": result.records[-1].modes if result.records else None,
@@ -56,6 +60,39 @@ def summary(run_config: RunConfig, result: SolveResult, run_info: dict[str, Any]
         "limits": _limits(result),
         "records": [r.to_dict() for r in result.records],
     }
+
+
+def certificate_summary(result: SolveResult) -> dict[str, Any] | None:
+    """The last full-order check (roilqr_dist.certificate): measure, gtol, where, its simulations, its gradient."""
+    cert = result.certificate
+    if cert is None:
+        return None
+    return {
+        "measure": cert.measure,
+        "gtol": cert.gtol,
+        "certified": cert.certified,
+        "iteration": cert.iteration,
+        "at_final_controls": cert.cost == result.final_cost,
+        "cost": cert.cost,
+        "gradient_norm": cert.gradient_norm,
+        "simulations": cert.simulations,
+        "gradient": np.asarray(cert.gradient).tolist(),
+    }
+
+
+def certificate_from_summary(data: dict[str, Any] | None) -> Certificate | None:
+    """summary.json's certificate block back as the solver's (None: no check was made)."""
+    if not data:
+        return None
+    return Certificate(
+        iteration=int(data["iteration"]),
+        cost=float(data["cost"]),
+        measure=float(data["measure"]),
+        gtol=float(data["gtol"]),
+        gradient_norm=float(data["gradient_norm"]),
+        simulations=int(data["simulations"]),
+        gradient=np.asarray(data["gradient"], dtype=float),
+    )
 
 
 def _limits(result: SolveResult) -> dict[str, Any]:

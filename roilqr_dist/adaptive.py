@@ -7,7 +7,7 @@ the simulator does not deliver, and the loop stops well above the optimum
 while reporting convergence.  These pure functions measure that
 (:func:`trust_ratio`, :func:`holdout_residual`) and respond within the
 reduced-order method (:func:`adapt`), in the order the measurements in
-README "Basis adaptation" chose:
+docs/method.md ("Basis adaptation") chose:
 
 1. remember the trajectory the untrusted model was linearised around, so the
    next basis is the POD of the current and the remembered trajectories (the
@@ -16,8 +16,11 @@ README "Basis adaptation" chose:
    mode of that snapshot set (grow p to its rank);
 3. as a last resort, the identity basis (full order) for one iteration.
 
-A trusted iteration shrinks back: it forgets the oldest remembered trajectory
-and returns to the energy cut-off and the reduced basis.
+A trusted iteration (or one whose model predicted almost nothing) shrinks
+back to the energy cut-off and the reduced basis; the remembered trajectories
+stay (forgetting them when trusted ended above the 0.1 % bound on KS).
+Whatever the model says, only the full-order certificate of
+:mod:`roilqr_dist.certificate` lets the loop stop as ``converged``.
 """
 
 from __future__ import annotations
@@ -25,16 +28,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import lstsq
 
 from .riccati import BackwardResult
-from .sysid import snapshot_arrays
 
 # Levels of the escalation ladder.
 POD, ALL_MODES, FULL_ORDER = 0, 1, 2
 LEVEL_NAMES = ("pod", "all modes", "full order")
 # A model that predicts less than this many tol of relative decrease at eps = 1
-# and sees too little of it is not contradicted: at an optimum both are noise.
+# is "small": not contradicted (at an optimum both are noise), nor trusted.
 PREDICTED_FLOOR = 10.0
 
 
@@ -49,16 +50,6 @@ class BasisState:
         """Snapshot matrix [n_x, m]: the nominal trajectory, the goal (if given) and the memory."""
         cols = [states.T] + ([goal[:, None]] if goal is not None else []) + [m.T for m in self.memory]
         return np.hstack(cols)
-
-
-@dataclass(frozen=True)
-class ModelCheck:
-    """How well this iteration's reduced model predicted the simulator."""
-
-    ratio: float  # actual / predicted decrease of the full step eps = 1 (nan: no prediction)
-    predicted: float  # predicted relative decrease (J(0) - J_model(1)) / J(0)
-    residual: float  # identification residual on held-back perturbation rows (nan: none held back)
-    trusted: bool
 
 
 def unit_step_index(step_sizes: np.ndarray) -> int:
@@ -82,37 +73,26 @@ def trust_ratio(
     return (cost - float(candidate_costs[i])) / predicted, predicted / cost
 
 
-def is_trusted(ratio: float, predicted: float, tol: float, threshold: float) -> bool:
-    """Trusted: the model's predicted decrease came true (ratio >= threshold) or it predicted almost nothing."""
-    return bool((np.isfinite(ratio) and ratio >= threshold) or predicted <= PREDICTED_FLOOR * tol)
+def is_trusted(ratio: float, threshold: float) -> bool:
+    """Trusted: the model's predicted decrease came true (actual / predicted >= threshold)."""
+    return bool(np.isfinite(ratio) and ratio >= threshold)
 
 
-def identify_with_holdout(batch, horizon: int, holdout: int) -> tuple[np.ndarray, np.ndarray, float]:
-    """[A | B] from the first N - holdout pairs at each t, and the relative residual on the held-back ones.
+def is_small(predicted: float, tol: float) -> bool:
+    """The model predicted almost nothing (below PREDICTED_FLOOR tol): neither trusted nor contradicted.
 
-    The residual |Y_h - [A | B] X_h|_F / |Y_h|_F over all held-back rows says
-    whether the reduced model generalises beyond the rows it was fitted to (a
-    nonlinear or noisy response shows here; a response that leaves the basis
-    does not, which is why the trust ratio is the signal that drives adaptation).
+    Near an optimum prediction and outcome are both noise; such an iteration
+    shrinks the basis back like a trusted one, and only the full-order
+    certificate (:mod:`roilqr_dist.certificate`) may call the point optimal.
     """
-    data = snapshot_arrays(batch)
-    p, n_u = data["d_alpha"].shape[1], data["d_u"].shape[1]
-    counts = np.bincount(data["t"], minlength=horizon)
-    starts = np.concatenate([[0], np.cumsum(counts)])
-    a, b = np.empty((horizon, p, p)), np.empty((horizon, p, n_u))
-    err = norm = 0.0
-    x = np.hstack([data["d_alpha"], data["d_u"]])  # [rows, p + n_u]
-    for t in range(horizon):
-        fit = slice(starts[t], starts[t + 1] - holdout)
-        held = slice(starts[t + 1] - holdout, starts[t + 1])
-        w = lstsq(x[fit], data["d_alpha_next"][fit], lapack_driver="gelsy", check_finite=False)[0]
-        a[t], b[t] = w[:p].T, w[p:].T
-        if holdout:
-            y = data["d_alpha_next"][held]
-            err += float(np.sum((x[held] @ w - y) ** 2))
-            norm += float(np.sum(y**2))
-    residual = float(np.sqrt(err / norm)) if holdout and norm > 0 else float("nan")
-    return a, b, residual
+    return bool(predicted <= PREDICTED_FLOOR * tol)
+
+
+def remember(state: BasisState, trajectory: np.ndarray, max_memory: int) -> BasisState:
+    """``state`` with ``trajectory`` [T+1, n_x] added to the memory (the oldest dropped beyond ``max_memory``)."""
+    if max_memory <= 0 or any(m is trajectory or np.array_equal(m, trajectory) for m in state.memory):
+        return state
+    return BasisState((*state.memory, trajectory)[-max_memory:], state.level)
 
 
 def adapt(
@@ -124,13 +104,10 @@ def adapt(
     """
     if trusted and accepted:
         return BasisState(state.memory, POD), state.level != POD
-    if (
-        accepted
-        and max_memory > 0
-        and not any(m is linearised_at or np.array_equal(m, linearised_at) for m in state.memory)
-    ):
-        memory = (*state.memory, linearised_at)[-max_memory:]
-        return BasisState(memory, state.level), True
+    if accepted:
+        remembered = remember(state, linearised_at, max_memory)
+        if remembered is not state:
+            return remembered, True
     if state.level < FULL_ORDER:
         return BasisState(state.memory, state.level + 1), True
     return state, False

@@ -5,6 +5,15 @@ trajectory and basis to a backend once (:meth:`RolloutBackend.set_nominal`),
 then asks for the perturbation snapshots and the line-search candidates.  The
 Ray pool in ``workers/`` implements the same interface, so the loop does not
 know where rollouts ran.
+
+Two methods have defaults built on :meth:`RolloutBackend.forward`, so a
+third-party backend gets them, and the shipped backends override them with
+something cheaper: :meth:`~RolloutBackend.accepted_states` (the accepted
+line-search candidate's trajectory; a backend that kept the candidates' states
+answers for 0 simulations) and :meth:`~RolloutBackend.gradient` (the
+certificate's full-order gradient; the shipped backends roll only the tails
+t..T of each central difference).  Each reports the simulations it spent, so
+the solver's count is right for any backend.
 """
 
 from __future__ import annotations
@@ -14,6 +23,8 @@ from abc import ABC, abstractmethod
 import numpy as np
 import pyarrow as pa
 
+from . import certificate
+from .certificate import Gradient
 from .problems.base import Problem
 from .rollouts import (
     Gains,
@@ -45,6 +56,21 @@ class RolloutBackend(ABC):
     def candidates(self, gains: Gains, step_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closed-loop costs [E] and applied controls [E, T, n_u] for each line-search step size."""
 
+    def accepted_states(self, controls: np.ndarray) -> tuple[np.ndarray, int]:
+        """States [T+1, n_x] of the line-search candidate applied as ``controls``, and the simulations spent.
+
+        Default: a forward pass (T one-step simulations).
+        """
+        return self.forward(controls), int(controls.shape[0])
+
+    def gradient(self, problem: Problem, nominal: Nominal, fd_step: float) -> Gradient:
+        """dJ/dU at the nominal by central differences (:mod:`roilqr_dist.certificate`).
+
+        Default: 2 T n_u whole forward passes.  ``nominal`` is the one last
+        published with :meth:`set_nominal`.
+        """
+        return certificate.gradient_by_forward(problem, self.forward, nominal.controls, fd_step)
+
     def workers_alive(self) -> int:
         return 1
 
@@ -71,8 +97,14 @@ class SerialBackend(RolloutBackend):
         self._last_candidates: tuple[np.ndarray, np.ndarray] | None = None
 
     def forward(self, controls: np.ndarray) -> np.ndarray:
+        return forward(self.problem, controls)
+
+    def accepted_states(self, controls: np.ndarray) -> tuple[np.ndarray, int]:
         cached = reuse_candidate(self._last_candidates, controls)
-        return forward(self.problem, controls) if cached is None else cached
+        return (forward(self.problem, controls), int(controls.shape[0])) if cached is None else (cached, 0)
+
+    def gradient(self, problem: Problem, nominal: Nominal, fd_step: float) -> Gradient:
+        return certificate.gradient(self.problem, nominal.states, nominal.controls, fd_step)
 
     def set_nominal(self, nominal: Nominal) -> None:
         self._nominal = nominal

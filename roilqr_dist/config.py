@@ -43,6 +43,10 @@ class SolverConfig:
     sigma: float = 1e-4
     max_iter: int = 100
     tol: float = 1e-4  # Gamma: stop when cost_m / cost_{m-1} >= 1 - tol
+    # The full-order certificate (roilqr_dist.certificate): "converged" only when the relative gap the
+    # full gradient predicts, 1/2 g^T H^-1 g / J, is at most gtol; checked when the decrease test would stop.
+    gtol: float = 1e-4
+    refine: bool = True  # when the check fails, take its full-order step dU = -H^-1 g and go on
     steps: tuple[float, ...] = EXPANDING_STEPS
     line_search: str = "best"  # best admissible of the batch, or the first (largest) admissible
     armijo: float = 1e-4
@@ -63,6 +67,10 @@ class SolverConfig:
     u_min: float | tuple[float, ...] | None = None
     u_max: float | tuple[float, ...] | None = None
 
+    def limits(self, problem) -> lim.Limits:
+        """The run's actuator limits: the u_min / u_max fields over ``problem``'s own defaults."""
+        return lim.resolve(problem, self.u_min, self.u_max)
+
     def __post_init__(self) -> None:
         for name in lim.FIELDS:
             object.__setattr__(self, name, lim.coerce(name, getattr(self, name)))
@@ -81,6 +89,10 @@ class SolverConfig:
             raise ConfigError(f"tol must be in [0, 1), got {self.tol!r}")
         if not self.steps or not all(isinstance(s, float) and math.isfinite(s) and s > 0 for s in self.steps):
             raise ConfigError(f"steps must be a non-empty list of numbers > 0, got {self.steps!r}")
+        if not (isinstance(self.gtol, float) and 0.0 < self.gtol < 1.0):
+            raise ConfigError(f"gtol must be a number in (0, 1), got {self.gtol!r}")
+        if not isinstance(self.refine, bool):
+            raise ConfigError(f"refine must be true or false, got {self.refine!r}")
         if not (0.0 <= self.armijo < 1.0):
             raise ConfigError(f"armijo must be in [0, 1), got {self.armijo!r}")
         for name in ("mu_init", "mu_min", "mu_max"):
@@ -111,6 +123,7 @@ PRESET_VALUES: dict[str, dict[str, Any]] = {
         "line_search": "first",
         "adapt": False,
         "holdout": 0,
+        "refine": False,
         "preset": "paper",
     },
 }
@@ -129,9 +142,7 @@ class RunConfig:
 
     def limits(self, problem=None) -> lim.Limits:
         """The run's actuator limits: the u_min / u_max fields over the model's own defaults."""
-        return lim.resolve(
-            problem if problem is not None else self.build_problem(), self.solver.u_min, self.solver.u_max
-        )
+        return self.solver.limits(problem if problem is not None else self.build_problem())
 
     def to_dict(self) -> dict[str, Any]:
         return {

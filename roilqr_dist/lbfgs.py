@@ -1,8 +1,10 @@
 """The black-box peer: scipy's L-BFGS-B over the whole control sequence.
 
 This is what a practitioner would try first, and it is the independent truth
-the tests hold RO-ILQR against.  Gradients are central finite differences,
-all 2 T n_u perturbed sequences simulated as one batched rollout.  Actuator
+the tests hold RO-ILQR against.  Gradients are the central differences of
+:func:`roilqr_dist.certificate.gradient` (the certificate's own: each
+difference rolls only the steps it changes, all of them as one batched
+rollout, n_u T (T + 1) one-step simulations).  Actuator
 limits go to scipy's native ``bounds`` (the start is projected into the box),
 so the peer stays independent truth for constrained problems; the difference
 stencil may step outside a bound by ``fd_step``, as the identification
@@ -17,10 +19,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize
 
+from . import certificate
 from .cost import trajectory_cost
 from .limits import Limits
 from .problems.base import Problem
-from .rollouts import open_loop_many
+from .rollouts import forward
 
 
 @dataclass(frozen=True)
@@ -28,14 +31,14 @@ class LbfgsResult:
     controls: np.ndarray
     cost: float
     iterations: int
-    simulations: int  # trajectories simulated (each T control steps)
+    simulations: int  # one-step simulations
     message: str
 
 
 def lbfgs_reference(
     problem: Problem,
     initial: np.ndarray,
-    fd_step: float = 1e-6,
+    fd_step: float = certificate.FD_STEP,
     max_iter: int = 2000,
     gtol: float = 1e-10,
     trace: list[tuple[float, int, float]] | None = None,
@@ -44,25 +47,19 @@ def lbfgs_reference(
     """Minimise J over the whole control sequence; ``trace`` (if given) gets
     (seconds, one-step simulations so far, cost) at every function evaluation."""
     shape = initial.shape
-    n = initial.size
     simulations = 0
     started = time.perf_counter()
 
-    def costs(batch: np.ndarray) -> np.ndarray:
-        nonlocal simulations
-        simulations += batch.shape[0]
-        out = trajectory_cost(problem.cost, problem.goal, open_loop_many(problem, batch), batch)
-        if trace is not None:  # row 0 is the point itself
-            trace.append((time.perf_counter() - started, simulations * shape[0], float(out[0])))
-        return out
-
     def fun_grad(flat: np.ndarray) -> tuple[float, np.ndarray]:
-        base = flat.reshape(1, *shape)
-        bumps = np.eye(n).reshape(n, *shape) * fd_step
-        batch = np.concatenate([base, base + bumps, base - bumps])
-        c = costs(batch)
-        grad = (c[1 : n + 1] - c[n + 1 :]) / (2.0 * fd_step)
-        return float(c[0]), grad
+        nonlocal simulations
+        controls = flat.reshape(shape)
+        states = forward(problem, controls)
+        grad = certificate.gradient(problem, states, controls, fd_step)
+        simulations += shape[0] + grad.simulations
+        cost = float(trajectory_cost(problem.cost, problem.goal, states, controls))
+        if trace is not None:
+            trace.append((time.perf_counter() - started, simulations, cost))
+        return cost, grad.gradient.ravel()
 
     bounds = None
     if limits is not None and limits.bounded:

@@ -4,6 +4,16 @@ Full-order ILQR is the same loop with ``basis = "identity"``.  Each iteration:
 POD basis of the nominal trajectory -> reduced LTV model from perturbation
 rollouts -> Riccati backward pass -> batched closed-loop line search -> the
 accepted controls become the next nominal.  The cost never increases.
+
+The loop stops as ``converged`` only with a full-order certificate: when the
+relative decrease falls below ``tol`` (or no step is admissible), the gradient
+of J over the whole control sequence is measured from rollouts
+(:mod:`roilqr_dist.certificate`).  Below ``gtol`` the answer is optimal; above
+it the measured gradient is the descent direction the reduced model missed, so
+(with ``refine``) the loop takes the full-order step dU = -H^{-1} g, remembers
+the trajectory it left in the snapshot set, and goes on.  Whatever stops the
+loop is decided before the iteration's checkpoint, so a resumed run ends where
+the uninterrupted one does.
 """
 
 from __future__ import annotations
@@ -12,38 +22,38 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from . import adaptive
+from . import adaptive, certificate
 from .backend import RolloutBackend
+from .certificate import Certificate
 from .config import SolverConfig
 from .cost import state_weights, trajectory_cost
 from .errors import ConfigError
+from .initial import initial_controls, projected_initial
 from .limits import Limits
-from .limits import resolve as resolve_limits
 from .pod import pod_basis
 from .problems.base import Problem
-from .riccati import BackwardResult, NotPositiveDefinite, backward_pass
-from .rollouts import INIT_STREAM, Gains, Nominal, PerturbSpec, stream
+from .rollouts import Gains, Nominal, PerturbSpec
+from .step import MAX_ATTEMPTS, Attempt, ReducedModel, open_loop_step, regularised_step
+from .sysid import identify_with_holdout
 
-PHASES = ("forward", "pod", "rollouts", "identification", "backward", "line_search")
-# Backward passes (with mu raised between them) tried before an iteration gives up.
-MAX_ATTEMPTS = 6
+PHASES = ("forward", "pod", "rollouts", "identification", "backward", "line_search", "certificate")
 # Why a solve stopped; only "converged" is a success.
 STOP_MESSAGES = {
-    "converged": "the relative cost decrease fell below tol",
-    "max_iter": "max_iter iterations were reached before the cost stalled",
+    "converged": "certified: the full-order gradient predicts a relative gap below gtol",
+    "max_iter": "max_iter iterations were reached before the answer was certified",
     "no admissible step": "no step size of the line search decreased the cost enough (Armijo), even with more "
-    "regularisation",
+    "regularisation, and the full-order gradient check failed",
     "regularisation exhausted": "Q_uu + mu I stayed indefinite up to the largest regularisation tried (mu_max, or "
     "MAX_ATTEMPTS raises)",
-    "stalled": "the cost stopped decreasing but the reduced model's predicted decrease did not come true: no "
-    "trustworthy model, the answer may be above the optimum",
+    "stalled": "the cost stopped decreasing but the full-order gradient check failed: the answer is above the optimum",
 }
 # One-step simulations are counted per phase of the loop.
-SIMULATION_PHASES = ("forward", "rollouts", "line_search")
+SIMULATION_PHASES = ("forward", "rollouts", "line_search", "certificate")
+# Re-exported: the update (roilqr_dist.step) and the initial guess (roilqr_dist.initial).
+__all__ = ["MAX_ATTEMPTS", "Attempt", "initial_controls", "projected_initial", "regularised_step", "solve"]
 
 
 @dataclass(frozen=True)
@@ -65,9 +75,13 @@ class IterationRecord:
     trust_ratio: float = float("nan")  # actual / predicted decrease at eps = 1 (see roilqr_dist.adaptive)
     predicted_decrease: float = float("nan")  # predicted relative decrease at eps = 1
     holdout_residual: float = float("nan")  # identification residual on held-back perturbation rows
-    trusted: bool = True  # the model's prediction came true (or it predicted ~nothing)
+    trusted: bool = True  # the model's prediction came true (actual / predicted >= trust)
     basis_level: str = "pod"  # pod | all modes | full order (the adaptation ladder)
     memory: int = 0  # remembered trajectories in this iteration's snapshot set
+    certificate: float | None = None  # predicted relative gap of the full-order check (None: not checked)
+    certified: bool = False  # the check passed (certificate <= gtol)
+    gradient_norm: float | None = None  # |g| of the projected full-order gradient (None: not checked)
+    refine_step: float = 0.0  # accepted step size along the check's dU = -H^-1 g (0: none taken)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -84,21 +98,28 @@ class LoopState:
     records: list[IterationRecord] = field(default_factory=list)
     seconds: float = 0.0  # solver wall time spent so far
     simulations: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SIMULATION_PHASES, 0))
-    rollout_calls: int = 0  # calls of the backend's forward, perturb and candidates
+    rollout_calls: int = 0  # calls of the backend's forward, perturb, candidates and gradient
     feed_forward: np.ndarray | None = None  # k of the last accepted pass: warm start of the box QPs (limits only)
     basis_state: adaptive.BasisState = field(default_factory=adaptive.BasisState)  # snapshot memory and ladder level
+    gains: Gains | None = None  # k_t, K_t of the last accepted backward pass (the policy)
+    gain_modes: np.ndarray | None = None  # the basis K_t acts in
+    modes: np.ndarray | None = None  # the basis of the last iteration
+    certificate: Certificate | None = None  # the last full-order check
+    checked_cost: float | None = None  # J at the last failed check (refining stops when it stops paying)
+    stop: str | None = None  # the stop decision taken after the last iteration (None: go on)
+    stop_rules: tuple[float, float, int] | None = None  # (tol, gtol, max_iter) it was taken under
 
 
 @dataclass(frozen=True)
 class SolveResult:
     """The outcome of :func:`solve`, read like scipy's ``OptimizeResult``.
 
-    ``success`` is True only for ``stop_reason == "converged"``; ``message``
-    says why the loop stopped in words.  ``simulations`` counts one-step
-    simulations (one row advanced by one control step) per phase; the forward
-    pass of an accepted candidate is answered from the line search's own
-    states by both shipped backends, so it costs none.  ``rollout_calls`` counts
-    the backend calls (forward, perturb, candidates).
+    ``success`` is True only for ``stop_reason == "converged"``, which needs a
+    passed full-order certificate (``certificate``); ``message`` says why the
+    loop stopped in words.  ``simulations`` counts one-step simulations (one
+    row advanced by one control step) per phase, as the backend reports them
+    (both shipped backends answer the accepted candidate's forward pass from
+    the line search's own states).  ``rollout_calls`` counts the backend calls.
     """
 
     states: np.ndarray  # [T+1, n_x] final nominal trajectory
@@ -114,6 +135,7 @@ class SolveResult:
     simulations: dict[str, int] = field(default_factory=dict)
     rollout_calls: int = 0
     limits: Limits | None = None  # the actuator limits every control above respects
+    certificate: Certificate | None = None  # the last full-order check (at the final controls when converged)
 
     @property
     def iterations(self) -> int:
@@ -125,66 +147,54 @@ class SolveResult:
 
     @property
     def message(self) -> str:
-        return STOP_MESSAGES.get(self.stop_reason, self.stop_reason)
+        text = STOP_MESSAGES.get(self.stop_reason, self.stop_reason)
+        if self.certificate is not None and self.certificate.cost == self.final_cost:
+            text += f" ({self.certificate.describe()})"
+        return text
 
     @property
     def total_simulations(self) -> int:
         return int(sum(self.simulations.values()))
 
 
-def initial_controls(problem: Problem, cfg: SolverConfig) -> np.ndarray:
-    """U_0 projected into the actuator limits (see :func:`projected_initial`)."""
-    return projected_initial(problem, cfg)[0]
+@dataclass(frozen=True)
+class _Run:
+    """What stays fixed during a solve."""
+
+    problem: Problem
+    cfg: SolverConfig
+    backend: RolloutBackend
+    limits: Limits
+    box: Limits | None  # None: the unconstrained code path, bit for bit
+    step_sizes: np.ndarray
+    adapting: bool
 
 
-def projected_initial(problem: Problem, cfg: SolverConfig) -> tuple[np.ndarray, int]:
-    """U_0 clamped into the actuator limits, and how many of its entries the clamp changed."""
-    raw = _raw_initial(problem, cfg)
-    clipped = run_limits(problem, cfg).clip(raw)
-    return clipped, int(np.count_nonzero(clipped != raw))
+class _Clock:
+    """Wall seconds per phase of one iteration."""
+
+    def __init__(self) -> None:
+        self.seconds = dict.fromkeys(PHASES, 0.0)
+        self._last = time.perf_counter()
+
+    def lap(self, phase: str) -> None:
+        now = time.perf_counter()
+        self.seconds[phase] += now - self._last
+        self._last = now
 
 
-def run_limits(problem: Problem, cfg: SolverConfig) -> Limits:
-    """The run's actuator limits: the u_min / u_max fields over the model's defaults."""
-    return resolve_limits(problem, cfg.u_min, cfg.u_max)
-
-
-def _raw_initial(problem: Problem, cfg: SolverConfig) -> np.ndarray:
-    """U_0: N(0, init_std^2) from the run's seed, zeros, or a saved sequence."""
-    shape = (problem.horizon, problem.n_u)
-    if cfg.init == "random":
-        return stream(cfg.seed, INIT_STREAM).standard_normal(shape) * cfg.init_std
-    if cfg.init == "zeros":
-        return np.zeros(shape)
-    path = Path(cfg.init)
-    try:
-        if path.suffix == ".npz":
-            with np.load(path, allow_pickle=False) as data:
-                key = "controls" if "controls" in data else "u_bar" if "u_bar" in data else None
-                if key is None:
-                    raise ConfigError(f"init: {path} has no 'controls' or 'u_bar' array")
-                controls = data[key]
-        else:
-            controls = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"init: cannot read control sequence {str(path)!r} ({exc})") from None
-    if controls.shape != shape or not np.all(np.isfinite(controls)):
-        raise ConfigError(f"init: {path} holds shape {controls.shape}, expected finite {shape} (T, n_u)")
-    return np.array(controls, dtype=float)
-
-
-def _basis(
-    problem: Problem, cfg: SolverConfig, states: np.ndarray, adapted: adaptive.BasisState
-) -> tuple[np.ndarray | None, int, float]:
-    if cfg.basis == "identity" or adapted.level == adaptive.FULL_ORDER:
+def pod_step(run: _Run, states: np.ndarray, basis: adaptive.BasisState) -> tuple[np.ndarray | None, int, float]:
+    """The basis Phi [n_x, p] (None: identity) of the snapshot set, its p and the energy it captures."""
+    cfg, problem = run.cfg, run.problem
+    if cfg.basis == "identity" or basis.level == adaptive.FULL_ORDER:
         return None, problem.n_x, 1.0
-    snapshots = adapted.snapshots(states, problem.goal if cfg.snapshots_include_goal else None)
-    energy = 1.0 if adapted.level == adaptive.ALL_MODES else cfg.energy
-    basis = pod_basis(snapshots, energy, cfg.max_modes or None)
-    return basis.modes, basis.p, basis.captured
+    snapshots = basis.snapshots(states, problem.goal if cfg.snapshots_include_goal else None)
+    energy = 1.0 if basis.level == adaptive.ALL_MODES else cfg.energy
+    pod = pod_basis(snapshots, energy, cfg.max_modes or None)
+    return pod.modes, pod.p, pod.captured
 
 
-def _cost_derivatives(problem: Problem, nominal: Nominal) -> tuple[np.ndarray, ...]:
+def cost_derivatives(problem: Problem, nominal: Nominal) -> tuple[np.ndarray, ...]:
     """Gradients and Hessians of J in reduced coordinates along the nominal."""
     c = problem.cost
     weights = state_weights(c, problem.horizon)
@@ -196,96 +206,158 @@ def _cost_derivatives(problem: Problem, nominal: Nominal) -> tuple[np.ndarray, .
     return l_a, l_aa, l_u, l_uu
 
 
-def _admissible(cfg: SolverConfig, cost: float, costs: np.ndarray, steps: np.ndarray, bp: BackwardResult) -> np.ndarray:
-    """Armijo-type test on the actual decrease: J(eps) <= J - c eps |sum k^T Q_u|."""
-    required = cfg.armijo * steps * max(-bp.expected_linear, 0.0)
-    return np.isfinite(costs) & (costs < cost) & (cost - costs >= required)
-
-
-@dataclass(frozen=True)
-class Attempt:
-    """The outcome of the regularised backward pass + line search of one iteration."""
-
-    accepted: bool
-    mu: float  # the regularisation to start the next iteration with
-    reason: str = ""  # why nothing was accepted
-    backward: BackwardResult | None = None
-    mu_used: float = float("nan")  # the regularisation of the accepted backward pass
-    step_size: float = 0.0
-    controls: np.ndarray | None = None  # the accepted candidate's applied controls [T, n_u]
-    candidate_costs: np.ndarray | None = None  # costs of every step size of the accepted line search
-
-
-def _raise_mu(cfg: SolverConfig, mu: float) -> float:
-    return min(max(mu * cfg.mu_factor, cfg.mu_min), cfg.mu_max)
-
-
-def _pick(cfg: SolverConfig, costs: np.ndarray, step_sizes: np.ndarray, ok: np.ndarray) -> int:
-    idx = np.flatnonzero(ok)
-    return int(idx[np.argmin(costs[idx])] if cfg.line_search == "best" else idx[np.argmax(step_sizes[idx])])
-
-
-def regularised_step(cfg, backend, a, b, derivatives, cost, mu, step_sizes, work, lap, du_box=(None, None)) -> Attempt:
-    """Backward pass then line search, raising mu (Levenberg-Marquardt) until a step is admissible.
-
-    Gives up after MAX_ATTEMPTS passes, or as soon as mu is pinned at mu_max,
-    since a further attempt would only repeat the same computation.  ``du_box``
-    bounds the control update under actuator limits (the box QPs start from
-    ``work.feed_forward``).
-    """
-    searched = False
-    for _ in range(MAX_ATTEMPTS):
-        try:
-            bp = backward_pass(a, b, *derivatives, mu, *du_box, warm_start=work.feed_forward)
-        except NotPositiveDefinite:
-            lap("backward")
-            if mu >= cfg.mu_max:
-                break
-            mu = _raise_mu(cfg, mu)
-            continue
-        lap("backward")
-        costs, cand_controls = backend.candidates(bp.gains, step_sizes)
-        work.rollout_calls += 1
-        work.simulations["line_search"] += step_sizes.shape[0] * cand_controls.shape[1]
-        searched = True
-        lap("line_search")
-        ok = _admissible(cfg, cost, costs, step_sizes, bp)
-        if ok.any():
-            pick = _pick(cfg, costs, step_sizes, ok)
-            return Attempt(
-                True,
-                max(mu / cfg.mu_factor, cfg.mu_min),
-                "",
-                bp,
-                mu,
-                float(step_sizes[pick]),
-                cand_controls[pick],
-                costs,
-            )
-        if mu >= cfg.mu_max:
-            break
-        mu = _raise_mu(cfg, mu)
-    return Attempt(False, mu, "no admissible step" if searched else "regularisation exhausted")
-
-
-def _forward(
-    problem: Problem, backend: RolloutBackend, controls: np.ndarray, work: LoopState, simulated: bool
-) -> tuple[np.ndarray, float]:
-    """States and cost of the nominal under ``controls``; ``simulated``: whether this costs simulations."""
-    states = backend.forward(controls)
+def forward_pass(run: _Run, controls: np.ndarray, work: LoopState) -> tuple[np.ndarray, float]:
+    """States and cost of the nominal under ``controls`` (T one-step simulations)."""
+    states = run.backend.forward(controls)
     work.rollout_calls += 1
-    if simulated:
-        work.simulations["forward"] += controls.shape[0]
-    return states, float(trajectory_cost(problem.cost, problem.goal, states, controls))
+    work.simulations["forward"] += controls.shape[0]
+    return states, float(trajectory_cost(run.problem.cost, run.problem.goal, states, controls))
 
 
-def _finish_iteration(
-    state: LoopState, record: IterationRecord, on_iteration, elapsed_before: float, started: float
-) -> None:
-    state.records.append(record)
-    state.seconds = elapsed_before + time.perf_counter() - started
-    if on_iteration:
-        on_iteration(record, state)
+def accept(run: _Run, controls: np.ndarray, work: LoopState) -> tuple[np.ndarray, float]:
+    """States and cost of an accepted line-search candidate, at the simulations the backend reports."""
+    states, simulations = run.backend.accepted_states(controls)
+    work.rollout_calls += 1
+    work.simulations["forward"] += simulations
+    return states, float(trajectory_cost(run.problem.cost, run.problem.goal, states, controls))
+
+
+def certify(run: _Run, work: LoopState, nominal: Nominal, cost: float, model: ReducedModel, clock: _Clock):
+    """The full-order check at the (published) ``nominal``: the certificate and its step dU = -H^-1 g."""
+    problem = run.problem
+    grad = run.backend.gradient(problem, nominal, certificate.FD_STEP)
+    work.rollout_calls += 1
+    work.simulations["certificate"] += grad.simulations
+    weights = state_weights(problem.cost, problem.horizon)
+    hessian = certificate.model_hessian(model.a, model.b, weights, problem.cost.r)
+    cert, step = certificate.check(work.iteration, cost, grad, nominal.controls, run.box, hessian, run.cfg.gtol)
+    clock.lap("certificate")
+    return cert, step
+
+
+def resumed_stop(work: LoopState, cfg: SolverConfig) -> str | None:
+    """The stored stop decision, if it still stands under ``cfg``'s stopping rules.
+
+    A ``max_iter`` stop gives way to a larger max_iter; any other stop to a
+    changed tol or gtol (``converged`` stands where the stored certificate and
+    decrease also pass the new rules).
+    """
+    if work.stop is None or work.stop_rules is None:
+        return None
+    tol, gtol, max_iter = work.stop_rules
+    if work.stop == "max_iter":
+        return "max_iter" if cfg.max_iter <= work.iteration else None
+    if (tol, gtol) == (cfg.tol, cfg.gtol):
+        return work.stop
+    last, cert = work.records[-1], work.certificate
+    if work.stop == "converged" and cert is not None and cert.measure <= cfg.gtol:
+        return "converged" if last.relative_decrease <= cfg.tol else None
+    return None
+
+
+def iterate(run: _Run, work: LoopState, states: np.ndarray, cost: float):
+    """One iteration of Algorithm 1 (+ the certificate): (states, cost, record, stop reason or None)."""
+    problem, cfg, backend = run.problem, run.cfg, run.backend
+    m, controls, clock = work.iteration, work.controls, _Clock()
+    basis = work.basis_state
+    modes, p, captured = pod_step(run, states, basis)
+    level = adaptive.LEVEL_NAMES[adaptive.FULL_ORDER if modes is None else basis.level]
+    n_pairs = (cfg.pairs or p + problem.n_u) + cfg.holdout
+    if n_pairs - cfg.holdout < p + problem.n_u:
+        raise ConfigError(
+            f"pairs = {cfg.pairs} is below p + n_u = {p + problem.n_u} at iteration {m}; use pairs = 0 (auto) or more"
+        )
+    nominal = Nominal(states, controls, modes, run.box)
+    backend.set_nominal(nominal)
+    clock.lap("pod")
+    batch = backend.perturb(PerturbSpec(cfg.seed, m, n_pairs, cfg.sigma))
+    work.rollout_calls += 1
+    work.simulations["rollouts"] += problem.horizon * 2 * n_pairs
+    clock.lap("rollouts")
+    a, b, residual = identify_with_holdout(batch, problem.horizon, cfg.holdout)
+    du_box = (None, None) if run.box is None else run.box.step_box(controls)
+    model = ReducedModel(a, b, cost_derivatives(problem, nominal), du_box)
+    clock.lap("identification")
+    attempt = regularised_step(
+        cfg,
+        backend,
+        model,
+        cost=cost,
+        mu=work.mu,
+        step_sizes=run.step_sizes,
+        work=work,
+        lap=clock.lap,
+        warm_start=work.feed_forward,
+    )
+    work.iteration, work.mu = m + 1, attempt.mu
+    facts = {"iteration": m, "modes": p, "energy_captured": captured, "pairs": n_pairs}
+    facts.update(holdout_residual=residual, basis_level=level, memory=len(basis.memory))
+    old_cost, trust, predicted, trusted, changed = cost, float("nan"), float("nan"), False, False
+    if attempt.accepted:
+        work.gains, work.gain_modes = attempt.backward.gains, modes
+        if run.box is not None:
+            work.feed_forward = attempt.backward.gains.feedforward
+        trust, predicted = adaptive.trust_ratio(cost, attempt.candidate_costs, run.step_sizes, attempt.backward)
+        trusted = adaptive.is_trusted(trust, cfg.trust)
+        if run.adapting:
+            shrink = trusted or adaptive.is_small(predicted, cfg.tol)
+            work.basis_state, changed = adaptive.adapt(basis, states, True, shrink, cfg.memory)
+        states, cost = accept(run, attempt.controls, work)
+        controls = work.controls = attempt.controls
+        clock.lap("forward")
+        settled = cost / old_cost >= 1.0 - cfg.tol and not (changed and not trusted)
+    else:
+        if run.adapting:
+            work.basis_state, changed = adaptive.adapt(basis, states, False, False, cfg.memory)
+        settled = not changed
+    stop, check, pool = None, {}, backend.phase_stats()
+    if settled:
+        checked = Nominal(states, controls, modes, run.box)  # the rows and the refining step start here
+        backend.set_nominal(checked)
+        cert, direction = certify(run, work, checked, cost, model, clock)
+        work.certificate = cert
+        check = {"certificate": cert.measure, "certified": cert.certified, "gradient_norm": cert.gradient_norm}
+        stop = "converged" if cert.certified else (attempt.reason or "stalled")
+        if not cert.certified and cfg.refine and not _no_progress_since_check(work, cost, cfg.tol):
+            work.checked_cost = cost
+            refined = open_loop_step(
+                cfg, backend, direction, -2.0 * cert.measure * cost, cost=cost, mu=work.mu,
+                step_sizes=run.step_sizes, work=work,
+            )  # fmt: skip
+            clock.lap("line_search")
+            if refined.accepted:
+                if run.adapting:  # the reduced model missed where the step goes: show it the trajectory left
+                    work.basis_state = adaptive.remember(work.basis_state, states, cfg.memory)
+                states, cost = accept(run, refined.controls, work)
+                controls = work.controls = refined.controls
+                check["refine_step"] = refined.step_size
+                clock.lap("forward")
+                stop = None
+        pool.update({f"certificate {phase}": stats for phase, stats in backend.phase_stats().items()})
+    work.modes = modes
+    if stop is None and work.iteration >= cfg.max_iter:
+        stop = "max_iter"
+    record = IterationRecord(
+        **facts,
+        cost=cost,
+        relative_decrease=1.0 - cost / old_cost,
+        step=attempt.step_size,
+        mu=attempt.mu_used if attempt.accepted else attempt.mu,
+        workers=backend.workers_alive(),
+        seconds=clock.seconds,
+        trust_ratio=trust,
+        predicted_decrease=predicted,
+        trusted=trusted,
+        clamped=run.limits.at_limit(controls),
+        pool=pool,
+        **check,
+    )
+    return states, cost, record, stop
+
+
+def _no_progress_since_check(work: LoopState, cost: float, tol: float) -> bool:
+    """The last failed check was at a cost this one improves on by at most tol: refining got nowhere."""
+    return work.checked_cost is not None and 1.0 - cost / work.checked_cost <= tol
 
 
 def solve(
@@ -295,133 +367,46 @@ def solve(
     on_iteration: Callable[[IterationRecord, LoopState], None] | None = None,
     resume: LoopState | None = None,
 ) -> SolveResult:
-    """Run RO-ILQR (or ILQR with the identity basis) until the cost ratio stalls or max_iter."""
+    """Run RO-ILQR (or ILQR with the identity basis) until certified, stalled, or max_iter."""
     started = time.perf_counter()
-    limits = run_limits(problem, cfg)
-    box = limits if limits.bounded else None  # None: the unconstrained code path, bit for bit
-    state = resume or LoopState(0, initial_controls(problem, cfg), cfg.mu_init, float("nan"))
-    elapsed_before = state.seconds
-    controls, mu = state.controls, state.mu
-    states, cost = _forward(problem, backend, controls, state, simulated=True)
+    limits = cfg.limits(problem)
+    run = _Run(
+        problem=problem,
+        cfg=cfg,
+        backend=backend,
+        limits=limits,
+        box=limits if limits.bounded else None,
+        step_sizes=np.asarray(cfg.steps, dtype=float),
+        adapting=cfg.adapt and cfg.basis == "pod",
+    )
+    work = resume or LoopState(0, initial_controls(problem, cfg), cfg.mu_init, float("nan"))
+    elapsed_before = work.seconds
+    states, cost = forward_pass(run, work.controls, work)
     if resume is None:
-        state.initial_cost = cost
-    step_sizes = np.asarray(cfg.steps, dtype=float)
-    gains: Gains | None = None
-    modes: np.ndarray | None = None
-    gain_modes: np.ndarray | None = None
-    stop_reason = "max_iter"
-    adapting = cfg.adapt and cfg.basis == "pod"
-    for m in range(state.iteration, cfg.max_iter):
-        sec = dict.fromkeys(PHASES, 0.0)
-        clock = time.perf_counter()
-
-        def lap(phase: str) -> None:
-            nonlocal clock
-            now = time.perf_counter()
-            sec[phase] += now - clock
-            clock = now
-
-        adapted = state.basis_state
-        modes, p, captured = _basis(problem, cfg, states, adapted)
-        level = adaptive.LEVEL_NAMES[adaptive.FULL_ORDER if modes is None else adapted.level]
-        n_pairs = (cfg.pairs or p + problem.n_u) + cfg.holdout
-        if n_pairs - cfg.holdout < p + problem.n_u:
-            raise ConfigError(
-                f"pairs = {cfg.pairs} is below p + n_u = {p + problem.n_u} at iteration {m}; use pairs = 0 (auto) or "
-                "more"
-            )
-        nominal = Nominal(states, controls, modes, box)
-        backend.set_nominal(nominal)
-        lap("pod")
-        batch = backend.perturb(PerturbSpec(cfg.seed, m, n_pairs, cfg.sigma))
-        state.rollout_calls += 1
-        state.simulations["rollouts"] += problem.horizon * 2 * n_pairs
-        lap("rollouts")
-        a, b, residual = adaptive.identify_with_holdout(batch, problem.horizon, cfg.holdout)
-        derivatives = _cost_derivatives(problem, nominal)
-        lap("identification")
-        du_box = (None, None) if box is None else box.step_box(controls)
-        attempt = regularised_step(cfg, backend, a, b, derivatives, cost, mu, step_sizes, state, lap, du_box)
-        mu = attempt.mu
-        state.iteration, state.mu = m + 1, mu
-        diagnostics = {"holdout_residual": residual, "basis_level": level, "memory": len(adapted.memory)}
-        if not attempt.accepted:
-            changed = False
-            if adapting:
-                state.basis_state, changed = adaptive.adapt(adapted, states, False, False, cfg.memory)
-            record = IterationRecord(
-                m,
-                cost,
-                0.0,
-                p,
-                captured,
-                n_pairs,
-                0.0,
-                mu,
-                backend.workers_alive(),
-                sec,
-                trusted=False,
-                **diagnostics,
-                clamped=limits.at_limit(controls),
-                pool=backend.phase_stats(),
-            )
-            _finish_iteration(state, record, on_iteration, elapsed_before, started)
-            if changed:
-                continue
-            stop_reason = attempt.reason
-            break
-        gains, gain_modes = attempt.backward.gains, modes
-        if box is not None:
-            state.feed_forward = gains.feedforward
-        trust, predicted = adaptive.trust_ratio(cost, attempt.candidate_costs, step_sizes, attempt.backward)
-        trusted = adaptive.is_trusted(trust, predicted, cfg.tol, cfg.trust)
-        linearised_at = states
-        new_states, new_cost = _forward(problem, backend, attempt.controls, state, simulated=False)
-        lap("forward")
-        ratio = new_cost / cost
-        controls, states, cost = attempt.controls, new_states, new_cost
-        state.controls = controls
-        changed = False
-        if adapting:
-            state.basis_state, changed = adaptive.adapt(adapted, linearised_at, True, trusted, cfg.memory)
-        record = IterationRecord(
-            m,
-            cost,
-            1.0 - ratio,
-            p,
-            captured,
-            n_pairs,
-            attempt.step_size,
-            attempt.mu_used,
-            backend.workers_alive(),
-            sec,
-            trust_ratio=trust,
-            predicted_decrease=predicted,
-            trusted=trusted,
-            **diagnostics,
-            clamped=limits.at_limit(controls),
-            pool=backend.phase_stats(),
-        )
-        _finish_iteration(state, record, on_iteration, elapsed_before, started)
-        if ratio >= 1.0 - cfg.tol:
-            if trusted:
-                stop_reason = "converged"
-                break
-            if not changed:
-                stop_reason = "stalled"
-                break
+        work.initial_cost = cost
+    stop = resumed_stop(work, cfg) if resume is not None else None
+    if stop is None and work.iteration >= cfg.max_iter:
+        stop = "max_iter"
+    while stop is None:
+        states, cost, record, stop = iterate(run, work, states, cost)
+        work.records.append(record)
+        work.stop, work.stop_rules = stop, (cfg.tol, cfg.gtol, cfg.max_iter)
+        work.seconds = elapsed_before + time.perf_counter() - started
+        if on_iteration:
+            on_iteration(record, work)
     return SolveResult(
         states=states,
-        controls=controls,
-        gains=gains,
-        modes=modes,
-        initial_cost=state.initial_cost,
+        controls=work.controls,
+        gains=work.gains,
+        modes=work.modes,
+        initial_cost=work.initial_cost,
         final_cost=cost,
-        records=state.records,
-        stop_reason=stop_reason,
+        records=work.records,
+        stop_reason=stop,
         seconds=elapsed_before + time.perf_counter() - started,
-        gain_modes=gain_modes,
-        simulations=dict(state.simulations),
-        rollout_calls=state.rollout_calls,
+        gain_modes=work.gain_modes,
+        simulations=dict(work.simulations),
+        rollout_calls=work.rollout_calls,
         limits=limits,
+        certificate=work.certificate,
     )

@@ -8,7 +8,7 @@ import pytest
 from roilqr_dist import adaptive
 from roilqr_dist.riccati import BackwardResult
 from roilqr_dist.rollouts import Gains, snapshots_to_arrow
-from roilqr_dist.sysid import identify
+from roilqr_dist.sysid import identify, identify_with_holdout
 
 
 def _bp(lin: float, quad: float) -> BackwardResult:
@@ -30,11 +30,14 @@ def test_trust_ratio_without_a_prediction_is_nan():
 
 
 @pytest.mark.parametrize(
-    "ratio, predicted, trusted",
-    [(0.9, 0.1, True), (0.2, 0.1, False), (float("nan"), 0.1, False), (-1.0, 5e-4, True), (0.2, 2e-3, False)],
+    "ratio, predicted, trusted, small",
+    [(0.9, 0.1, True, False), (0.2, 0.1, False, False), (float("nan"), 0.1, False, False)]
+    + [(-1.0, 5e-4, False, True), (0.2, 2e-3, False, False)],
 )
-def test_is_trusted(ratio, predicted, trusted):
-    assert adaptive.is_trusted(ratio, predicted, tol=1e-4, threshold=0.5) is trusted
+def test_trusted_and_small_are_apart(ratio, predicted, trusted, small):
+    """A model that predicts almost nothing is small, not trusted: it cannot vouch for an optimum."""
+    assert adaptive.is_trusted(ratio, threshold=0.5) is trusted
+    assert adaptive.is_small(predicted, tol=1e-4) is small
 
 
 def _linear_batch(a, b, n_pairs, noise_rows=()):
@@ -56,18 +59,18 @@ def test_holdout_fit_recovers_the_model_and_measures_the_held_back_rows():
     rng = np.random.default_rng(3)
     a, b = rng.standard_normal((3, 4, 4)), rng.standard_normal((3, 4, 2))
     exact = _linear_batch(a, b, n_pairs=8)
-    got_a, got_b, residual = adaptive.identify_with_holdout(exact, 3, holdout=2)
+    got_a, got_b, residual = identify_with_holdout(exact, 3, holdout=2)
     np.testing.assert_allclose(got_a, a, atol=1e-12)
     np.testing.assert_allclose(got_b, b, atol=1e-12)
     assert residual < 1e-12
     # a disturbance on a held-back row leaves the fit exact and shows in the residual
     disturbed = _linear_batch(a, b, n_pairs=8, noise_rows=(7,))
-    got_a, _, residual = adaptive.identify_with_holdout(disturbed, 3, holdout=2)
+    got_a, _, residual = identify_with_holdout(disturbed, 3, holdout=2)
     np.testing.assert_allclose(got_a, a, atol=1e-12)
     assert residual > 1e-3
     # holdout = 0 is the plain identification
     plain_a, plain_b = identify(exact, 3)
-    h_a, h_b, res0 = adaptive.identify_with_holdout(exact, 3, holdout=0)
+    h_a, h_b, res0 = identify_with_holdout(exact, 3, holdout=0)
     np.testing.assert_array_equal(h_a, plain_a) and np.testing.assert_array_equal(h_b, plain_b)
     assert np.isnan(res0)
 

@@ -17,7 +17,8 @@ from driver import api
 from roilqr_dist.backend import SerialBackend
 from roilqr_dist.config import resolve
 from roilqr_dist.errors import ConfigError
-from roilqr_dist.solver import MAX_ATTEMPTS, LoopState, regularised_step, solve
+from roilqr_dist.solver import LoopState, solve
+from roilqr_dist.step import MAX_ATTEMPTS, ReducedModel, regularised_step
 
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = {"n_nodes": 20, "T": 8, "max_iter": 6}
@@ -102,7 +103,7 @@ def test_resume_may_extend_max_iter_only(tmp_path):
     api.run("burgers", set=dict(SMALL, max_iter=2, tol=0.0), backend="serial", output=tmp_path / "r", progress=False)
     resumed = api.run(resume=tmp_path / "r", set={"max_iter": 4}, backend="serial", progress=False)
     assert resumed.final_cost == full.final_cost and resumed.iterations == 4
-    with pytest.raises(ConfigError, match="only max_iter, tol may change"):
+    with pytest.raises(ConfigError, match="only max_iter, tol, gtol may change"):
         api.run(resume=tmp_path / "r", set={"sigma": 1e-3}, backend="serial", progress=False)
 
 
@@ -158,8 +159,9 @@ def test_regularisation_stops_once_mu_is_pinned():
     a, b, derivatives = _quadratic_model()
     work = LoopState(0, np.zeros((problem.horizon, problem.n_u)), 1e10, 1.0)
     attempt = regularised_step(
-        run_config.solver, backend, a, b, derivatives, 1.0, 1e10, np.array([1.0, 0.5]), work, lambda _: None
-    )
+        run_config.solver, backend, ReducedModel(a, b, derivatives), cost=1.0, mu=1e10,
+        step_sizes=np.array([1.0, 0.5]), work=work, lap=lambda _: None,
+    )  # fmt: skip
     assert not attempt.accepted and attempt.reason == "no admissible step"
     assert backend.searches == 1  # a second search at the same mu would repeat the first exactly
 
@@ -171,8 +173,9 @@ def test_every_cholesky_failing_is_regularisation_exhausted():
     a, b, derivatives = _quadratic_model(curvature=-1e6)  # Q_uu far from positive definite for every mu <= mu_max
     work = LoopState(0, np.zeros((problem.horizon, problem.n_u)), 1e-6, 1.0)
     attempt = regularised_step(
-        run_config.solver, backend, a, b, derivatives, 1.0, 1e-6, np.array([1.0]), work, lambda _: None
-    )
+        run_config.solver, backend, ReducedModel(a, b, derivatives), cost=1.0, mu=1e-6,
+        step_sizes=np.array([1.0]), work=work, lap=lambda _: None,
+    )  # fmt: skip
     assert not attempt.accepted and attempt.reason == "regularisation exhausted" and backend.searches == 0
     assert attempt.mu <= 1.0 and MAX_ATTEMPTS >= 2
 

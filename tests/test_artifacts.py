@@ -54,6 +54,7 @@ def test_iterations_parquet_matches_records(burgers_run):
         "clamped",
     ]
     fields += ["trust_ratio", "predicted_decrease", "holdout_residual", "trusted", "basis_level", "memory"]
+    fields += ["certificate", "certified", "gradient_norm", "refine_step"]
     expected = fields + [f"seconds_{p}" for p in PHASES]
     assert table.column_names == expected
     assert table.schema.field("iteration").type == pa.int32()
@@ -186,10 +187,10 @@ def test_identity_basis_stores_a_flag_not_an_eye_matrix(tmp_path, caplog):
 
 
 def test_gains_are_paired_with_their_own_basis(tmp_path):
-    """A run ending on 'no admissible step' built one more basis after its last accepted gains: the policy must use the
-    gains' basis."""
+    """A run whose last iteration found no admissible step built one more basis after its last accepted gains: the
+    policy must use the gains' basis."""
     run_config, problem, result = _solve("burgers", max_iter=60, n_nodes=20, tol=0.0)
-    assert result.stop_reason == "no admissible step"
+    assert result.records[-1].step == 0.0 and result.records[-1].certificate is not None  # stopped at the check
     assert result.gain_modes is not None and result.gains.feedback.shape[2] == result.gain_modes.shape[1]
     artifacts.write_all(tmp_path, run_config, problem, result)
     with np.load(tmp_path / "policy.npz", allow_pickle=False) as data:

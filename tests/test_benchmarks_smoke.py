@@ -87,9 +87,8 @@ def test_peer_lbfgs_smoke(tmp_path):
     for r in data["results"]:
         ro, peer = r["roilqr"], r["lbfgs"]
         horizon, n_u = ro["problem"]["T"], ro["problem"]["n_u"]
-        # every L-BFGS-B evaluation is one batched rollout of 2 T n_u + 1 sequences of T steps
-        assert peer["one_step_simulations"] == peer["function_evaluations"] * (2 * horizon * n_u + 1) * horizon
-        assert peer["trajectories"] * horizon == peer["one_step_simulations"]
+        # every L-BFGS-B evaluation is a forward pass (T steps) and the certificate's gradient, n_u T (T + 1)
+        assert peer["one_step_simulations"] == peer["function_evaluations"] * (horizon + n_u * horizon * (horizon + 1))
         assert ro["perturbation_simulations"] == sum(2 * p * horizon for p in ro["pairs"])
         assert ro["forward_and_line_search_simulations"] > 0
 

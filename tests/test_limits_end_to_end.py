@@ -21,7 +21,7 @@ from driver import formats as f
 from driver.cli import main
 from roilqr_dist import SerialBackend, resolve, solve
 from roilqr_dist.lbfgs import lbfgs_reference
-from roilqr_dist.solver import initial_controls, run_limits
+from roilqr_dist.solver import initial_controls
 
 BOUNDED = {
     "burgers": {"u_min": -1.5, "u_max": 1.5},
@@ -37,7 +37,7 @@ def bounded_optimum():
     for name, limits_and_size in BOUNDED.items():
         run = resolve(name, {**limits_and_size, "init": "zeros"})
         problem = run.build_problem()
-        limits = run_limits(problem, run.solver)
+        limits = run.solver.limits(problem)
         ref = lbfgs_reference(problem, initial_controls(problem, run.solver), limits=limits)
         assert "CONVERGENCE" in ref.message, ref.message
         assert (

@@ -27,7 +27,7 @@ import numpy as np
 import pyarrow as pa
 import ray
 
-from roilqr_dist import config, memory
+from roilqr_dist import certificate, config, memory
 from roilqr_dist.policy import evaluate_episodes
 from roilqr_dist.rollouts import (
     Block,
@@ -77,6 +77,10 @@ class RolloutWorkerImpl:
         )
         self._last_candidates = (controls, states)
         return costs, controls
+
+    def gradient(self, nominal: Nominal, rows: Sequence[tuple[int, int]], fd_step: float) -> np.ndarray:
+        """S+ / S- [len(rows), 2] of the certificate's central-difference rows (roilqr_dist.certificate)."""
+        return certificate.tail_sums(self.problem, nominal.states, nominal.controls, rows, fd_step)
 
     def evaluate(
         self, policy_arrays: Mapping[str, Any], noise: float, seed: int, episodes: Sequence[int]

@@ -7,8 +7,10 @@ what a unit is:
 - perturbations: a contiguous run of the T x n (t, pair) rows, i.e. blocks
   (t, first pair, end pair), so a phase can use more workers than T;
 - line search: a contiguous run of candidates (step sizes);
-- forward pass: one unit, sent to the worker that simulated the accepted
-  candidate (it answers from its cache);
+- forward pass: one unit; for the accepted candidate it goes to the worker
+  that simulated it (it answers from its cache);
+- certificate gradient: runs of its central-difference rows (t, j), cut to
+  nearly equal work (a row at t rolls T - t steps);
 - evaluation: a contiguous run of episodes.
 
 How many units a phase gets comes from :class:`workers.costmodel.CostModel`
@@ -30,6 +32,7 @@ import pyarrow as pa
 import ray
 from ray.exceptions import ObjectLostError
 
+from roilqr_dist import certificate
 from roilqr_dist import config as _config
 from roilqr_dist.backend import RolloutBackend
 from roilqr_dist.rollouts import Gains, Nominal, PerturbSpec
@@ -174,10 +177,37 @@ class WorkerPool(RolloutBackend):
     # ------------------------------------------------------------------ RolloutBackend
 
     def forward(self, controls: np.ndarray) -> np.ndarray:
+        return self._forward(np.asarray(controls, dtype=float), None)
+
+    def accepted_states(self, controls: np.ndarray) -> tuple[np.ndarray, int]:
+        """Sent to the worker that simulated the candidate, which answers from its cache (0 simulations)."""
         controls = np.asarray(controls, dtype=float)
         owner = next((wid for applied, wid in self._candidate_owners if np.array_equal(applied, controls)), None)
+        return self._forward(controls, owner), 0
+
+    def _forward(self, controls: np.ndarray, owner: int | None) -> np.ndarray:
         (states,), _ = self._run("forward", [Unit("forward", (controls,), rows=controls.shape[0], prefer=owner)])
         return np.array(states)  # ray.get hands back read-only views: give the caller its own array
+
+    def gradient(self, problem, nominal: Nominal, fd_step: float) -> certificate.Gradient:
+        """The certificate's central-difference rows, cut into units of nearly equal work (a row at t rolls T - t)."""
+        self._require()
+        if nominal is not self._nominal:
+            self.set_nominal(nominal)
+        horizon, n_u = nominal.controls.shape
+        rows = certificate.gradient_rows(horizon, n_u)
+        work = certificate.row_simulations(rows, horizon)
+        parts = self.model.units("gradient", work, len(self.slots.live), len(rows), self._row_s("gradient", 1.0))
+        chunks = certificate.balanced_chunks(rows, horizon, parts)
+        units = [
+            Unit("gradient", (_NOMINAL, chunk, fd_step), rows=certificate.row_simulations(chunk, horizon))
+            for chunk in chunks
+        ]
+        sums, _ = self._run("gradient", units)
+        ordered = [row for chunk in chunks for row in chunk]
+        grad = certificate.assemble(ordered, np.concatenate([np.asarray(x) for x in sums]), nominal.controls,
+                                    problem.cost.r, fd_step)  # fmt: skip
+        return certificate.Gradient(grad, work)
 
     def set_nominal(self, nominal: Nominal) -> None:
         self.slots.reconcile()

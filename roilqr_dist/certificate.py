@@ -1,0 +1,229 @@
+"""The full-order optimality certificate: the gradient of J over the whole control sequence, from rollouts.
+
+Why: a reduced model only predicts what its subspace sees, so no reduced
+quantity (relative decrease, trust ratio, predicted decrease) can say that an
+answer is optimal.  The controls are few (T n_u, 40-160 on the built-ins) even
+when the state is huge, so the full-order gradient g = dJ/dU is cheap to
+measure from the black box: a central difference on u_t needs only the steps
+t..T-1 from the nominal state x_t.  Row (t, j, +/-) starts at xbar_t, applies
+ubar_t +/- h e_j and then ubar_{t+1..T-1}; the costs before t do not change,
+the effort term at t is exact (d/du r|u|^2 = 2 r u), so
+
+    g[t, j] = 2 r ubar[t, j] + (S+ - S-) / (2 h),   S = sum_{s > t} w_s |x_s - x_g|^2,
+
+n_u T (T + 1) one-step simulations in all.  Rows are independent and the
+simulators are batch-invariant, so the gradient has the same bits however its
+rows are split among workers.
+
+The measure is scale-free: the relative decrease a Gauss-Newton model of J in
+control space predicts for the full gradient,
+
+    gap = 1/2 g_F^T H_FF^{-1} g_F / J,   H = 2 r I + 2 sum_s w_s G_s^T G_s,
+
+where G_s maps a control change to the reduced state change at step s under
+the identified model, and F are the free controls (under actuator limits the
+projected gradient: a component pushing out of the box at an active limit is
+zero).  The reduced responses are projections of the full ones, so H
+underestimates the Gauss-Newton curvature in directions the basis misses:
+a model that misses a descent direction makes ``gap`` larger, not smaller.
+The same quadratic gives the step the loop takes when the check fails,
+dU = -H_FF^{-1} g_F (see :mod:`roilqr_dist.solver`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+from .cost import state_weights
+from .limits import Limits
+from .problems.base import Problem
+from .rollouts import _checked, _step
+
+# Central-difference step on a control (the controls of the built-ins are O(1)):
+# truncation O(h^2) and rounding O(eps J / h) are both far below any gtol.
+FD_STEP = 1e-6
+
+Row = tuple[int, int]  # (t, j): the central difference on control j at step t
+
+
+@dataclass(frozen=True)
+class Gradient:
+    """dJ/dU [T, n_u] and the one-step simulations it took."""
+
+    gradient: np.ndarray
+    simulations: int
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """One optimality check at the end of an iteration (kept in the checkpoint)."""
+
+    iteration: int  # the iteration whose final controls were checked
+    cost: float  # J there
+    measure: float  # predicted relative gap 1/2 g_F^T H_FF^-1 g_F / J (inf: no curvature model)
+    gtol: float
+    gradient_norm: float  # |g_F|, the projected gradient's norm
+    simulations: int  # one-step simulations of the gradient
+    gradient: np.ndarray  # g_F [T, n_u]
+
+    @property
+    def certified(self) -> bool:
+        return bool(self.measure <= self.gtol)
+
+    def describe(self) -> str:
+        op = "<=" if self.certified else ">"
+        return f"predicted gap {self.measure:.2e} {op} gtol {self.gtol:.0e}, |g| = {self.gradient_norm:.3g}"
+
+
+def gradient_rows(horizon: int, n_u: int) -> list[Row]:
+    """Every (t, j), ordered by t (a row at t costs 2 (T - t) one-step simulations)."""
+    return [(t, j) for t in range(horizon) for j in range(n_u)]
+
+
+def row_simulations(rows: Sequence[Row], horizon: int) -> int:
+    return int(sum(2 * (horizon - t) for t, _ in rows))
+
+
+def balanced_chunks(rows: Sequence[Row], horizon: int, parts: int) -> list[list[Row]]:
+    """``rows`` (ordered by t) as at most ``parts`` contiguous runs of nearly equal simulations (work units)."""
+    rows = list(rows)
+    parts = max(1, min(parts, len(rows)))
+    cumulative = np.cumsum([2 * (horizon - t) for t, _ in rows])
+    targets = cumulative[-1] * np.arange(1, parts) / parts
+    cuts = sorted(set(int(i) + 1 for i in np.searchsorted(cumulative, targets)))
+    bounds = [0] + [c for c in cuts if 0 < c < len(rows)] + [len(rows)]
+    return [rows[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+def tail_sums(
+    problem: Problem, states: np.ndarray, controls: np.ndarray, rows: Sequence[Row], fd_step: float = FD_STEP
+) -> np.ndarray:
+    """S+ and S- [len(rows), 2] of the central-difference rows (module docstring), as batched rollouts.
+
+    All rows advance together; a row at t joins the batch at step t from xbar_t.
+    Each row's numbers are the same in any batch, on any worker.
+    """
+    horizon, n_u = controls.shape
+    weights = state_weights(problem.cost, horizon)
+    rows = list(rows)
+    starts = np.array([t for t, _ in rows], dtype=int)
+    out = np.zeros((len(rows), 2))
+    x = np.empty((0, problem.n_x))
+    active = np.empty(0, dtype=int)  # row index of each batch row (two per row: + then -)
+    sign = np.empty(0)
+    what = "the certificate's gradient rollouts"
+    for s in range(int(starts.min(initial=horizon)), horizon):
+        new = np.flatnonzero(starts == s)
+        if new.size:
+            x = np.vstack([x, np.repeat(states[s][None, :], 2 * new.size, axis=0)])
+            active = np.concatenate([active, np.repeat(new, 2)])
+            sign = np.concatenate([sign, np.tile([1.0, -1.0], new.size)])
+        u = np.repeat(controls[s][None, :], active.size, axis=0)
+        joining = starts[active] == s
+        cols = np.array([rows[i][1] for i in active[joining]], dtype=int)
+        u[np.flatnonzero(joining), cols] += sign[joining] * fd_step
+        x = _checked(problem, _step(problem, x, u, f"{what} at t = {s}"), f"{what} at t = {s}", active.size)
+        err = x - problem.goal
+        sq = weights[s + 1] * np.einsum("ij,ij->i", err, err)
+        np.add.at(out, (active, (sign < 0).astype(int)), sq)
+    return out
+
+
+def assemble(
+    rows: Sequence[Row], sums: np.ndarray, controls: np.ndarray, r: float, fd_step: float = FD_STEP
+) -> np.ndarray:
+    """g [T, n_u] from the rows' S+ / S- (module docstring)."""
+    g = 2.0 * r * np.asarray(controls, dtype=float)
+    for (t, j), (plus, minus) in zip(rows, sums):
+        g[t, j] += (plus - minus) / (2.0 * fd_step)
+    return g
+
+
+def gradient(problem: Problem, states: np.ndarray, controls: np.ndarray, fd_step: float = FD_STEP) -> Gradient:
+    """dJ/dU at (states, controls) in this process, every row in one batched rollout."""
+    rows = gradient_rows(*controls.shape)
+    sums = tail_sums(problem, states, controls, rows, fd_step)
+    return Gradient(assemble(rows, sums, controls, problem.cost.r, fd_step), row_simulations(rows, controls.shape[0]))
+
+
+def gradient_by_forward(
+    problem: Problem, forward: Callable[[np.ndarray], np.ndarray], controls: np.ndarray, fd_step: float = FD_STEP
+) -> Gradient:
+    """dJ/dU through whole forward passes only (2 T n_u of them): what any backend can do."""
+    horizon, n_u = controls.shape
+    weights = state_weights(problem.cost, horizon)
+    rows = gradient_rows(horizon, n_u)
+    sums = np.zeros((len(rows), 2))
+    for i, (t, j) in enumerate(rows):
+        for k, sign in enumerate((1.0, -1.0)):
+            bumped = np.array(controls, dtype=float)
+            bumped[t, j] += sign * fd_step
+            err = forward(bumped)[t + 1 :] - problem.goal
+            sums[i, k] = float(np.sum(weights[t + 1 :] * np.einsum("ij,ij->i", err, err)))
+    return Gradient(assemble(rows, sums, controls, problem.cost.r, fd_step), 2 * horizon * len(rows))
+
+
+def projected(g: np.ndarray, controls: np.ndarray, limits: Limits | None) -> tuple[np.ndarray, np.ndarray]:
+    """(g_F, free mask): a component pushing out of the box at an active limit is not free (and zero)."""
+    free = np.ones(g.shape, dtype=bool)
+    if limits is not None and limits.bounded:
+        lower = np.broadcast_to(limits.lower_array, g.shape)
+        upper = np.broadcast_to(limits.upper_array, g.shape)
+        free &= ~((controls <= lower) & (g > 0)) & ~((controls >= upper) & (g < 0))
+    return np.where(free, g, 0.0), free
+
+
+def model_hessian(a: np.ndarray, b: np.ndarray, weights: np.ndarray, r: float) -> np.ndarray:
+    """H [T n_u, T n_u] = 2 r I + 2 sum_s w_s G_s^T G_s of the reduced LTV model d_alpha' = A d_alpha + B d_u."""
+    horizon, p, n_u = b.shape
+    sens = np.zeros((p, horizon * n_u))  # d alpha_s / d U, propagated forward
+    h = 2.0 * r * np.eye(horizon * n_u)
+    for t in range(horizon):
+        sens = a[t] @ sens
+        sens[:, t * n_u : (t + 1) * n_u] += b[t]
+        h += 2.0 * weights[t + 1] * (sens.T @ sens)
+    return h
+
+
+def newton_step(g_free: np.ndarray, free: np.ndarray, hessian: np.ndarray) -> tuple[np.ndarray, float]:
+    """(dU = -H_FF^{-1} g_F [T, n_u], 1/2 g_F^T H_FF^{-1} g_F): the model's step and the decrease it predicts."""
+    idx = np.flatnonzero(free.ravel())
+    step = np.zeros(g_free.size)
+    if idx.size:
+        rhs = g_free.ravel()[idx]
+        try:
+            sol = cho_solve(cho_factor(hessian[np.ix_(idx, idx)]), rhs)
+        except LinAlgError:  # r = 0 and a rank-deficient model: no curvature to trust
+            return np.zeros_like(g_free), float("inf")
+        step[idx] = -sol
+        return step.reshape(g_free.shape), 0.5 * float(rhs @ sol)
+    return step.reshape(g_free.shape), 0.0
+
+
+def check(
+    iteration: int,
+    cost: float,
+    grad: Gradient,
+    controls: np.ndarray,
+    limits: Limits | None,
+    hessian: np.ndarray,
+    gtol: float,
+) -> tuple[Certificate, np.ndarray]:
+    """The certificate at (controls, cost) and the model's full-order step dU [T, n_u]."""
+    g_free, free = projected(grad.gradient, controls, limits)
+    step, decrease = newton_step(g_free, free, hessian)
+    measure = decrease / cost if cost > 0 else (0.0 if decrease == 0 else float("inf"))
+    cert = Certificate(
+        iteration=iteration,
+        cost=float(cost),
+        measure=float(measure),
+        gtol=float(gtol),
+        gradient_norm=float(np.linalg.norm(g_free)),
+        simulations=grad.simulations,
+        gradient=g_free,
+    )
+    return cert, step

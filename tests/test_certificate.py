@@ -1,0 +1,187 @@
+"""The full-order certificate: its gradient, its measure, and the loop's use of it.
+
+Independent truths: central differences of the whole cost from full open-loop
+rollouts (the gradient), the brute-force least-squares optimum of a linear
+problem (the measure is the exact relative gap there), and L-BFGS-B on a
+problem whose reduced model is deliberately poor (the certificate must fail).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from test_solver_linear import LinearProblem, brute_force
+
+from roilqr_dist import SerialBackend, certificate, solve
+from roilqr_dist.backend import RolloutBackend
+from roilqr_dist.config import SolverConfig, resolve
+from roilqr_dist.cost import state_weights, trajectory_cost
+from roilqr_dist.limits import Limits
+from roilqr_dist.rollouts import forward, open_loop_many
+from roilqr_dist.solver import LoopState
+
+SMALL = {"n_nodes": 20, "T": 8}
+
+
+def whole_cost_gradient(problem, controls: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    """dJ/dU by central differences of J itself, every perturbed sequence rolled from x0."""
+    n = controls.size
+    bumps = np.eye(n).reshape(n, *controls.shape) * h
+    batch = np.concatenate([controls + bumps, controls - bumps])
+    costs = trajectory_cost(problem.cost, problem.goal, open_loop_many(problem, batch), batch)
+    return ((costs[:n] - costs[n:]) / (2 * h)).reshape(controls.shape)
+
+
+def test_gradient_matches_whole_rollout_differences_and_counts_its_simulations():
+    problem = resolve("burgers", SMALL).build_problem()
+    controls = np.random.default_rng(1).standard_normal((problem.horizon, problem.n_u)) * 0.3
+    states = forward(problem, controls)
+    got = certificate.gradient(problem, states, controls)
+    want = whole_cost_gradient(problem, controls)
+    assert np.max(np.abs(got.gradient - want)) <= 1e-6 * np.max(np.abs(want))
+    t_, n_u = problem.horizon, problem.n_u
+    assert got.simulations == n_u * t_ * (t_ + 1)
+    by_forward = certificate.gradient_by_forward(problem, lambda u: forward(problem, u), controls)
+    assert by_forward.simulations == 2 * t_ * n_u * t_
+    np.testing.assert_allclose(by_forward.gradient, got.gradient, rtol=0, atol=1e-7 * np.max(np.abs(want)))
+
+
+def test_gradient_rows_have_the_same_bits_in_any_split():
+    problem = resolve("allen_cahn", {"N": 12}).build_problem()
+    controls = np.random.default_rng(2).standard_normal((problem.horizon, problem.n_u))
+    states = forward(problem, controls)
+    rows = certificate.gradient_rows(problem.horizon, problem.n_u)
+    whole = certificate.tail_sums(problem, states, controls, rows)
+    for parts in (2, 3, 7, len(rows)):
+        chunks = certificate.balanced_chunks(rows, problem.horizon, parts)
+        assert [r for c in chunks for r in c] == rows and len(chunks) <= parts
+        pieces = np.concatenate([certificate.tail_sums(problem, states, controls, c) for c in chunks])
+        assert np.array_equal(pieces, whole)
+    work = [certificate.row_simulations(c, problem.horizon) for c in certificate.balanced_chunks(rows, 10, 4)]
+    assert max(work) <= 1.5 * min(work)  # nearly equal work, although a row at t rolls T - t steps
+
+
+def test_projected_gradient_zeroes_what_pushes_out_of_the_box():
+    limits = Limits((-1.0, 0.0), (1.0, 2.0))
+    controls = np.array([[-1.0, 0.5], [1.0, 2.0], [0.0, 0.0]])
+    g = np.array([[3.0, 1.0], [-2.0, 4.0], [1.0, -5.0]])
+    got, free = certificate.projected(g, controls, limits)
+    # at u_min with g > 0 (descent -g leaves the box): clamped; at u_max with g < 0: clamped
+    assert free.tolist() == [[False, True], [False, True], [True, True]]
+    assert got.tolist() == [[0.0, 1.0], [0.0, 4.0], [1.0, -5.0]]
+
+
+def test_measure_is_the_exact_relative_gap_on_a_linear_problem():
+    """For linear dynamics and the exact model, 1/2 g^T H^-1 g is J - J* and dU lands on the optimum."""
+    prob = LinearProblem(horizon=6)
+    optimum, best = brute_force(prob)
+    controls = optimum + np.random.default_rng(3).standard_normal(optimum.shape)
+    states = forward(prob, controls)
+    cost = float(trajectory_cost(prob.cost, prob.goal, states, controls))
+    grad = certificate.gradient(prob, states, controls)
+    a = np.repeat(prob.a[None], prob.horizon, axis=0)
+    b = np.repeat(prob.b[None], prob.horizon, axis=0)
+    hessian = certificate.model_hessian(a, b, state_weights(prob.cost, prob.horizon), prob.cost.r)
+    cert, step = certificate.check(0, cost, grad, controls, None, hessian, 1e-4)
+    assert cert.measure == pytest.approx((cost - best) / cost, rel=1e-6)
+    assert not cert.certified
+    np.testing.assert_allclose(controls + step, optimum, atol=1e-5)
+
+
+class ForwardOnly(RolloutBackend):
+    """A third-party backend: forward and candidates only, so it gets the defaults of the contract."""
+
+    def __init__(self, problem):
+        self.inner = SerialBackend(problem)
+
+    def forward(self, controls):
+        return self.inner.forward(controls)
+
+    def set_nominal(self, nominal):
+        self.inner.set_nominal(nominal)
+
+    def perturb(self, spec):
+        return self.inner.perturb(spec)
+
+    def candidates(self, gains, step_sizes):
+        return self.inner.candidates(gains, step_sizes)
+
+
+def test_a_third_party_backend_gets_the_certificate_and_honest_counts():
+    rc = resolve("burgers", SMALL)
+    problem = rc.build_problem()
+    serial = solve(problem, rc.solver, SerialBackend(problem))
+    other = solve(problem, rc.solver, ForwardOnly(problem))
+    assert serial.success and other.success
+    assert other.final_cost == pytest.approx(serial.final_cost, rel=1e-9)
+    t_, n_u, checks = problem.horizon, problem.n_u, sum(r.certificate is not None for r in other.records)
+    assert other.simulations["certificate"] == checks * 2 * t_ * n_u * t_  # whole forward passes by default
+    assert serial.simulations["certificate"] == checks * n_u * t_ * (t_ + 1)
+    assert other.simulations["forward"] == serial.simulations["forward"] + t_ * sum(
+        1 for r in other.records if r.step > 0 or r.refine_step > 0
+    )  # the default accepted_states simulates the accepted candidate again
+
+
+def test_converged_needs_the_certificate_and_the_message_says_so():
+    rc = resolve("burgers", SMALL)
+    problem = rc.build_problem()
+    res = solve(problem, rc.solver, SerialBackend(problem))
+    assert res.success and res.certificate is not None and res.certificate.certified
+    assert res.certificate.cost == res.final_cost and res.records[-1].certified
+    assert "certified" in res.message and "gtol" in res.message
+    strict = dataclasses.replace(rc.solver, gtol=1e-12, max_iter=res.iterations + 3)
+    again = solve(problem, strict, SerialBackend(problem))
+    assert not again.success  # a gtol below the finite-difference floor is never met: honest, not converged
+    assert again.final_cost <= res.final_cost
+
+
+@pytest.mark.parametrize("fields", [{"max_modes": 1, "refine": False}, {"preset": "paper"}])
+def test_a_poor_reduced_model_is_never_reported_optimal(fields):
+    """Burgers with a crippled basis: the reduced loop stalls above the L-BFGS-B optimum and must say so."""
+    from roilqr_dist.initial import initial_controls
+    from roilqr_dist.lbfgs import lbfgs_reference
+
+    rc = resolve("burgers", {**SMALL, **fields})
+    problem = rc.build_problem()
+    res = solve(problem, rc.solver, SerialBackend(problem))
+    best = lbfgs_reference(problem, initial_controls(problem, rc.solver)).cost
+    above = res.final_cost / best - 1.0
+    assert above > 1e-3, "the crippled model should not reach the optimum; the test would prove nothing"
+    assert not res.success and res.stop_reason in ("stalled", "no admissible step", "max_iter")
+    assert res.records[-1].certificate is not None and not res.records[-1].certified
+
+
+def test_resume_after_the_last_iteration_does_not_iterate_again():
+    rc = resolve("burgers", SMALL)
+    problem = rc.build_problem()
+    states: list[LoopState] = []
+
+    def keep(record, work):
+        states.append(dataclasses.replace(work, records=list(work.records), simulations=dict(work.simulations)))
+
+    whole = solve(problem, rc.solver, SerialBackend(problem), on_iteration=keep)
+    last = states[-1]
+    assert last.stop == "converged" and last.stop_rules == (rc.solver.tol, rc.solver.gtol, rc.solver.max_iter)
+    again = solve(problem, rc.solver, SerialBackend(problem), resume=dataclasses.replace(last))
+    assert again.iterations == whole.iterations and again.final_cost.hex() == whole.final_cost.hex()
+    assert np.array_equal(again.controls, whole.controls) and again.stop_reason == "converged"
+    assert np.array_equal(again.gains.feedback, whole.gains.feedback)
+    # a stricter tol reopens the stopped run; a larger max_iter alone does not
+    more = dataclasses.replace(rc.solver, max_iter=rc.solver.max_iter + 5)
+    assert solve(problem, more, SerialBackend(problem), resume=dataclasses.replace(last)).iterations == whole.iterations
+    stricter = dataclasses.replace(rc.solver, tol=1e-9, max_iter=whole.iterations + 2)
+    reopened = solve(problem, stricter, SerialBackend(problem), resume=dataclasses.replace(last))
+    assert reopened.iterations > whole.iterations and reopened.final_cost <= whole.final_cost
+    # between iterations: same bits as the uninterrupted run
+    middle = solve(problem, rc.solver, SerialBackend(problem), resume=dataclasses.replace(states[2]))
+    assert middle.final_cost.hex() == whole.final_cost.hex() and middle.iterations == whole.iterations
+
+
+def test_gtol_is_validated():
+    from roilqr_dist.errors import ConfigError
+
+    for bad in (0.0, 1.0, -1e-3):
+        with pytest.raises(ConfigError, match="gtol must be a number in"):
+            SolverConfig(gtol=bad)
