@@ -37,23 +37,22 @@ from .pod import pod_basis
 from .problems.base import Problem
 from .rollouts import Gains, Nominal, PerturbSpec
 from .step import MAX_ATTEMPTS, Attempt, ReducedModel, open_loop_step, regularised_step
+from .stopping import STOP_MESSAGES, no_progress_since_check, resumed_stop
 from .sysid import identify_with_holdout
 
 PHASES = ("forward", "pod", "rollouts", "identification", "backward", "line_search", "certificate")
-# Why a solve stopped; only "converged" is a success.
-STOP_MESSAGES = {
-    "converged": "certified: the full-order gradient predicts a relative gap below gtol",
-    "max_iter": "max_iter iterations were reached before the answer was certified",
-    "no admissible step": "no step size of the line search decreased the cost enough (Armijo), even with more "
-    "regularisation, and the full-order gradient check failed",
-    "regularisation exhausted": "Q_uu + mu I stayed indefinite up to the largest regularisation tried (mu_max, or "
-    "MAX_ATTEMPTS raises)",
-    "stalled": "the cost stopped decreasing but the full-order gradient check failed: the answer is above the optimum",
-}
 # One-step simulations are counted per phase of the loop.
 SIMULATION_PHASES = ("forward", "rollouts", "line_search", "certificate")
-# Re-exported: the update (roilqr_dist.step) and the initial guess (roilqr_dist.initial).
-__all__ = ["MAX_ATTEMPTS", "Attempt", "initial_controls", "projected_initial", "regularised_step", "solve"]
+# Re-exported: the update (roilqr_dist.step), the stop rules (.stopping) and the initial guess (.initial).
+__all__ = [
+    "MAX_ATTEMPTS",
+    "STOP_MESSAGES",
+    "Attempt",
+    "initial_controls",
+    "projected_initial",
+    "regularised_step",
+    "solve",
+]
 
 
 @dataclass(frozen=True)
@@ -105,7 +104,6 @@ class LoopState:
     gain_modes: np.ndarray | None = None  # the basis K_t acts in
     modes: np.ndarray | None = None  # the basis of the last iteration
     certificate: Certificate | None = None  # the last full-order check
-    checked_cost: float | None = None  # J at the last failed check (refining stops when it stops paying)
     stop: str | None = None  # the stop decision taken after the last iteration (None: go on)
     stop_rules: tuple[float, float, int] | None = None  # (tol, gtol, max_iter) it was taken under
 
@@ -235,26 +233,6 @@ def certify(run: _Run, work: LoopState, nominal: Nominal, cost: float, model: Re
     return cert, step
 
 
-def resumed_stop(work: LoopState, cfg: SolverConfig) -> str | None:
-    """The stored stop decision, if it still stands under ``cfg``'s stopping rules.
-
-    A ``max_iter`` stop gives way to a larger max_iter; any other stop to a
-    changed tol or gtol (``converged`` stands where the stored certificate and
-    decrease also pass the new rules).
-    """
-    if work.stop is None or work.stop_rules is None:
-        return None
-    tol, gtol, max_iter = work.stop_rules
-    if work.stop == "max_iter":
-        return "max_iter" if cfg.max_iter <= work.iteration else None
-    if (tol, gtol) == (cfg.tol, cfg.gtol):
-        return work.stop
-    last, cert = work.records[-1], work.certificate
-    if work.stop == "converged" and cert is not None and cert.measure <= cfg.gtol:
-        return "converged" if last.relative_decrease <= cfg.tol else None
-    return None
-
-
 def iterate(run: _Run, work: LoopState, states: np.ndarray, cost: float):
     """One iteration of Algorithm 1 (+ the certificate): (states, cost, record, stop reason or None)."""
     problem, cfg, backend = run.problem, run.cfg, run.backend
@@ -314,12 +292,12 @@ def iterate(run: _Run, work: LoopState, states: np.ndarray, cost: float):
     if settled:
         checked = Nominal(states, controls, modes, run.box)  # the rows and the refining step start here
         backend.set_nominal(checked)
+        previous = work.certificate
         cert, direction = certify(run, work, checked, cost, model, clock)
         work.certificate = cert
         check = {"certificate": cert.measure, "certified": cert.certified, "gradient_norm": cert.gradient_norm}
         stop = "converged" if cert.certified else (attempt.reason or "stalled")
-        if not cert.certified and cfg.refine and not _no_progress_since_check(work, cost, cfg.tol):
-            work.checked_cost = cost
+        if not cert.certified and cfg.refine and not no_progress_since_check(previous, cost):
             refined = open_loop_step(
                 cfg, backend, direction, -2.0 * cert.measure * cost, cost=cost, mu=work.mu,
                 step_sizes=run.step_sizes, work=work,
@@ -353,11 +331,6 @@ def iterate(run: _Run, work: LoopState, states: np.ndarray, cost: float):
         **check,
     )
     return states, cost, record, stop
-
-
-def _no_progress_since_check(work: LoopState, cost: float, tol: float) -> bool:
-    """The last failed check was at a cost this one improves on by at most tol: refining got nowhere."""
-    return work.checked_cost is not None and 1.0 - cost / work.checked_cost <= tol
 
 
 def solve(
