@@ -8,7 +8,7 @@ Each case varies what a reduced model finds hard: Kuramoto-Sivashinsky set up
 as public PDE-control suites set it up (``examples.pde_suite:KSSuite``: box
 actuator supports, cell weight 1, q = qT = r = 1, many ETDRK4 substeps),
 Burgers at low viscosity on a grid fine enough for the scheme (cell Peclet
-|u| dx / nu below 2), a phase-field goal orthogonal to the initial
+|u| dx / nu below 2; a substep short enough for large controls' CFL), a phase-field goal orthogonal to the initial
 trajectory, and bounded controls.  The optimum is L-BFGS-B over the whole
 control sequence from zeros and from the run's random guess (the lower of the
 two; both are recorded), run to gtol = 1e-9.  A run passes when it ends within
@@ -39,10 +39,14 @@ CASES: dict[str, tuple[str, dict, bool]] = {
     "ks_suite_coarse": (KS, {"dt": 0.05, "substeps": 10}, False),
     "ks_suite_coarse_8": (KS, {"dt": 0.05, "substeps": 10, "actuators": 8, "ic_seed": 2}, False),
     "ks_builtin_r001": ("kuramoto_sivashinsky", {"r": 0.01, "qT": 1.0}, False),
-    "burgers_nu001": ("burgers", {"nu": 0.01, "n_nodes": 200}, False),
-    "burgers_nu0005": ("burgers", {"nu": 0.005, "n_nodes": 400, "T": 10}, False),
+    "burgers_nu001": ("burgers", {"nu": 0.01, "n_nodes": 200, "dt": 0.0005, "K": 400}, False),
+    "burgers_nu0005": ("burgers", {"nu": 0.005, "n_nodes": 400, "dt": 0.0005, "K": 400, "T": 10}, False),
     "allen_cahn_orthogonal": ("allen_cahn", {"N": 20, "goal": "checkerboard"}, False),
-    "burgers_bounded": ("burgers", {"nu": 0.01, "n_nodes": 200, "u_min": -0.5, "u_max": 0.5}, False),
+    "burgers_bounded": (
+        "burgers",
+        {"nu": 0.01, "n_nodes": 200, "dt": 0.0005, "K": 400, "u_min": -0.5, "u_max": 0.5},
+        False,
+    ),
 }
 INITS = ("random", "zeros")
 BOUND = 1e-3  # success must mean within 0.1 % of the optimum

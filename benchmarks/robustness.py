@@ -177,46 +177,54 @@ def markdown(data: dict[str, Any]) -> str:
     )
 
 
-REGRESSION = {"burgers": {}, "allen_cahn": {"N": 50}, "cahn_hilliard": {"N": 20}}
-# adapt = false and holdout = 0 is the loop before basis adaptation, operation for operation.
-BEFORE = {"adapt": False, "holdout": 0}
+REGRESSION = {"burgers": {}, "allen_cahn": {"N": 50}, "cahn_hilliard": {"N": 20}, "kuramoto_sivashinsky": {}}
 
 
 def regression(repeats: int) -> dict[str, Any]:
-    """The three paper problems: defaults vs the pre-adaptation loop, interleaved, best time of ``repeats``."""
+    """The paper's three problems and the built-in KS from both guesses: gap to L-BFGS-B and the certificate's cost.
+
+    The certificate's share is measured inside each run (its own phase of
+    simulations and of wall time), best total time of ``repeats``.
+    """
     import json
 
     peer = {
         r["problem"]: r["lbfgs"]["final_cost"]
         for r in json.loads((c.DEFAULT_OUT / "peer_lbfgs.json").read_text())["results"]
     }
-    out = {}
+    out: dict[str, Any] = {}
     for name, size in REGRESSION.items():
         for init in ("random", "zeros"):
-            runs: dict[str, list] = {"before": [], "adaptive": []}
-            for rep in range(repeats):
-                order = (("before", BEFORE), ("adaptive", {}))
-                for label, extra in order if rep % 2 == 0 else order[::-1]:  # ABBA: neither always runs first
-                    summary, result, _ = _runs.run_solver(name, {**size, "init": init, **extra})
-                    runs[label].append((summary, result))
-            row = {}
-            for label, items in runs.items():
-                summary, result = items[0]
-                row[label] = {
-                    "seconds_best": min(s["seconds"] for s, _ in items),
-                    "final_cost": result.final_cost,
-                    "iterations": result.iterations,
-                    "modes": [r.modes for r in result.records],
-                    "stop_reason": result.stop_reason,
-                    "gap_to_lbfgs": (result.final_cost - peer[name]) / peer[name],
-                }
-            row["time_ratio"] = row["adaptive"]["seconds_best"] / row["before"]["seconds_best"]
+            overrides = {**size, "init": init}
+            if name not in peer:  # KS: L-BFGS-B from the same guess, once
+                run_config = resolve(name, overrides)
+                problem = run_config.build_problem()
+                peer[name] = lbfgs.lbfgs_reference(problem, initial_controls(problem, run_config.solver)).cost
+            runs = [_runs.run_solver(name, overrides)[:2] for _ in range(repeats)]
+            summary, result = min(runs, key=lambda r: r[0]["seconds"])
+            cert_s = sum(r.seconds.get("certificate", 0.0) for r in result.records)
+            cert_sims = result.simulations.get("certificate", 0)
+            row = {
+                "final_cost": result.final_cost,
+                "gap_to_lbfgs": (result.final_cost - peer[name]) / peer[name],
+                "stop_reason": result.stop_reason,
+                "certified": result.success,
+                "measure": None if result.certificate is None else result.certificate.measure,
+                "checks": sum(1 for r in result.records if r.certificate is not None),
+                "iterations": result.iterations,
+                "modes": [r.modes for r in result.records],
+                "seconds_best": summary["seconds"],
+                "certificate_seconds": cert_s,
+                "simulations": result.total_simulations,
+                "certificate_simulations": cert_sims,
+                "time_overhead": cert_s / max(summary["seconds"] - cert_s, 1e-12),
+                "simulation_overhead": cert_sims / max(result.total_simulations - cert_sims, 1),
+            }
             out[f"{name}/{init}"] = row
             print(
-                f"{name:14s} {init:6s} before {row['before']['seconds_best']:.3f} s adaptive "
-                f"{row['adaptive']['seconds_best']:.3f} s "
-                f"ratio {row['time_ratio']:.2f} gap {row['adaptive']['gap_to_lbfgs']:.1e} modes "
-                f"{row['adaptive']['modes']}",
+                f"{name:22s} {init:6s} cost {row['final_cost']:.10g} gap {row['gap_to_lbfgs']:.1e} "
+                f"{row['stop_reason']} checks {row['checks']} time +{row['time_overhead']:.1%} "
+                f"sims +{row['simulation_overhead']:.1%} ({summary['seconds']:.3f} s)",
                 flush=True,
             )
     return {"lbfgs_costs": peer, "runs": out}
@@ -225,41 +233,30 @@ def regression(repeats: int) -> dict[str, Any]:
 def regression_markdown(data: dict[str, Any]) -> str:
     rows = []
     for key, r in data["regression"]["runs"].items():
-        a, b = r["adaptive"], r["before"]
         rows.append(
             [
                 key,
-                f"{a['final_cost']:.8g}",
-                f"{a['gap_to_lbfgs']:.1e}",
-                f"{min(a['modes'])}-{max(a['modes'])}",
-                a["iterations"],
-                a["stop_reason"],
-                c.fmt_seconds(a["seconds_best"]),
-                c.fmt_seconds(b["seconds_best"]),
-                f"{r['time_ratio']:.2f}x",
+                f"{r['final_cost']:.10g}",
+                f"{r['gap_to_lbfgs']:.1e}",
+                "yes" if r["certified"] else f"**no** ({r['stop_reason']})",
+                f"{r['measure']:.1e}",
+                r["checks"],
+                r["iterations"],
+                f"{min(r['modes'])}-{max(r['modes'])}",
+                f"{r['simulations']:,} (+{r['simulation_overhead']:.0%})",
+                f"{c.fmt_seconds(r['seconds_best'])} (+{r['time_overhead']:.0%})",
             ]
         )
+    header = ["problem/init", "cost", "above L-BFGS-B", "certified", "predicted gap", "checks", "iterations"]
+    header += ["modes p", "one-step sims (certificate's share)", "solver time (certificate's share)"]
     return "\n\n".join(
         [
-            "# No regression: the paper problems with basis adaptation on (defaults) vs off (adapt = false, holdout = "
-            "0)",
+            "# No regression: the paper's problems and the built-in KS, certified, against L-BFGS-B",
             c.machine_line(data["machine"]),
-            "Serial, seed 0, run interleaved in one process; best wall time of the repeats. L-BFGS-B costs from "
-            "benchmarks/results/peer_lbfgs.json.",
-            c.table(
-                [
-                    "problem/init",
-                    "cost",
-                    "above L-BFGS-B",
-                    "modes p",
-                    "iterations",
-                    "stop",
-                    "time (adaptive)",
-                    "time (before)",
-                    "ratio",
-                ],
-                rows,
-            ),
+            "Serial, seed 0, defaults (gtol = 2e-5); best wall time of the repeats. The certificate's share is its own "
+            "phase of the same run over the rest of it. L-BFGS-B costs: benchmarks/results/peer_lbfgs.json (KS: "
+            "L-BFGS-B from the same guess, run here).",
+            c.table(header, rows),
         ]
     )
 
@@ -272,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--regression",
         action="store_true",
-        help="instead: the three paper problems, adaptation on vs off, side by side",
+        help="instead: the paper's problems and KS from both guesses, certified, with the certificate's overhead",
     )
     parser.add_argument("--repeats", type=int, default=3)
     c.add_out_argument(parser)

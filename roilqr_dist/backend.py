@@ -63,13 +63,13 @@ class RolloutBackend(ABC):
         """
         return self.forward(controls), int(controls.shape[0])
 
-    def gradient(self, problem: Problem, nominal: Nominal, fd_step: float) -> Gradient:
-        """dJ/dU at the nominal by central differences (:mod:`roilqr_dist.certificate`).
+    def gradient(self, problem: Problem, nominal: Nominal, stencil: certificate.Stencil) -> Gradient:
+        """dJ/dU at the nominal by finite differences (:mod:`roilqr_dist.certificate`).
 
-        Default: 2 T n_u whole forward passes.  ``nominal`` is the one last
-        published with :meth:`set_nominal`.
+        Default: T n_u whole forward passes (one-sided stencil).  ``nominal`` is
+        the one last published with :meth:`set_nominal`.
         """
-        return certificate.gradient_by_forward(problem, self.forward, nominal.controls, fd_step)
+        return certificate.gradient_by_forward(problem, self.forward, nominal.states, nominal.controls, stencil)
 
     def workers_alive(self) -> int:
         return 1
@@ -103,8 +103,8 @@ class SerialBackend(RolloutBackend):
         cached = reuse_candidate(self._last_candidates, controls)
         return (forward(self.problem, controls), int(controls.shape[0])) if cached is None else (cached, 0)
 
-    def gradient(self, problem: Problem, nominal: Nominal, fd_step: float) -> Gradient:
-        return certificate.gradient(self.problem, nominal.states, nominal.controls, fd_step)
+    def gradient(self, problem: Problem, nominal: Nominal, stencil: certificate.Stencil) -> Gradient:
+        return certificate.gradient(self.problem, nominal.states, nominal.controls, stencil)
 
     def set_nominal(self, nominal: Nominal) -> None:
         self._nominal = nominal

@@ -11,9 +11,15 @@ the effort term at t is exact (d/du r|u|^2 = 2 r u), so
 
     g[t, j] = 2 r ubar[t, j] + (S+ - S-) / (2 h),   S = sum_{s > t} w_s |x_s - x_g|^2,
 
-n_u T (T + 1) one-step simulations in all.  Rows are independent and the
-simulators are batch-invariant, so the gradient has the same bits however its
-rows are split among workers.
+n_u T (T + 1) one-step simulations in all.  The certificate uses the
+one-sided difference (S+ - S0) / h instead, S0 from the nominal itself, for
+half of that (n_u T (T + 1) / 2): its O(h) truncation, h / 2 times a
+curvature, was at most 5e-4 of the gradient's norm at the certified ends of
+the default problems and KS (measured against the central stencil), so the
+predicted gap moves by ~1e-3 of itself.
+L-BFGS-B (:mod:`roilqr_dist.lbfgs`) uses the central stencil, for its tight
+gtol.  Rows are independent and the simulators are batch-invariant, so the
+gradient has the same bits however its rows are split among workers.
 
 The measure is scale-free: the relative decrease a Gauss-Newton model of J in
 control space predicts for the full gradient,
@@ -43,11 +49,25 @@ from .limits import Limits
 from .problems.base import Problem
 from .rollouts import _checked, _step
 
-# Central-difference step on a control (the controls of the built-ins are O(1)):
-# truncation O(h^2) and rounding O(eps J / h) are both far below any gtol.
-FD_STEP = 1e-6
+FD_STEP = 1e-6  # difference step on a control (the controls of the built-ins are O(1))
 
-Row = tuple[int, int]  # (t, j): the central difference on control j at step t
+Row = tuple[int, int]  # (t, j): the difference on control j at step t
+
+
+@dataclass(frozen=True)
+class Stencil:
+    """How dJ/du is differenced: central (+/- h) or one-sided (+h against the nominal)."""
+
+    step: float = FD_STEP
+    central: bool = False
+
+    @property
+    def signs(self) -> tuple[float, ...]:
+        return (1.0, -1.0) if self.central else (1.0,)
+
+
+CHECK = Stencil(FD_STEP, central=False)  # the certificate's
+CENTRAL = Stencil(FD_STEP, central=True)  # L-BFGS-B's
 
 
 @dataclass(frozen=True)
@@ -84,15 +104,15 @@ def gradient_rows(horizon: int, n_u: int) -> list[Row]:
     return [(t, j) for t in range(horizon) for j in range(n_u)]
 
 
-def row_simulations(rows: Sequence[Row], horizon: int) -> int:
-    return int(sum(2 * (horizon - t) for t, _ in rows))
+def row_simulations(rows: Sequence[Row], horizon: int, stencil: Stencil = CHECK) -> int:
+    return int(sum(len(stencil.signs) * (horizon - t) for t, _ in rows))
 
 
 def balanced_chunks(rows: Sequence[Row], horizon: int, parts: int) -> list[list[Row]]:
     """``rows`` (ordered by t) as at most ``parts`` contiguous runs of nearly equal simulations (work units)."""
     rows = list(rows)
     parts = max(1, min(parts, len(rows)))
-    cumulative = np.cumsum([2 * (horizon - t) for t, _ in rows])
+    cumulative = np.cumsum([horizon - t for t, _ in rows])
     targets = cumulative[-1] * np.arange(1, parts) / parts
     cuts = sorted(set(int(i) + 1 for i in np.searchsorted(cumulative, targets)))
     bounds = [0] + [c for c in cuts if 0 < c < len(rows)] + [len(rows)]
@@ -100,18 +120,19 @@ def balanced_chunks(rows: Sequence[Row], horizon: int, parts: int) -> list[list[
 
 
 def tail_sums(
-    problem: Problem, states: np.ndarray, controls: np.ndarray, rows: Sequence[Row], fd_step: float = FD_STEP
+    problem: Problem, states: np.ndarray, controls: np.ndarray, rows: Sequence[Row], stencil: Stencil = CHECK
 ) -> np.ndarray:
-    """S+ and S- [len(rows), 2] of the central-difference rows (module docstring), as batched rollouts.
+    """S+ (and S-) [len(rows), len(stencil.signs)] of the difference rows (module docstring), as batched rollouts.
 
     All rows advance together; a row at t joins the batch at step t from xbar_t.
     Each row's numbers are the same in any batch, on any worker.
     """
+    signs = np.asarray(stencil.signs)
     horizon, n_u = controls.shape
     weights = state_weights(problem.cost, horizon)
     rows = list(rows)
     starts = np.array([t for t, _ in rows], dtype=int)
-    out = np.zeros((len(rows), 2))
+    out = np.zeros((len(rows), signs.size))
     x = np.empty((0, problem.n_x))
     active = np.empty(0, dtype=int)  # row index of each batch row (two per row: + then -)
     sign = np.empty(0)
@@ -119,13 +140,13 @@ def tail_sums(
     for s in range(int(starts.min(initial=horizon)), horizon):
         new = np.flatnonzero(starts == s)
         if new.size:
-            x = np.vstack([x, np.repeat(states[s][None, :], 2 * new.size, axis=0)])
-            active = np.concatenate([active, np.repeat(new, 2)])
-            sign = np.concatenate([sign, np.tile([1.0, -1.0], new.size)])
+            x = np.vstack([x, np.repeat(states[s][None, :], signs.size * new.size, axis=0)])
+            active = np.concatenate([active, np.repeat(new, signs.size)])
+            sign = np.concatenate([sign, np.tile(signs, new.size)])
         u = np.repeat(controls[s][None, :], active.size, axis=0)
         joining = starts[active] == s
         cols = np.array([rows[i][1] for i in active[joining]], dtype=int)
-        u[np.flatnonzero(joining), cols] += sign[joining] * fd_step
+        u[np.flatnonzero(joining), cols] += sign[joining] * stencil.step
         x = _checked(problem, _step(problem, x, u, f"{what} at t = {s}"), f"{what} at t = {s}", active.size)
         err = x - problem.goal
         sq = weights[s + 1] * np.einsum("ij,ij->i", err, err)
@@ -133,38 +154,52 @@ def tail_sums(
     return out
 
 
+def nominal_tails(problem: Problem, states: np.ndarray) -> np.ndarray:
+    """S0 [T] of the nominal: sum_{s > t} w_s |xbar_s - x_g|^2, the base of the one-sided difference."""
+    err = states - problem.goal
+    sq = state_weights(problem.cost, states.shape[0] - 1) * np.einsum("ij,ij->i", err, err)
+    return np.array([float(np.sum(sq[t + 1 :])) for t in range(states.shape[0] - 1)])
+
+
 def assemble(
-    rows: Sequence[Row], sums: np.ndarray, controls: np.ndarray, r: float, fd_step: float = FD_STEP
+    problem: Problem, states: np.ndarray, controls: np.ndarray, rows: Sequence[Row], sums: np.ndarray, stencil: Stencil
 ) -> np.ndarray:
-    """g [T, n_u] from the rows' S+ / S- (module docstring)."""
-    g = 2.0 * r * np.asarray(controls, dtype=float)
-    for (t, j), (plus, minus) in zip(rows, sums):
-        g[t, j] += (plus - minus) / (2.0 * fd_step)
+    """g [T, n_u] from the rows' S+ (and S-) (module docstring)."""
+    g = 2.0 * problem.cost.r * np.asarray(controls, dtype=float)
+    base = None if stencil.central else nominal_tails(problem, states)
+    for (t, j), row in zip(rows, sums):
+        g[t, j] += (row[0] - row[1]) / (2.0 * stencil.step) if stencil.central else (row[0] - base[t]) / stencil.step
     return g
 
 
-def gradient(problem: Problem, states: np.ndarray, controls: np.ndarray, fd_step: float = FD_STEP) -> Gradient:
+def gradient(problem: Problem, states: np.ndarray, controls: np.ndarray, stencil: Stencil = CHECK) -> Gradient:
     """dJ/dU at (states, controls) in this process, every row in one batched rollout."""
     rows = gradient_rows(*controls.shape)
-    sums = tail_sums(problem, states, controls, rows, fd_step)
-    return Gradient(assemble(rows, sums, controls, problem.cost.r, fd_step), row_simulations(rows, controls.shape[0]))
+    sums = tail_sums(problem, states, controls, rows, stencil)
+    grad = assemble(problem, states, controls, rows, sums, stencil)
+    return Gradient(grad, row_simulations(rows, controls.shape[0], stencil))
 
 
 def gradient_by_forward(
-    problem: Problem, forward: Callable[[np.ndarray], np.ndarray], controls: np.ndarray, fd_step: float = FD_STEP
+    problem: Problem,
+    forward: Callable[[np.ndarray], np.ndarray],
+    states: np.ndarray,
+    controls: np.ndarray,
+    stencil: Stencil = CHECK,
 ) -> Gradient:
-    """dJ/dU through whole forward passes only (2 T n_u of them): what any backend can do."""
+    """dJ/dU through whole forward passes only (T n_u of them, twice that central): what any backend can do."""
     horizon, n_u = controls.shape
     weights = state_weights(problem.cost, horizon)
     rows = gradient_rows(horizon, n_u)
-    sums = np.zeros((len(rows), 2))
+    sums = np.zeros((len(rows), len(stencil.signs)))
     for i, (t, j) in enumerate(rows):
-        for k, sign in enumerate((1.0, -1.0)):
+        for k, sign in enumerate(stencil.signs):
             bumped = np.array(controls, dtype=float)
-            bumped[t, j] += sign * fd_step
+            bumped[t, j] += sign * stencil.step
             err = forward(bumped)[t + 1 :] - problem.goal
             sums[i, k] = float(np.sum(weights[t + 1 :] * np.einsum("ij,ij->i", err, err)))
-    return Gradient(assemble(rows, sums, controls, problem.cost.r, fd_step), 2 * horizon * len(rows))
+    grad = assemble(problem, states, controls, rows, sums, stencil)
+    return Gradient(grad, len(stencil.signs) * horizon * len(rows))
 
 
 def projected(g: np.ndarray, controls: np.ndarray, limits: Limits | None) -> tuple[np.ndarray, np.ndarray]:

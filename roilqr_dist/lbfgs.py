@@ -1,8 +1,8 @@
 """The black-box peer: scipy's L-BFGS-B over the whole control sequence.
 
 This is what a practitioner would try first, and it is the independent truth
-the tests hold RO-ILQR against.  Gradients are the central differences of
-:func:`roilqr_dist.certificate.gradient` (the certificate's own: each
+the tests hold RO-ILQR against.  Gradients come from the certificate's
+:func:`roilqr_dist.certificate.gradient` with the central stencil (each
 difference rolls only the steps it changes, all of them as one batched
 rollout, n_u T (T + 1) one-step simulations).  Actuator
 limits go to scipy's native ``bounds`` (the start is projected into the box),
@@ -23,7 +23,7 @@ from . import certificate
 from .cost import trajectory_cost
 from .limits import Limits
 from .problems.base import Problem
-from .rollouts import forward
+from .rollouts import open_loop_many
 
 
 @dataclass(frozen=True)
@@ -53,13 +53,17 @@ def lbfgs_reference(
     def fun_grad(flat: np.ndarray) -> tuple[float, np.ndarray]:
         nonlocal simulations
         controls = flat.reshape(shape)
-        states = forward(problem, controls)
-        grad = certificate.gradient(problem, states, controls, fd_step)
-        simulations += shape[0] + grad.simulations
+        states = open_loop_many(problem, controls[None])[0]  # a blown-up trial point costs +inf, never raises
         cost = float(trajectory_cost(problem.cost, problem.goal, states, controls))
+        simulations += shape[0]
+        gradient = np.zeros(flat.size)
+        if np.isfinite(cost):  # L-BFGS-B backtracks from an infinite cost; its gradient is never used
+            grad = certificate.gradient(problem, states, controls, certificate.Stencil(fd_step, central=True))
+            simulations += grad.simulations
+            gradient = grad.gradient.ravel()
         if trace is not None:
             trace.append((time.perf_counter() - started, simulations, cost))
-        return cost, grad.gradient.ravel()
+        return cost, gradient
 
     bounds = None
     if limits is not None and limits.bounded:

@@ -223,7 +223,7 @@ def accept(run: _Run, controls: np.ndarray, work: LoopState) -> tuple[np.ndarray
 def certify(run: _Run, work: LoopState, nominal: Nominal, cost: float, model: ReducedModel, clock: _Clock):
     """The full-order check at the (published) ``nominal``: the certificate and its step dU = -H^-1 g."""
     problem = run.problem
-    grad = run.backend.gradient(problem, nominal, certificate.FD_STEP)
+    grad = run.backend.gradient(problem, nominal, certificate.CHECK)
     work.rollout_calls += 1
     work.simulations["certificate"] += grad.simulations
     weights = state_weights(problem.cost, problem.horizon)

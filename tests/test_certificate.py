@@ -38,14 +38,20 @@ def test_gradient_matches_whole_rollout_differences_and_counts_its_simulations()
     problem = resolve("burgers", SMALL).build_problem()
     controls = np.random.default_rng(1).standard_normal((problem.horizon, problem.n_u)) * 0.3
     states = forward(problem, controls)
-    got = certificate.gradient(problem, states, controls)
     want = whole_cost_gradient(problem, controls)
-    assert np.max(np.abs(got.gradient - want)) <= 1e-6 * np.max(np.abs(want))
+    scale = np.max(np.abs(want))
     t_, n_u = problem.horizon, problem.n_u
-    assert got.simulations == n_u * t_ * (t_ + 1)
-    by_forward = certificate.gradient_by_forward(problem, lambda u: forward(problem, u), controls)
-    assert by_forward.simulations == 2 * t_ * n_u * t_
-    np.testing.assert_allclose(by_forward.gradient, got.gradient, rtol=0, atol=1e-7 * np.max(np.abs(want)))
+    central = certificate.gradient(problem, states, controls, certificate.CENTRAL)
+    assert np.max(np.abs(central.gradient - want)) <= 1e-6 * scale
+    assert central.simulations == n_u * t_ * (t_ + 1)
+    one_sided = certificate.gradient(problem, states, controls)  # the certificate's: O(h) truncation
+    assert np.max(np.abs(one_sided.gradient - want)) <= 1e-4 * scale
+    assert one_sided.simulations == n_u * t_ * (t_ + 1) // 2
+    for stencil in (certificate.CHECK, certificate.CENTRAL):
+        by_forward = certificate.gradient_by_forward(problem, lambda u: forward(problem, u), states, controls, stencil)
+        assert by_forward.simulations == len(stencil.signs) * t_ * n_u * t_
+        mine = certificate.gradient(problem, states, controls, stencil).gradient
+        np.testing.assert_allclose(by_forward.gradient, mine, rtol=0, atol=1e-7 * scale)
 
 
 def test_gradient_rows_have_the_same_bits_in_any_split():
@@ -53,12 +59,13 @@ def test_gradient_rows_have_the_same_bits_in_any_split():
     controls = np.random.default_rng(2).standard_normal((problem.horizon, problem.n_u))
     states = forward(problem, controls)
     rows = certificate.gradient_rows(problem.horizon, problem.n_u)
-    whole = certificate.tail_sums(problem, states, controls, rows)
-    for parts in (2, 3, 7, len(rows)):
-        chunks = certificate.balanced_chunks(rows, problem.horizon, parts)
-        assert [r for c in chunks for r in c] == rows and len(chunks) <= parts
-        pieces = np.concatenate([certificate.tail_sums(problem, states, controls, c) for c in chunks])
-        assert np.array_equal(pieces, whole)
+    for stencil in (certificate.CHECK, certificate.CENTRAL):
+        whole = certificate.tail_sums(problem, states, controls, rows, stencil)
+        for parts in (2, 3, 7, len(rows)):
+            chunks = certificate.balanced_chunks(rows, problem.horizon, parts)
+            assert [r for c in chunks for r in c] == rows and len(chunks) <= parts
+            pieces = np.concatenate([certificate.tail_sums(problem, states, controls, c, stencil) for c in chunks])
+            assert np.array_equal(pieces, whole)
     work = [certificate.row_simulations(c, problem.horizon) for c in certificate.balanced_chunks(rows, 10, 4)]
     assert max(work) <= 1.5 * min(work)  # nearly equal work, although a row at t rolls T - t steps
 
@@ -80,7 +87,7 @@ def test_measure_is_the_exact_relative_gap_on_a_linear_problem():
     controls = optimum + np.random.default_rng(3).standard_normal(optimum.shape)
     states = forward(prob, controls)
     cost = float(trajectory_cost(prob.cost, prob.goal, states, controls))
-    grad = certificate.gradient(prob, states, controls)
+    grad = certificate.gradient(prob, states, controls, certificate.CENTRAL)
     a = np.repeat(prob.a[None], prob.horizon, axis=0)
     b = np.repeat(prob.b[None], prob.horizon, axis=0)
     hessian = certificate.model_hessian(a, b, state_weights(prob.cost, prob.horizon), prob.cost.r)
@@ -117,11 +124,11 @@ def test_a_third_party_backend_gets_the_certificate_and_honest_counts():
     assert serial.success and other.success
     assert other.final_cost == pytest.approx(serial.final_cost, rel=1e-9)
     t_, n_u, checks = problem.horizon, problem.n_u, sum(r.certificate is not None for r in other.records)
-    assert other.simulations["certificate"] == checks * 2 * t_ * n_u * t_  # whole forward passes by default
-    assert serial.simulations["certificate"] == checks * n_u * t_ * (t_ + 1)
-    assert other.simulations["forward"] == serial.simulations["forward"] + t_ * sum(
-        1 for r in other.records if r.step > 0 or r.refine_step > 0
-    )  # the default accepted_states simulates the accepted candidate again
+    assert other.simulations["certificate"] == checks * t_ * n_u * t_  # whole forward passes by default
+    assert serial.simulations["certificate"] == checks * n_u * t_ * (t_ + 1) // 2
+    accepted = sum(int(r.step > 0) + int(r.refine_step > 0) for r in other.records)
+    assert other.simulations["forward"] == t_ * (1 + accepted)  # the default accepted_states simulates them again
+    assert serial.simulations["forward"] == t_  # the serial backend answers them from the line search
 
 
 def test_converged_needs_the_certificate_and_the_message_says_so():

@@ -98,7 +98,7 @@ def test_bad_config_is_one_line(key, value, words):
     assert "\n" not in str(err.value)
 
 
-# --------------------------------------------------------------------------- the solver on KS (issue 9)
+# --------------------------------------------------------------------------- the solver on KS
 
 REL = 1e-3
 
@@ -128,20 +128,19 @@ def test_adaptive_roilqr_reaches_full_order_and_lbfgs_optimum(references, init):
     res = _solve(init=init)
     costs = [res.initial_cost] + [r.cost for r in res.records]
     assert all(b <= a for a, b in itertools.pairwise(costs))
-    for name, ref in (("L-BFGS-B", lbfgs), ("full-order ILQR", ilqr[init])):
+    for name, ref, bound in (("L-BFGS-B", lbfgs, 1e-4), ("full-order ILQR", ilqr[init], REL)):
         gap = (res.final_cost - ref) / ref
-        assert -REL <= gap <= REL, f"{init}: RO-ILQR {res.final_cost!r} vs {name} {ref!r} (gap {gap:.2e})"
-    assert res.stop_reason == "converged" and res.records[-1].trusted
+        assert -REL <= gap <= bound, f"{init}: RO-ILQR {res.final_cost!r} vs {name} {ref!r} (gap {gap:.2e})"
+    assert res.stop_reason == "converged" and res.records[-1].certified and res.certificate.cost == res.final_cost
     assert max(r.modes for r in res.records) < 64  # reduced order throughout
     assert all(np.isfinite(r.holdout_residual) for r in res.records)
 
 
 @pytest.mark.slow
 def test_fixed_basis_stalls_and_says_so(references):
-    """Without adaptation the POD basis of the nominal stops > 1 % above the optimum, and the run says it is not
-    trustworthy."""
+    """The paper's loop (fixed POD basis, no refining) stops > 1 % above the optimum; the certificate says so."""
     lbfgs, _ = references
-    res = _solve(init="random", adapt=False)
+    res = _solve(init="random", adapt=False, refine=False)
     assert res.final_cost > 1.01 * lbfgs
-    assert res.stop_reason == "stalled" and not res.success and not res.records[-1].trusted
-    assert "answer may be above the optimum" in res.message
+    assert res.stop_reason == "stalled" and not res.success and not res.records[-1].certified
+    assert "the answer is above the optimum" in res.message and "> gtol" in res.message

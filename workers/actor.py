@@ -78,9 +78,9 @@ class RolloutWorkerImpl:
         self._last_candidates = (controls, states)
         return costs, controls
 
-    def gradient(self, nominal: Nominal, rows: Sequence[tuple[int, int]], fd_step: float) -> np.ndarray:
-        """S+ / S- [len(rows), 2] of the certificate's central-difference rows (roilqr_dist.certificate)."""
-        return certificate.tail_sums(self.problem, nominal.states, nominal.controls, rows, fd_step)
+    def gradient(self, nominal: Nominal, rows: Sequence[tuple[int, int]], stencil: certificate.Stencil) -> np.ndarray:
+        """The tail sums of the certificate's difference rows (roilqr_dist.certificate.tail_sums)."""
+        return certificate.tail_sums(self.problem, nominal.states, nominal.controls, rows, stencil)
 
     def evaluate(
         self, policy_arrays: Mapping[str, Any], noise: float, seed: int, episodes: Sequence[int]

@@ -189,24 +189,24 @@ class WorkerPool(RolloutBackend):
         (states,), _ = self._run("forward", [Unit("forward", (controls,), rows=controls.shape[0], prefer=owner)])
         return np.array(states)  # ray.get hands back read-only views: give the caller its own array
 
-    def gradient(self, problem, nominal: Nominal, fd_step: float) -> certificate.Gradient:
-        """The certificate's central-difference rows, cut into units of nearly equal work (a row at t rolls T - t)."""
+    def gradient(self, problem, nominal: Nominal, stencil: certificate.Stencil) -> certificate.Gradient:
+        """The certificate's difference rows, cut into units of nearly equal work (a row at t rolls T - t steps)."""
         self._require()
         if nominal is not self._nominal:
             self.set_nominal(nominal)
         horizon, n_u = nominal.controls.shape
         rows = certificate.gradient_rows(horizon, n_u)
-        work = certificate.row_simulations(rows, horizon)
+        work = certificate.row_simulations(rows, horizon, stencil)
         parts = self.model.units("gradient", work, len(self.slots.live), len(rows), self._row_s("gradient", 1.0))
         chunks = certificate.balanced_chunks(rows, horizon, parts)
         units = [
-            Unit("gradient", (_NOMINAL, chunk, fd_step), rows=certificate.row_simulations(chunk, horizon))
+            Unit("gradient", (_NOMINAL, chunk, stencil), rows=certificate.row_simulations(chunk, horizon, stencil))
             for chunk in chunks
         ]
         sums, _ = self._run("gradient", units)
         ordered = [row for chunk in chunks for row in chunk]
-        grad = certificate.assemble(ordered, np.concatenate([np.asarray(x) for x in sums]), nominal.controls,
-                                    problem.cost.r, fd_step)  # fmt: skip
+        table = np.concatenate([np.asarray(x) for x in sums])
+        grad = certificate.assemble(problem, nominal.states, nominal.controls, ordered, table, stencil)
         return certificate.Gradient(grad, work)
 
     def set_nominal(self, nominal: Nominal) -> None:
