@@ -192,3 +192,24 @@ def test_gtol_is_validated():
     for bad in (0.0, 1.0, -1e-3):
         with pytest.raises(ConfigError, match="gtol must be a number in"):
             SolverConfig(gtol=bad)
+
+
+@pytest.mark.parametrize(
+    "fields",
+    [{"basis": "identity"}, {"u_min": -0.3, "u_max": 0.3}],
+    ids=["full-order ILQR", "actuator limits"],
+)
+def test_full_order_and_bounded_runs_are_certified_through_the_same_path(fields):
+    from roilqr_dist.initial import initial_controls
+    from roilqr_dist.lbfgs import lbfgs_reference
+
+    rc = resolve("burgers", {**SMALL, **fields})
+    problem = rc.build_problem()
+    res = solve(problem, rc.solver, SerialBackend(problem))
+    limits = rc.solver.limits(problem)
+    best = lbfgs_reference(problem, initial_controls(problem, rc.solver), limits=limits).cost
+    assert res.success and res.certificate.certified and res.final_cost / best - 1.0 <= 1e-4
+    if limits.bounded:
+        assert limits.at_limit(res.controls) > 0  # the box is active, so the projection mattered
+        assert np.all(res.certificate.gradient[res.controls <= -0.3] <= 0.0)  # nothing pushes out at u_min
+        assert np.all(res.certificate.gradient[res.controls >= 0.3] >= 0.0)
