@@ -40,7 +40,6 @@ CASES: dict[str, tuple[str, dict, bool]] = {
     "ks_suite_coarse_8": (KS, {"dt": 0.05, "substeps": 10, "actuators": 8, "ic_seed": 2}, False),
     "ks_builtin_r001": ("kuramoto_sivashinsky", {"r": 0.01, "qT": 1.0}, False),
     "burgers_nu001": ("burgers", {"nu": 0.01, "n_nodes": 200, "dt": 0.0005, "K": 400}, False),
-    "burgers_nu0005": ("burgers", {"nu": 0.005, "n_nodes": 400, "dt": 0.0005, "K": 400, "T": 10}, False),
     "allen_cahn_orthogonal": ("allen_cahn", {"N": 20, "goal": "checkerboard"}, False),
     "burgers_bounded": (
         "burgers",

@@ -27,26 +27,14 @@ from roilqr_dist import initial_controls, lbfgs, resolve
 
 def traced_solver(overrides: dict[str, Any]) -> dict[str, Any]:
     trace: list[tuple[float, int, float]] = []
-    counter_box: dict[str, Any] = {}
     started = time.perf_counter()
 
     def on_iteration(record, state) -> None:
-        trace.append((time.perf_counter() - started, counter_box["counter"].rows, record.cost))
+        trace.append((time.perf_counter() - started, int(sum(state.simulations.values())), record.cost))
 
-    original = _runs.StepCounter
-
-    class Keep(original):  # remember the counter run_solver creates, to read it per iteration
-        def __init__(self, problem) -> None:
-            super().__init__(problem)
-            counter_box["counter"] = self
-
-    _runs.StepCounter = Keep
-    try:
-        summary, result, _ = _runs.run_solver("kuramoto_sivashinsky", overrides, on_iteration=on_iteration)
-    finally:
-        _runs.StepCounter = original
+    summary, result, _ = _runs.run_solver("kuramoto_sivashinsky", overrides, on_iteration=on_iteration)
     summary["trace"] = trace
-    summary["trusted_last"] = bool(result.records[-1].trusted) if result.records else None
+    summary["certified"] = result.success
     summary["trust_ratios"] = [r.trust_ratio for r in result.records]
     summary["holdout_residuals"] = [r.holdout_residual for r in result.records]
     summary["basis_levels"] = [r.basis_level for r in result.records]
@@ -56,27 +44,15 @@ def traced_solver(overrides: dict[str, Any]) -> dict[str, Any]:
 def traced_lbfgs(overrides: dict[str, Any]) -> dict[str, Any]:
     run_config = resolve("kuramoto_sivashinsky", overrides)
     problem = run_config.build_problem()
-    counter = _runs.StepCounter(problem)
     trace: list[tuple[float, int, float]] = []
-    original = lbfgs.trajectory_cost
     started = time.perf_counter()
-
-    def recording(cost, goal, states, controls):
-        out = original(cost, goal, states, controls)
-        trace.append((time.perf_counter() - started, counter.rows, float(out[0])))
-        return out
-
-    lbfgs.trajectory_cost = recording
-    try:
-        res = lbfgs.lbfgs_reference(problem, initial_controls(problem, run_config.solver))
-    finally:
-        lbfgs.trajectory_cost = original
+    res = lbfgs.lbfgs_reference(problem, initial_controls(problem, run_config.solver), trace=trace)
     return {
         "seconds": time.perf_counter() - started,
         "iterations": res.iterations,
         "final_cost": res.cost,
         "message": res.message,
-        **counter.snapshot(),
+        "one_step_simulations": res.simulations,
         "trace": trace,
     }
 

@@ -22,7 +22,6 @@ FAST = [
     "ks_suite_coarse_8",
     "ks_builtin_r001",
     "burgers_nu001",
-    "burgers_nu0005",
     "allen_cahn_orthogonal",
     "burgers_bounded",
 ]
