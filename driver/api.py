@@ -19,32 +19,39 @@ iteration, which ``resume=`` continues from bit-exactly.
 
 from __future__ import annotations
 
-import dataclasses
+import inspect
 import time
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from roilqr_dist.config import RunConfig, from_dict, load_toml, resolve
-from roilqr_dist.custom import SEPARATOR
+import numpy as np
+
+from roilqr_dist.config import RunConfig, from_dict
 from roilqr_dist.errors import ConfigError
 from roilqr_dist.policy import FeedbackPolicy
+from roilqr_dist.problems import PROBLEMS
 from roilqr_dist.rollouts import Gains
 from roilqr_dist.solver import IterationRecord, LoopState, SolveResult, projected_initial, run_limits, solve
 
 from . import artifacts, checkpoint, storage
 from . import formats as f
+from .backends import check_backend, check_timeout, check_worker_options, open_backend
 from .evaluate import Evaluation, EvaluationOptions, evaluate_dir, evaluate_policy
 from .progress import Progress
-from .results import write_results
-
-BACKENDS = ("ray", "serial")
+from .resolve import resolve_run
+from .results import read_summary, write_results
 
 
 @dataclass(frozen=True)
 class RunResult:
-    """A finished run: the solver's :class:`SolveResult` plus where and how it ran."""
+    """A finished run: the solver's :class:`SolveResult` plus where and how it ran.
+
+    The solver's answer is also read as attributes of the run, scipy-style
+    (``run.success``, ``run.final_cost``, ...): each is ``run.result``'s.
+    """
 
     result: SolveResult
     config: RunConfig
@@ -55,68 +62,52 @@ class RunResult:
     workers: int  # rollout workers alive at the end (1 for serial)
     wall_seconds: float  # the whole call: cluster start, solve, files
 
-    # The solver's answer is also read as attributes of the run (scipy-style): see _DELEGATED.
+    @property
+    def success(self) -> bool:
+        return self.result.success
 
+    @property
+    def stop_reason(self) -> str:
+        return self.result.stop_reason
 
-# RunResult.success, .final_cost, ... are those of its SolveResult.
-_DELEGATED = (
-    "success",
-    "stop_reason",
-    "message",
-    "final_cost",
-    "initial_cost",
-    "iterations",
-    "simulations",
-    "rollout_calls",
-    "controls",
-    "states",
-    "records",
-)
-for _name in _DELEGATED:
-    setattr(
-        RunResult,
-        _name,
-        property(lambda run, _n=_name: getattr(run.result, _n), doc=f"``result.{_name}`` (see SolveResult)"),
-    )
+    @property
+    def message(self) -> str:
+        return self.result.message
+
+    @property
+    def final_cost(self) -> float:
+        return self.result.final_cost
+
+    @property
+    def initial_cost(self) -> float:
+        return self.result.initial_cost
+
+    @property
+    def iterations(self) -> int:
+        return self.result.iterations
+
+    @property
+    def simulations(self) -> dict[str, int]:
+        return self.result.simulations
+
+    @property
+    def rollout_calls(self) -> int:
+        return self.result.rollout_calls
+
+    @property
+    def controls(self) -> np.ndarray:
+        return self.result.controls
+
+    @property
+    def states(self) -> np.ndarray:
+        return self.result.states
+
+    @property
+    def records(self) -> list[IterationRecord]:
+        return self.result.records
 
 
 # ---- resolving what to run ---------------------------------------------------
-
-
-def _problem_name(problem: Any, backend: str) -> tuple[str, dict[str, Any]]:
-    """A built-in name, an import path, or a model instance -> (name or import path, its config fields)."""
-    if isinstance(problem, str):
-        return problem, {}
-    cls = type(problem)
-    config = getattr(problem, "config", None)
-    if getattr(cls, "Config", None) is None or not isinstance(config, cls.Config):
-        raise ConfigError(
-            f"problem: a model instance needs a `Config` dataclass on its class and its own settings as `.config` "
-            f"(got {cls.__name__}); or pass a built-in name or 'pkg.module:Class'"
-        )
-    if cls.__module__ == "__main__" and backend == "ray":
-        raise ConfigError(
-            f"problem: {cls.__name__} is defined in __main__, which Ray workers cannot import; "
-            "move it to a module (pkg.module:Class) or use backend='serial'"
-        )
-    return f"{cls.__module__}{SEPARATOR}{cls.__qualname__}", dataclasses.asdict(config)
-
-
-def resolve_run(problem: Any, *, backend: str = "ray", **layers: Any) -> RunConfig:
-    """The validated RunConfig of a run, from ``run``'s keyword layers (later wins):
-    a model instance, ``config`` (TOML file or dict), ``set``, then ``preset``, ``basis``, ``seed``."""
-    unknown = sorted(set(layers) - {"set", "config", "preset", "basis", "seed"})
-    if unknown:
-        raise TypeError(f"resolve_run() got unexpected keyword(s) {', '.join(unknown)}")
-    config, preset, basis, seed = (layers.get(k) for k in ("config", "preset", "basis", "seed"))
-    name, overrides = _problem_name(problem, backend)
-    if config is not None:
-        overrides.update(load_toml(config) if isinstance(config, (str, Path)) else dict(config))
-    overrides.update(layers.get("set") or {})
-    for key, value in (("preset", preset), ("basis", basis), ("seed", seed)):
-        if value is not None:
-            overrides[key] = value
-    return resolve(name, overrides)
 
 
 # Fields a resumed run may change: they decide when to stop, not what an iteration computes.
@@ -137,65 +128,65 @@ def _extend(run_config: RunConfig, changes: Mapping[str, Any], where: Any) -> Ru
     return from_dict(data)
 
 
-# ---- backends ----------------------------------------------------------------
-
-
-def _open_backend(
-    backend: str,
-    run_config: RunConfig,
-    problem,
-    address,
-    num_cpus,
-    workers,
-    max_workers,
-    worker_timeout=None,
-    wait=False,
-):
-    """The serial backend, or a Ray pool on an embedded or existing cluster; returns (backend, close, address)."""
-    if backend == "serial":
-        from roilqr_dist.backend import SerialBackend
-
-        return SerialBackend(problem), (lambda: None), None
-    from workers.cluster import connect
-    from workers.pool import WorkerPool
-
-    disconnect = connect(address, num_cpus)
-    if address and max_workers:
-        # Ask the cluster autoscaler for the CPUs the pool may grow into (the
-        # pool picks up new nodes at the start of each iteration), and withdraw
-        # the request when the run ends so the cluster can scale back down.
-        from ray.autoscaler.sdk import request_resources
-
-        request_resources(num_cpus=max_workers)
-
-        def shutdown() -> None:
-            try:
-                request_resources(num_cpus=0)
-            finally:
-                disconnect()
-    else:
-        shutdown = disconnect
-    try:
-        timeout = {} if worker_timeout is None else {"worker_timeout_s": worker_timeout}
-        pool = WorkerPool(run_config.to_dict(), num_workers=workers, max_workers=max_workers, **timeout)
-        if wait:
-            pool.wait_for_workers(60.0)
-    except BaseException:
-        shutdown()
-        raise
-    return pool, shutdown, address or "embedded"
-
-
-def _check_count(name: str, value: Any) -> None:
-    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-        raise ConfigError(f"{name} must be an integer >= 1 or None, got {value!r}")
-
-
 def _prepare_output(output: str | Path) -> tuple[storage.RunStore, bool]:
     """The results location, made (locally) or checked (bucket, credentials, endpoint) before any cluster starts."""
     local = "://" not in str(output) or str(output).startswith("file://")
     created = local and not Path(str(output).removeprefix("file://")).exists()
     return storage.open_dir(output, create=True), created
+
+
+def _remove_if_empty(out_dir: storage.RunStore | None, created: bool) -> None:
+    """Leave no empty results directory behind a run that never started."""
+    path = out_dir.local_path if out_dir is not None else None
+    if created and path is not None and path.is_dir() and not any(path.iterdir()):
+        path.rmdir()
+
+
+IterationCallback = Callable[[IterationRecord, LoopState], None]
+
+
+def _iteration_callback(on_iteration: Callable | None) -> IterationCallback | None:
+    """``on_iteration(record, state)``, as :func:`roilqr_dist.solver.solve` calls it.
+
+    A callable of one parameter, ``on_iteration(record)``, is the older form:
+    it keeps working and gets a DeprecationWarning.
+    """
+    if on_iteration is None:
+        return None
+    try:
+        inspect.signature(on_iteration).bind(None, None)
+    except TypeError:
+        warnings.warn(
+            "on_iteration(record) is deprecated: take (record, state), as roilqr_dist.solver.solve passes",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+        return lambda record, state: on_iteration(record)
+    except ValueError:  # no signature to read (some builtins): the documented form
+        pass
+    return on_iteration
+
+
+def _what_to_run(problem: Any, resume: Any, layers: dict[str, Any]) -> tuple[RunConfig, LoopState | None]:
+    """The run's config, and the checkpointed loop state when it resumes one."""
+    if resume is not None:
+        run_config, resume_state = checkpoint.load(resume)
+        if isinstance(problem, str) and problem != run_config.problem:
+            raise ConfigError(f"resume: {resume} holds a {run_config.problem} run, not {problem}")
+        return _extend(run_config, layers.get("set") or {}, resume), resume_state
+    if problem is None:
+        raise ConfigError(
+            f"run needs a problem ({', '.join(PROBLEMS)}, module:Class or a model instance) or resume=DIR"
+        )
+    return resolve_run(problem, **layers), None
+
+
+def _note_projection(model: Any, run_config: RunConfig, reporter: Progress) -> None:
+    """Project the initial guess into the actuator limits (a bad init file fails here, before any cluster starts)."""
+    _, projected = projected_initial(model, run_config.solver)
+    if projected:
+        box = run_limits(model, run_config.solver).describe()
+        reporter.note(f"initial guess projected into the actuator limits ({box}): {projected} control value(s) clamped")
 
 
 # ---- the calls -----------------------------------------------------------------
@@ -217,26 +208,28 @@ def run(
     output: str | Path | None = None,
     resume: str | Path | None = None,
     progress: bool = True,
-    on_iteration: Callable[[IterationRecord], None] | None = None,
+    on_iteration: IterationCallback | None = None,
     worker_timeout: float | None = None,
     wait_for_workers: bool = False,
 ) -> RunResult:
     """Solve ``problem`` with RO-ILQR (``basis="identity"``: full-order ILQR).
 
     Args:
-        problem: a built-in name (``"burgers"``, ``"allen_cahn"``, ``"cahn_hilliard"``),
+        problem: a built-in name (see :data:`roilqr_dist.problems.PROBLEMS`),
             an import path ``"pkg.module:Class"``, or a model instance (its class
             has a ``Config`` dataclass, the instance its ``.config``).
         set: problem and solver fields, e.g. ``{"N": 32, "max_iter": 50}``.
         config: a TOML file (flat, or ``[problem]``/``[solver]`` tables) or a dict.
         preset, basis, seed: shortcuts for those fields (``preset="paper"``).
-        backend: ``"ray"`` (worker pool) or ``"serial"`` (this process).
+        backend: ``"ray"`` (worker pool) or ``"serial"`` (this process); see :data:`driver.backends.BACKENDS`.
         address: None for an embedded local cluster, or ``"auto"`` / ``"HOST:PORT"``.
         workers, max_workers, num_cpus: pool size, its growth bound, the embedded cluster's CPUs.
         output: results directory or store URI (``s3://BUCKET/PREFIX``, ``gs://...``; None: write nothing).
         resume: a results directory or URI whose checkpoint to continue (``problem`` may be omitted).
         progress: print one line per iteration.
-        on_iteration: called with each :class:`IterationRecord`.
+        on_iteration: called as ``on_iteration(record, state)`` after each iteration, with its
+            :class:`IterationRecord` and the :class:`LoopState` (as ``solve`` calls it); the older
+            one-parameter form ``on_iteration(record)`` still works, with a DeprecationWarning.
         worker_timeout: seconds a rollout call may run before its worker is declared
             hung, killed and replaced (default: ``workers.calls.DEFAULT_WORKER_TIMEOUT_S``, 120).
         wait_for_workers: block until the pool has all its workers before the first
@@ -244,54 +237,33 @@ def run(
             and grows between iterations, so jobs sharing a cluster all progress.
     """
     wall = time.perf_counter()
-    if backend not in BACKENDS:
-        raise ConfigError(f"backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
-    for name, value in (("workers", workers), ("max_workers", max_workers), ("num_cpus", num_cpus)):
-        _check_count(name, value)
-    bad_timeout = (
-        isinstance(worker_timeout, bool)
-        or not isinstance(worker_timeout, (int, float))
-        or not 0 < worker_timeout < float("inf")
-    )
-    if worker_timeout is not None and bad_timeout:
-        raise ConfigError(f"worker_timeout must be a number of seconds > 0, got {worker_timeout!r}")
-    resume_state: LoopState | None = None
-    if resume is not None:
-        run_config, resume_state = checkpoint.load(resume)
-        if isinstance(problem, str) and problem != run_config.problem:
-            raise ConfigError(f"resume: {resume} holds a {run_config.problem} run, not {problem}")
-        run_config = _extend(run_config, set or {}, resume)
-        output = resume if output is None else output
-    else:
-        if problem is None:
-            raise ConfigError(
-                "run needs a problem (burgers, allen_cahn, cahn_hilliard, module:Class or a model instance) or "
-                "resume=DIR"
-            )
-        run_config = resolve_run(
-            problem, set=set, config=config, preset=preset, basis=basis, seed=seed, backend=backend
-        )
+    check_backend(backend)
+    check_worker_options(workers, max_workers, num_cpus)
+    check_timeout(worker_timeout)
+    callback = _iteration_callback(on_iteration)
+    layers = {"set": set, "config": config, "preset": preset, "basis": basis, "seed": seed, "backend": backend}
+    run_config, resume_state = _what_to_run(problem, resume, layers)
+    output = resume if resume is not None and output is None else output
     instance = problem if not isinstance(problem, str) and problem is not None and not set and config is None else None
     model = instance if instance is not None else run_config.build_problem()
     reporter = Progress(run_config.problem, run_config.solver.max_iter, quiet=not progress)
     if resume_state is None:
-        _, projected = projected_initial(
-            model, run_config.solver
-        )  # a bad init file fails here, before any cluster starts
-        if projected:
-            box = run_limits(model, run_config.solver).describe()
-            reporter.note(
-                f"initial guess projected into the actuator limits ({box}): {projected} control value(s) clamped"
-            )
+        _note_projection(model, run_config, reporter)
     out_dir, created = _prepare_output(output) if output is not None else (None, False)
     try:
-        rollouts, close, where = _open_backend(
-            backend, run_config, model, address, num_cpus, workers, max_workers, worker_timeout, wait_for_workers
+        rollouts, close, where = open_backend(
+            backend,
+            run_config,
+            model,
+            address=address,
+            num_cpus=num_cpus,
+            workers=workers,
+            max_workers=max_workers,
+            worker_timeout=worker_timeout,
+            wait=wait_for_workers,
         )
     except BaseException:
-        path = out_dir.local_path if out_dir is not None else None
-        if created and path is not None and path.is_dir() and not any(path.iterdir()):
-            path.rmdir()  # leave no empty results directory behind a run that never started
+        _remove_if_empty(out_dir, created)
         raise
     try:
         reporter.start(None if resume_state is None else resume_state.initial_cost, backend, rollouts.workers_alive())
@@ -300,8 +272,8 @@ def run(
             if out_dir is not None:
                 checkpoint.save(out_dir, run_config, state)
             reporter.iteration(record)
-            if on_iteration is not None:
-                on_iteration(record)
+            if callback is not None:
+                callback(record, state)
 
         result = solve(model, run_config.solver, rollouts, on_iteration=step_done, resume=resume_state)
         workers_final = rollouts.workers_alive()
@@ -329,18 +301,15 @@ def load(run_dir: str | Path) -> RunResult:
     """Read a results directory (a path or a store URI such as s3://BUCKET/PREFIX) back: config, records, trajectory,
     policy."""
     directory = storage.open_run(run_dir)
-    summary = f.read_json(
-        directory / f.SUMMARY_FILE, f"{directory} has no {f.SUMMARY_FILE} (not a finished run of `roilqr run`?)"
-    )
+    run_config, summary = read_summary(directory)
     try:
-        run_config = from_dict(summary["config"])
         records = [IterationRecord(**r) for r in summary["records"]]
     except (KeyError, TypeError) as exc:
         raise ConfigError(
             f"{directory / f.SUMMARY_FILE} is incomplete or damaged ({type(exc).__name__}: {exc})"
         ) from None
     files = artifacts.load(directory)
-    policy = f.read_policy(directory / f.POLICY_FILE)
+    policy = files.policy if files.policy is not None else f.read_policy(directory / f.POLICY_FILE)
     gains = Gains(policy.feedforward, policy.feedback) if policy.has_feedback else None
     result = SolveResult(
         states=files.states,

@@ -233,6 +233,7 @@ class RunFiles:
     evaluation: dict[str, Any] | None = None
     u_min: np.ndarray | None = None  # [n_u] actuator limits (None: a run without limits)
     u_max: np.ndarray | None = None
+    policy: FeedbackPolicy | None = None  # policy.npz (None: the directory has none)
 
 
 def load(directory) -> RunFiles:
@@ -259,7 +260,7 @@ def load(directory) -> RunFiles:
     )
     policy_path = directory / f.POLICY_FILE
     if policy_path.exists():
-        policy = f.read_policy(policy_path)
+        policy = files.policy = f.read_policy(policy_path)
         files.goal, files.modes = policy.goal, policy.Phi
         if policy.limits is not None:
             files.u_min, files.u_max = policy.limits.lower_array, policy.limits.upper_array

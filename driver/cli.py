@@ -16,11 +16,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from roilqr_dist.config import load_toml, parse_set
+from roilqr_dist.config import BASES, PRESETS, load_toml, parse_set
 from roilqr_dist.errors import ConfigError, RoilqrError
 from roilqr_dist.problems import PROBLEMS
+from roilqr_dist.validation import is_int
 
 from . import api, artifacts
+from .backends import BACKENDS
 
 PROBLEM_HELP = f"{', '.join(PROBLEMS)}, or module:Class of your own model"
 
@@ -42,7 +44,7 @@ def _int_at_least(minimum: int):
             value = int(text)
         except ValueError:
             value = None
-        if value is None or value < minimum:
+        if value is None or not is_int(value, minimum):
             raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}")
         return value
 
@@ -74,12 +76,10 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         help="any problem or solver field, e.g. N=32, goal=checkerboard, max_iter=50",
     )
     p.add_argument("--config", metavar="FILE.toml", help="TOML file of fields (flat, or under [problem] and [solver])")
-    p.add_argument("--preset", choices=("default", "paper"), help="'paper' reproduces the paper's settings exactly")
-    p.add_argument("--basis", choices=("pod", "identity"), help="pod: RO-ILQR; identity: full-order ILQR")
+    p.add_argument("--preset", choices=PRESETS, help="'paper' reproduces the paper's settings exactly")
+    p.add_argument("--basis", choices=BASES, help="pod: RO-ILQR; identity: full-order ILQR")
     p.add_argument("--seed", type=_non_negative_int, help="seed of the initial guess and all perturbations")
-    p.add_argument(
-        "--backend", choices=("ray", "serial"), default="ray", help="ray: worker pool (default); serial: in-process"
-    )
+    p.add_argument("--backend", choices=BACKENDS, default="ray", help="ray: worker pool (default); serial: in-process")
     p.add_argument(
         "--address", help="join an existing Ray cluster (auto or HOST:PORT); default: start an embedded local one"
     )
@@ -166,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--noise", type=float, default=0.01, help="std of the state noise added each step")
     evaluate.add_argument("--episodes", type=_positive_int, default=32)
     evaluate.add_argument("--workers", type=_positive_int)
-    evaluate.add_argument("--backend", choices=("ray", "serial"), default="ray")
+    evaluate.add_argument("--backend", choices=BACKENDS, default="ray")
     evaluate.add_argument("--address")
     evaluate.add_argument("--num-cpus", type=_positive_int)
     evaluate.add_argument("--seed", type=_non_negative_int, default=0)

@@ -18,57 +18,39 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
-from roilqr_dist.config import RunConfig, from_dict
-from roilqr_dist.errors import ConfigError
+from roilqr_dist.backend import SerialBackend
+from roilqr_dist.config import RunConfig
 from roilqr_dist.policy import FeedbackPolicy, evaluate_episodes
+from roilqr_dist.validation import non_negative, positive_int
 
 from . import formats as f
+from .backends import check_backend, check_worker_options, open_backend
+from .results import read_summary
 from .storage import open_run
 
 
-def load_run(directory: Path) -> tuple[RunConfig, dict[str, Any], FeedbackPolicy]:
-    """The run config (from summary.json), the summary and the policy of a results directory."""
-    directory = open_run(directory)
-    summary_path = directory / f.SUMMARY_FILE
-    summary = f.read_json(
-        summary_path, f"{directory} has no {f.SUMMARY_FILE} (is it a results directory of `roilqr run`?)"
+def _episodes(run_config: RunConfig, problem, policy: FeedbackPolicy, o: EvaluationOptions):
+    """Closed- and open-loop costs of ``o.episodes`` episodes, and where they ran.
+
+    On the Ray backend the episodes are work units of the rollout pool (the same
+    faults-as-data, hand-out and sizing as a solve); serially, one call here.
+    """
+    rollouts, close, _ = open_backend(
+        o.backend, run_config, problem, address=o.address, num_cpus=o.num_cpus, workers=o.workers
     )
-    if "config" not in summary:
-        raise ConfigError(f"{summary_path} has no 'config'")
-    return from_dict(summary["config"]), summary, f.read_policy(directory / f.POLICY_FILE)
-
-
-def run_serial(
-    problem, policy: FeedbackPolicy, noise: float, seed: int, episodes: int
-) -> tuple[np.ndarray, np.ndarray]:
-    return evaluate_episodes(problem, policy, noise, seed, range(episodes))
-
-
-def run_ray(
-    run_config: RunConfig,
-    policy: FeedbackPolicy,
-    noise: float,
-    seed: int,
-    episodes: int,
-    address: str | None,
-    num_cpus: int | None,
-    workers: int | None,
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """Episodes as work units on the rollout pool (same faults-as-data, hand-out and sizing as a solve)."""
-    from workers.cluster import connect
-    from workers.pool import WorkerPool
-
-    shutdown = connect(address, num_cpus)
     try:
-        with WorkerPool(run_config.to_dict(), num_workers=workers) as pool:
-            return pool.evaluate(policy.to_arrays(), noise, seed, episodes)
+        if isinstance(rollouts, SerialBackend):
+            closed, opened = evaluate_episodes(problem, policy, o.noise, o.seed, range(o.episodes))
+            return closed, opened, "serial"
+        closed, opened, units = rollouts.evaluate(policy.to_arrays(), o.noise, o.seed, o.episodes)
+        return closed, opened, f"ray, {units} unit{'s' if units != 1 else ''}"
     finally:
-        shutdown()
+        rollouts.close()
+        close()
 
 
 def evaluation_table(
@@ -176,13 +158,11 @@ class EvaluationOptions:
     num_cpus: int | None = None
 
     def __post_init__(self) -> None:
-        noise = self.noise
-        if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not (math.isfinite(noise) and noise >= 0):
-            raise ConfigError(f"noise must be a finite number >= 0, got {noise!r}")
-        if isinstance(self.episodes, bool) or not isinstance(self.episodes, int) or self.episodes < 1:
-            raise ConfigError(f"episodes must be an integer >= 1, got {self.episodes!r}")
-        if self.backend not in ("ray", "serial"):
-            raise ConfigError(f"backend must be ray or serial, got {self.backend!r}")
+        non_negative("noise", self.noise)
+        positive_int("episodes", self.episodes)
+        positive_int("seed", self.seed, 0)
+        check_backend(self.backend)
+        check_worker_options(self.workers, None, self.num_cpus)
 
 
 def evaluate_policy(
@@ -192,14 +172,7 @@ def evaluate_policy(
     o = options
     problem = run_config.build_problem()
     policy.check_problem(problem)
-    if o.backend == "serial":
-        closed, opened = run_serial(problem, policy, o.noise, o.seed, o.episodes)
-        where = "serial"
-    else:
-        closed, opened, chunks = run_ray(
-            run_config, policy, o.noise, o.seed, o.episodes, o.address, o.num_cpus, o.workers
-        )
-        where = f"ray, {chunks} unit{'s' if chunks != 1 else ''}"
+    closed, opened, where = _episodes(run_config, problem, policy, o)
     return Evaluation(
         run_config.problem,
         o.noise,
@@ -217,7 +190,8 @@ def evaluate_policy(
 def evaluate_dir(directory: Path, options: EvaluationOptions) -> Evaluation:
     """Evaluate the policy saved in ``directory``; writes evaluation.parquet (and .png with matplotlib) there."""
     directory = open_run(directory)
-    run_config, summary, policy = load_run(directory)
+    run_config, summary = read_summary(directory)
+    policy = f.read_policy(directory / f.POLICY_FILE)
     nominal = float(summary.get("final_cost", math.nan))
     result = evaluate_policy(run_config, policy, nominal, options)
     table = evaluation_table(

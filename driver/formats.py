@@ -25,9 +25,9 @@ import pyarrow.parquet as pq
 from roilqr_dist.errors import ConfigError
 from roilqr_dist.policy import FeedbackPolicy
 
+from .storage import SUMMARY_FILE as SUMMARY_FILE  # named in storage, which formats builds on
 from .storage import StoreFile, as_file
 
-SUMMARY_FILE = "summary.json"
 CHECKPOINT_FILE = "checkpoint.json"
 ITERATIONS_FILE = "iterations.parquet"
 TRAJECTORY_FILE = "trajectory.parquet"

@@ -1,4 +1,9 @@
-"""What a run leaves behind in its output directory, in open formats."""
+"""A run's ``summary.json``: what it holds, written last (its presence means the run completed), and read back.
+
+:func:`read_summary` is the one reader of a results directory's summary; the
+other files are :mod:`driver.artifacts`' (tables, policy, plots) and
+:mod:`driver.checkpoint`'s (the resumable loop state).
+"""
 
 from __future__ import annotations
 
@@ -7,11 +12,12 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from roilqr_dist.config import RunConfig
+from roilqr_dist.config import RunConfig, from_dict
+from roilqr_dist.errors import ConfigError
 from roilqr_dist.solver import PHASES, SolveResult
 
-from .formats import SUMMARY_FILE, SUMMARY_FORMAT, write_json
-from .storage import open_dir
+from .formats import SUMMARY_FILE, SUMMARY_FORMAT, read_json, write_json
+from .storage import RunStore, open_dir, open_run
 
 
 def versions() -> dict[str, str]:
@@ -72,3 +78,14 @@ def write_results(
     data = summary(run_config, result, run_info)
     write_json(open_dir(out_dir, create=True) / SUMMARY_FILE, data)
     return data
+
+
+def read_summary(run_dir: Path | str | RunStore) -> tuple[RunConfig, dict[str, Any]]:
+    """The run config and the whole summary of a finished run (a path, a store URI or an open store)."""
+    directory = open_run(run_dir)
+    path = directory / SUMMARY_FILE
+    summary = read_json(path, f"{directory} has no {SUMMARY_FILE} (not a finished run of `roilqr run`?)")
+    try:
+        return from_dict(summary["config"]), summary
+    except (KeyError, TypeError) as exc:
+        raise ConfigError(f"{path} is incomplete or damaged ({type(exc).__name__}: {exc})") from None

@@ -41,7 +41,7 @@ import pyarrow.fs as pafs
 
 from roilqr_dist.errors import ConfigError, RoilqrError
 
-SUMMARY = "summary.json"
+SUMMARY_FILE = "summary.json"  # written last: its presence means the run is complete (re-exported by formats)
 # (connect timeout s, seconds without a byte before a request fails, attempts).  The check before a run is
 # short and single-attempt, so a wrong endpoint fails in seconds, not after minutes of SDK retries; the
 # writes of a running job retry a little, so a transient hiccup does not cost it its results.
@@ -203,9 +203,10 @@ class RunStore:
     def copy_to(self, dest_dir, partial: bool = False) -> list[Path]:
         """Copy every file down to the local ``dest_dir``; summary.json last, so the copy is complete when it is
         there."""
-        if not partial and not self.exists(SUMMARY):  # written last: its presence means the run is complete
+        if not partial and not self.exists(SUMMARY_FILE):  # written last: its presence means the run is complete
             raise ConfigError(
-                f"{self.display} has no {SUMMARY} yet (the run is not finished); use --partial to copy what is there"
+                f"{self.display} has no {SUMMARY_FILE} yet (the run is not finished); "
+                "use --partial to copy what is there"
             )
         names = self.list()
         if not names:
@@ -215,7 +216,7 @@ class RunStore:
             dest.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise ConfigError(f"cannot create {str(dest)!r} ({exc.strerror or exc})") from None
-        names.sort(key=lambda n: n == SUMMARY)
+        names.sort(key=lambda n: n == SUMMARY_FILE)
         out = []
         for name in names:
             path = dest / name

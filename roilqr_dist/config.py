@@ -26,7 +26,6 @@ from .problems import PROBLEM_CONFIGS
 
 BASES = ("pod", "identity")
 LINE_SEARCHES = ("best", "first")
-PRESETS = ("default", "paper")
 EXPANDING_STEPS = tuple(2.0**e for e in range(2, -11, -1))  # 4, 2, 1, ..., 2^-10
 PAPER_STEPS = tuple(2.0**e for e in range(0, -11, -1))  # 1, ..., 2^-10
 
@@ -114,6 +113,7 @@ PRESET_VALUES: dict[str, dict[str, Any]] = {
         "preset": "paper",
     },
 }
+PRESETS = tuple(PRESET_VALUES)  # "default", "paper"
 
 
 @dataclass(frozen=True)

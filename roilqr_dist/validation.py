@@ -22,8 +22,19 @@ def non_negative(name: str, value: float) -> None:
 
 
 def positive_int(name: str, value: int, minimum: int = 1) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+    if not is_int(value, minimum):
         raise ConfigError(f"{name} must be an integer >= {minimum}, got {value!r}")
+
+
+def is_int(value: object, minimum: int = 0) -> bool:
+    """Whether ``value`` is an integer (not a bool) >= ``minimum``: the test behind :func:`positive_int`."""
+    return not isinstance(value, bool) and isinstance(value, int) and value >= minimum
+
+
+def optional_int(name: str, value: int | None, minimum: int = 1) -> None:
+    """None (a default chosen later), or an integer >= ``minimum``."""
+    if value is not None and not is_int(value, minimum):
+        raise ConfigError(f"{name} must be an integer >= {minimum} or None, got {value!r}")
 
 
 def one_of(name: str, value: object, allowed: tuple) -> None:

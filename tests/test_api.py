@@ -51,6 +51,36 @@ def test_run_serial_is_the_solver_bit_for_bit():
     assert via_api.backend == "serial" and via_api.output is None and via_api.wall_seconds >= via_api.result.seconds
 
 
+def test_on_iteration_gets_record_and_state_like_solve():
+    """One signature: (record, state), as solve passes; the older one-parameter form warns and still works."""
+    seen: list[tuple[int, int]] = []
+    run = api.run(
+        "burgers",
+        set=SMALL,
+        backend="serial",
+        progress=False,
+        on_iteration=lambda record, state: seen.append((record.iteration, state.iteration)),
+    )
+    assert seen == [(r.iteration, r.iteration + 1) for r in run.records] and len(seen) == run.iterations
+    older: list[int] = []
+    with pytest.warns(DeprecationWarning, match="on_iteration"):
+        again = api.run("burgers", set=SMALL, backend="serial", progress=False, on_iteration=older.append)
+    assert [r.cost for r in older] == [r.cost for r in run.records] and again.final_cost == run.final_cost
+
+
+def test_run_result_declares_the_solvers_answer():
+    """RunResult's scipy-style attributes are declared properties of the frozen dataclass, each its result's."""
+    import dataclasses
+
+    run = api.run("burgers", set=SMALL, backend="serial", progress=False)
+    for name in ("success", "stop_reason", "message", "final_cost", "initial_cost", "iterations", "rollout_calls"):
+        assert isinstance(vars(api.RunResult)[name], property)
+        assert getattr(run, name) == getattr(run.result, name)
+    assert run.simulations is run.result.simulations and run.records is run.result.records
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        run.backend = "ray"
+
+
 def test_simulations_are_counted_by_the_solver():
     """Independent truth: count the rows a problem's step() really simulated."""
     run_config = resolve("allen_cahn", {"N": 10, "max_iter": 4})

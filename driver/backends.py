@@ -1,0 +1,95 @@
+"""Where a run's rollouts go: the serial backend, or a Ray pool on an embedded or existing cluster.
+
+The one place that names the backends and opens them, for a solve (:func:`open_backend`)
+and for an evaluation (which runs its episodes on the same pool).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from roilqr_dist.backend import RolloutBackend
+from roilqr_dist.config import RunConfig
+from roilqr_dist.errors import ConfigError
+from roilqr_dist.validation import one_of, optional_int
+
+BACKENDS = ("ray", "serial")  # ray: the worker pool (workers.pool); serial: this process
+
+
+def check_backend(backend: Any) -> None:
+    """One line naming the allowed backends, for an unknown one."""
+    one_of("backend", backend, BACKENDS)
+
+
+def check_worker_options(workers: Any = None, max_workers: Any = None, num_cpus: Any = None) -> None:
+    """Pool sizes are integers >= 1 or None (the default)."""
+    for name, value in (("workers", workers), ("max_workers", max_workers), ("num_cpus", num_cpus)):
+        optional_int(name, value, 1)
+
+
+def check_timeout(worker_timeout: Any) -> None:
+    """None (the pool's default) or a finite number of seconds > 0."""
+    bad = (
+        isinstance(worker_timeout, bool)
+        or not isinstance(worker_timeout, (int, float))
+        or not 0 < worker_timeout < float("inf")
+    )
+    if worker_timeout is not None and bad:
+        raise ConfigError(f"worker_timeout must be a number of seconds > 0, got {worker_timeout!r}")
+
+
+def _request_cpus(address: str | None, max_workers: int | None, disconnect):
+    """On an existing cluster, ask the autoscaler for the CPUs the pool may grow into; the matching shutdown.
+
+    The pool picks up new nodes at the start of each iteration; the request is
+    withdrawn when the run ends, so the cluster can scale back down.
+    """
+    if not (address and max_workers):
+        return disconnect
+    from ray.autoscaler.sdk import request_resources
+
+    request_resources(num_cpus=max_workers)
+
+    def shutdown() -> None:
+        try:
+            request_resources(num_cpus=0)
+        finally:
+            disconnect()
+
+    return shutdown
+
+
+def open_backend(
+    backend: str,
+    run_config: RunConfig,
+    problem: Any,
+    *,
+    address: str | None = None,
+    num_cpus: int | None = None,
+    workers: int | None = None,
+    max_workers: int | None = None,
+    worker_timeout: float | None = None,
+    wait: bool = False,
+) -> tuple[RolloutBackend, Any, str | None]:
+    """The serial backend, or a Ray pool; returns (backend, close, address: None, "embedded" or the cluster's)."""
+    check_backend(backend)
+    if backend == "serial":
+        from roilqr_dist.backend import SerialBackend
+
+        return SerialBackend(problem), (lambda: None), None
+    from workers.cluster import connect
+    from workers.pool import WorkerPool
+
+    shutdown = _request_cpus(address, max_workers, connect(address, num_cpus))
+    try:
+        timeout = {} if worker_timeout is None else {"worker_timeout_s": worker_timeout}
+        pool = WorkerPool(run_config.to_dict(), num_workers=workers, max_workers=max_workers, **timeout)
+        if wait:
+            pool.wait_for_workers(60.0)
+    except BaseException:
+        shutdown()
+        raise
+    return pool, shutdown, address or "embedded"
+
+
+__all__ = ["BACKENDS", "check_backend", "check_timeout", "check_worker_options", "open_backend"]
