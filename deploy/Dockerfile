@@ -28,6 +28,6 @@ RUN pip install --no-cache-dir /tmp/roilqr-src \
     && rm -rf /tmp/roilqr-src \
     && python -c "import ray, roilqr_dist, workers, driver.cli; assert ray.__version__ == '2.61.0', ray.__version__" \
     && roilqr --help > /dev/null \
-    && python -c "from roilqr_dist.problems.kernels import prewarm; print('numba cache pre-warmed:', prewarm())"
+    && python -c "from roilqr_dist.problems import prewarm; print('numba cache pre-warmed:', prewarm())"
 
 WORKDIR /home/ray

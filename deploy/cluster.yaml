@@ -111,7 +111,7 @@ initialization_commands: []
 setup_commands:
     - pip install --no-cache-dir ~/roilqr-dist/roilqr_dist-*.whl
     - roilqr --help > /dev/null
-    - python -c "from roilqr_dist.problems.kernels import prewarm; prewarm()"
+    - python -c "from roilqr_dist.problems import prewarm; prewarm()"
 
 head_setup_commands:
     - pip install --no-cache-dir 'boto3>=1.26'   # the autoscaler launches EC2 workers

@@ -86,8 +86,7 @@ class SolverConfig:
             v.non_negative(name, getattr(self, name))
         if self.mu_factor <= 1.0:
             raise ConfigError(f"mu_factor must be > 1, got {self.mu_factor!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ConfigError(f"seed must be an integer >= 0, got {self.seed!r}")
+        v.positive_int("seed", self.seed, 0)
         v.positive("init_std", self.init_std)
         if not isinstance(self.adapt, bool):
             raise ConfigError(f"adapt must be true or false, got {self.adapt!r}")

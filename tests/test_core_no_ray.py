@@ -3,7 +3,8 @@
 Layout and import direction (README): ``roilqr_dist`` (numerics) <- ``workers``
 (Ray actors, pool) <- ``driver`` (API, CLI).  The cycle check reads every
 module's imports from its source (``ast``), so it sees lazy imports inside
-functions too, which a runtime walk of ``sys.modules`` would miss.
+functions and ``if TYPE_CHECKING:`` imports too, which a runtime walk of
+``sys.modules`` would miss.
 """
 
 from __future__ import annotations
@@ -64,24 +65,16 @@ def _module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-def _type_checking_only(tree: ast.AST) -> set[int]:
-    """ids of the import nodes under ``if TYPE_CHECKING:`` (annotations only: never run, so no cycle)."""
-    skip: set[int] = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
-            skip.update(id(n) for stmt in node.body for n in ast.walk(stmt))
-    return skip
+def _imports(path: Path, name: str, packages: tuple[str, ...] = PACKAGES) -> set[str]:
+    """Project modules that ``path`` imports: at top level, inside functions, and under ``if TYPE_CHECKING:``.
 
-
-def _imports(path: Path, name: str) -> set[str]:
-    """Project modules that ``path`` imports when it runs (at top level or inside functions)."""
+    An import only a type checker follows still ties the two modules together
+    (one cannot be read, moved or tested without the other), so it counts.
+    """
     tree = ast.parse(path.read_text(), str(path))
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found: set[str] = set()
-    skip = _type_checking_only(tree)
     for node in ast.walk(tree):
-        if id(node) in skip:
-            continue
         if isinstance(node, ast.Import):
             found.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
@@ -92,19 +85,30 @@ def _imports(path: Path, name: str) -> set[str]:
                 module = node.module or ""
             found.add(module)
             found.update(f"{module}.{alias.name}" for alias in node.names)  # `from pkg import module`
-    return {m for m in found if m.split(".")[0] in PACKAGES}
+    return {m for m in found if m.split(".")[0] in packages}
+
+
+def _ancestors(name: str) -> set[str]:
+    parts = name.split(".")
+    return {".".join(parts[:i]) for i in range(1, len(parts))}
 
 
 def _graph() -> dict[str, set[str]]:
+    """Module -> the project modules it imports, less its own ancestor packages.
+
+    ``pkg.mod`` importing ``pkg`` (``from . import sibling``) needs nothing
+    new: Python initialises ``pkg`` before ``pkg.mod`` anyway.  A package's
+    ``__init__`` importing its submodules does run them, so that edge stays.
+    """
     files = {_module_name(p): p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py")}
     graph = {}
     for name, path in files.items():
-        graph[name] = {m for m in _imports(path, name) if m in files and m != name}
+        graph[name] = {m for m in _imports(path, name) if m in files and m != name and m not in _ancestors(name)}
     return graph
 
 
 def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
-    """A cycle of module imports, ignoring a package's import of its own submodules (``__init__`` re-exports)."""
+    """A cycle of module imports (the first found), or None."""
     state: dict[str, int] = {}
     stack: list[str] = []
 
@@ -112,8 +116,6 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
         state[node] = 1
         stack.append(node)
         for nxt in sorted(graph[node]):
-            if nxt.startswith(node + "."):  # a package importing its own submodule
-                continue
             if state.get(nxt) == 1:
                 return stack[stack.index(nxt) :] + [nxt]
             if nxt not in state and (found := visit(nxt)):
@@ -147,4 +149,20 @@ def test_no_import_cycle_and_imports_only_go_downwards():
 def test_the_cycle_check_finds_a_cycle():
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _cycle({"a": {"b"}, "b": set()}) is None
-    assert _cycle({"pkg": {"pkg.mod"}, "pkg.mod": {"pkg"}}) is None  # __init__ re-exporting its submodule
+    # a package whose __init__ imports a submodule that imports back into the package's other modules
+    assert _cycle({"pkg": {"pkg.a"}, "pkg.a": {"pkg.b"}, "pkg.b": {"pkg"}}) == ["pkg", "pkg.a", "pkg.b", "pkg"]
+
+
+def test_the_graph_sees_type_checking_and_lazy_imports_and_drops_only_ancestor_packages(tmp_path):
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("from .a import A\n")
+    (pkg / "a.py").write_text(
+        "from typing import TYPE_CHECKING\nfrom . import b\nif TYPE_CHECKING:\n    from .c import C\nA = 1\n"
+    )
+    (pkg / "b.py").write_text("def f():\n    from pkg.c import C\n")
+    (pkg / "c.py").write_text("")
+    imports = {name: _imports(pkg / f"{name}.py", f"pkg.{name}", ("pkg",)) for name in ("a", "b")}
+    assert {"pkg", "pkg.b", "pkg.c"} <= imports["a"]  # pkg itself is an ancestor: _graph drops that edge
+    assert "pkg.c" in imports["b"]
+    assert _ancestors("pkg.sub.mod") == {"pkg", "pkg.sub"}

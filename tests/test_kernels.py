@@ -14,7 +14,7 @@ import pytest
 
 from roilqr_dist.config import resolve
 from roilqr_dist.errors import ConfigError
-from roilqr_dist.problems import kernels
+from roilqr_dist.problems import kernels, prewarm
 
 RTOL = 1e-12
 BATCHES = [1, 2, 3, 16, 255, 256]
@@ -136,7 +136,7 @@ def test_thread_count_follows_omp_num_threads_unless_numba_num_threads_is_set():
 
 def test_prewarm_steps_every_problem_and_restores_the_threshold():
     before = kernels.PARALLEL_MIN_WORK
-    done = kernels.prewarm()
+    done = prewarm()
     assert done == [
         "burgers dim=1",
         "allen_cahn dim=2",

@@ -64,7 +64,8 @@ class Unit:
 
 @dataclass(frozen=True)
 class PhaseStats:
-    """What one :meth:`ActorSlots.run` cost: ``utilisation`` = busy worker-seconds / (workers x wall)."""
+    """What one phase's run cost (:func:`workers.dispatch.run_phase`): ``utilisation`` = busy worker-seconds /
+    (workers x wall)."""
 
     units: int
     workers: int
@@ -78,7 +79,21 @@ class PhaseStats:
     def utilisation(self) -> float:
         return self.busy_s / (self.workers * self.wall_s) if self.workers and self.wall_s > 0 else 0.0
 
+    @classmethod
+    def merge(cls, runs: list[PhaseStats]) -> PhaseStats:
+        """Several runs of one phase (within an iteration) as one: sums, and the most workers any run had."""
+        return cls(
+            units=sum(s.units for s in runs),
+            workers=max(s.workers for s in runs),
+            wall_s=sum(s.wall_s for s in runs),
+            busy_s=sum(s.busy_s for s in runs),
+            duplicates=sum(s.duplicates for s in runs),
+            hung=sum(s.hung for s in runs),
+            durations=tuple(d for s in runs for d in s.durations),
+        )
+
     def to_dict(self) -> dict:
+        """The JSON of an iteration record's ``pool`` entry (without the per-unit durations)."""
         return {
             "units": self.units,
             "workers": self.workers,

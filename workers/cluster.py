@@ -23,6 +23,7 @@ from collections.abc import Callable
 import ray
 
 from roilqr_dist.errors import RoilqrError, first_line
+from roilqr_dist.validation import is_int
 
 logger = logging.getLogger(__name__)
 
@@ -84,7 +85,7 @@ def connect(
         include_dashboard=False, log_to_driver=log_to_driver, logging_level=logging.WARNING, configure_logging=True
     )
     if address is None:
-        if num_cpus is not None and (isinstance(num_cpus, bool) or not isinstance(num_cpus, int) or num_cpus < 1):
+        if num_cpus is not None and not is_int(num_cpus, 1):
             raise ValueError(f"num_cpus must be an integer >= 1, got {num_cpus!r}")
         previous = os.environ.get("RAY_TMPDIR")
         temp_dir = previous or f"/tmp/roilqr-ray-{os.getpid()}"

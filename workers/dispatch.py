@@ -17,22 +17,20 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import ray
 from ray.exceptions import ObjectLostError
 
 from .calls import PhaseStats, Unit, fetch
-
-if TYPE_CHECKING:
-    from .slots import ActorSlots, Slot
+from .slots import ActorSlots, Slot
 
 logger = logging.getLogger("workers.slots")  # one logger for the pool's machinery
 
 
 class PhaseRun:
-    """The state of one :meth:`ActorSlots.run` call."""
+    """The state of one :func:`run_phase` call, on the public surface of :class:`~workers.slots.ActorSlots`."""
 
     def __init__(
         self, slots: ActorSlots, phase: str, units: list[Unit], bind: Callable | None, on_lost: Callable | None
@@ -45,8 +43,7 @@ class PhaseRun:
         self.queue = deque(range(n))
         self.running: dict[ray.ObjectRef, tuple[int, Slot, float]] = {}
         self.dup: set[int] = set()
-        busy_slots = {id(slot) for slot, _ in slots._orphans.values()}
-        self.idle = [slot for slot in slots.live if id(slot) not in busy_slots]
+        self.idle = slots.idle()
         self.durations: list[tuple[int, float]] = []
         self.busy, self.duplicates, self.hung, self.last_resort, self.republish = 0.0, 0, 0, True, 2
 
@@ -93,8 +90,7 @@ class PhaseRun:
     def _timeout(self) -> float | None:
         s = self.s
         wake = [t0 + s.worker_timeout_s for _, _, t0 in self.running.values()]
-        wake += [t0 + s.worker_timeout_s for _, t0 in s._orphans.values()]
-        wake += [d for _, d in s._pending.values()]
+        wake += s.deadlines()
         if self.durations and self.idle and not self.queue:
             wake += [t0 + self._straggle_limit(u) for u, _, t0 in self.running.values() if u not in self.dup]
         return max(0.01, min(wake) - time.monotonic()) if wake else None
@@ -110,34 +106,24 @@ class PhaseRun:
             if ref not in ready and now - t0 > self.s.worker_timeout_s:
                 del self.running[ref]
                 self.hung += 1
-                self.s._hung(slot, self.phase, now - t0)
+                self.s.kill_hung(slot, self.phase, now - t0)
                 self._requeue(u)
-        self.hung += self.s._hung_orphans(exclude=ready)
+        self.hung += self.s.kill_hung_orphans(exclude=ready)
 
     def _ensure_someone(self) -> None:
-        """Nobody left to run the units: one replacement even if no CPU shows free (the view may lag)."""
-        s = self.s
-        if self.running or s._pending or s._orphans:
+        """Nobody left to run the units: one replacement (once per phase), else no workers are left."""
+        if self.running or self.s.refs():
             return
-        if not (self.last_resort and (s._vacant or s.target() > len(s.live))):
-            raise s.no_workers_left(self.phase)
+        if not (self.last_resort and self.s.replace_one()):
+            raise self.s.no_workers_left(self.phase)
         self.last_resort = False
-        s._spawn(s._vacant.pop(0) if s._vacant else None, cpus=None if s.free_slots() >= 1 else 0.0)
 
     def _handle(self, ref: ray.ObjectRef) -> None:
         s = self.s
-        if ref in s._pending:
-            slot = s._settle(ref)
+        if s.owns(ref):
+            slot = s.answered(ref)
             if slot is not None:
-                logger.info("%s joined the pool", slot.describe())
                 self.idle.append(slot)
-            return
-        if ref in s._orphans:
-            slot, _ = s._orphans.pop(ref)
-            if fetch(ref).ok:
-                self.idle.append(slot)
-            else:
-                s._fault(slot)
             return
         u, slot, t0 = self.running.pop(ref)
         out = fetch(ref)
@@ -166,7 +152,7 @@ class PhaseRun:
                 type(out.error).__name__,
             )
             self._requeue(u)
-            s._fault(slot)
+            s.fault(slot)
 
     def run(self) -> tuple[list[Any], list[int], PhaseStats]:
         started = time.monotonic()
@@ -176,15 +162,15 @@ class PhaseRun:
             if sent and s.on_dispatch is not None:
                 s.on_dispatch(self.phase, sent)
             self._ensure_someone()
-            ready, _ = ray.wait([*self.running, *s._pending, *s._orphans], num_returns=1, timeout=self._timeout())
+            ready, _ = ray.wait([*self.running, *s.refs()], num_returns=1, timeout=self._timeout())
             self._check_hung(ready)
             if ready:
                 self._handle(ready[0])
             else:
-                s._expire()
+                s.expire()
         for ref, (_, slot, t0) in self.running.items():  # losing copies: their workers stay busy until they return
             self.busy += time.monotonic() - t0
-            s._orphans[ref] = (slot, t0)
+            s.adopt(ref, slot, t0)
         s.hung += self.hung
         s.duplicates += self.duplicates
         wall = time.monotonic() - started
@@ -197,4 +183,22 @@ class PhaseRun:
         )
 
 
-__all__ = ["PhaseRun"]
+def run_phase(
+    slots: ActorSlots,
+    phase: str,
+    units: list[Unit],
+    bind: Callable[[tuple], tuple] | None = None,
+    on_lost: Callable[[ObjectLostError], bool] | None = None,
+) -> tuple[list[Any], list[int], PhaseStats]:
+    """Run every unit once on ``slots``; (results in unit order, worker id of each, stats).
+
+    ``bind(args)`` turns a unit's args into the call's args at dispatch time
+    (e.g. to pass the current ref of a shared object); ``on_lost(error)`` says
+    whether a lost object was a shared one that has been published again (the
+    unit re-runs on the same worker without counting a fault).
+    """
+    slots.check_open()
+    return PhaseRun(slots, phase, units, bind, on_lost).run()
+
+
+__all__ = ["PhaseRun", "run_phase"]

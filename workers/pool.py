@@ -1,8 +1,9 @@
 """The Ray rollout pool behind the ``RolloutBackend`` interface: phases cut into work units.
 
-The slots (starting, faults, hung workers, stragglers, sharing and following
-the cluster) are :class:`workers.slots.ActorSlots`' job; this adapter only says
-what a unit is:
+The slots (starting, faults, sharing and following the cluster) are
+:class:`workers.slots.ActorSlots`' job, running a phase's units on them
+(hand-out, stragglers, hung calls) :func:`workers.dispatch.run_phase`'s; this
+adapter only says what a unit is:
 
 - perturbations: a contiguous run of the T x n (t, pair) rows, i.e. blocks
   (t, first pair, end pair), so a phase can use more workers than T;
@@ -33,10 +34,12 @@ from ray.exceptions import ObjectLostError
 from roilqr_dist import config as _config
 from roilqr_dist.backend import RolloutBackend
 from roilqr_dist.rollouts import Gains, Nominal, PerturbSpec
+from roilqr_dist.validation import is_int
 
 from .actor import RolloutWorker
 from .calls import DEFAULT_WORKER_TIMEOUT_S, WORKER_FAULTS, CallResult, NoWorkersLeft, PhaseStats, Unit, fetch
 from .costmodel import CostModel, split
+from .dispatch import run_phase
 from .slots import ActorSlots
 
 logger = logging.getLogger(__name__)
@@ -105,13 +108,9 @@ class WorkerPool(RolloutBackend):
         if not ray.is_initialized():
             raise RuntimeError("WorkerPool needs a connected Ray: call workers.cluster.connect() or ray.init() first")
         for name, value in (("num_workers", num_workers), ("max_workers", max_workers)):
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            if value is not None and not is_int(value, 1):
                 raise ValueError(f"{name} must be an integer >= 1 or None, got {value!r}")
-        if (
-            isinstance(max_failures_per_worker, bool)
-            or not isinstance(max_failures_per_worker, int)
-            or max_failures_per_worker < 0
-        ):
+        if not is_int(max_failures_per_worker, 0):
             raise ValueError(f"max_failures_per_worker must be an integer >= 0, got {max_failures_per_worker!r}")
         for name, value in (
             ("worker_cpus", worker_cpus),
@@ -231,21 +230,10 @@ class WorkerPool(RolloutBackend):
 
     def phase_stats(self) -> dict[str, dict]:
         """Per phase of the current iteration: units, workers, wall_s, busy_s, utilisation, duplicates, hung."""
-        out = {}
-        for phase, runs in self._stats.items():
-            wall, busy = sum(s.wall_s for s in runs), sum(s.busy_s for s in runs)
-            workers = max(s.workers for s in runs)
-            out[phase] = {
-                "units": sum(s.units for s in runs),
-                "workers": workers,
-                "wall_s": wall,
-                "busy_s": busy,
-                "utilisation": busy / (workers * wall) if wall > 0 else 0.0,
-                "duplicates": sum(s.duplicates for s in runs),
-                "hung": sum(s.hung for s in runs),
-                "call_overhead_s": self.model.overhead_s,
-            }
-        return out
+        return {
+            phase: {**PhaseStats.merge(runs).to_dict(), "call_overhead_s": self.model.overhead_s}
+            for phase, runs in self._stats.items()
+        }
 
     def close(self) -> None:
         self.slots.close()
@@ -285,7 +273,7 @@ class WorkerPool(RolloutBackend):
         return True
 
     def _run(self, phase: str, units: list[Unit]) -> tuple[list[Any], list[int]]:
-        results, owners, stats = self.slots.run(phase, units, bind=self._bind, on_lost=self._lost)
+        results, owners, stats = run_phase(self.slots, phase, units, bind=self._bind, on_lost=self._lost)
         self._stats.setdefault(phase, []).append(stats)
         self.model.observe(phase, stats.durations)
         return results, owners

@@ -1,22 +1,18 @@
-"""A generic manager of Ray actor slots: start, hand out work units, fault, respawn, follow the cluster.
+"""A generic manager of Ray actor slots: start, fault, respawn, follow the cluster.
 
 It knows nothing of RO-ILQR (in the spirit of RLlib's ``FaultTolerantActorManager``):
-an actor is made by a factory, must answer ``ping() -> {"pid", "node_id"}``, and
-runs :class:`Unit` s, ``getattr(actor, unit.method).remote(*unit.args)``.
+an actor is made by a factory and must answer ``ping() -> {"pid", "node_id"}``.
+Running a phase's units on the live slots (dynamic hand-out, stragglers, hung
+calls) is :mod:`workers.dispatch`'s, through the small public surface below
+(:meth:`ActorSlots.idle`, :meth:`~ActorSlots.refs`, :meth:`~ActorSlots.answered`,
+:meth:`~ActorSlots.fault`, :meth:`~ActorSlots.kill_hung`, ...); this module does not import it.
 
-- **Outcomes as data.** Every call's outcome is a :class:`CallResult` (ok or
-  error); a worker fault (:data:`WORKER_FAULTS`) re-queues the unit on another
-  worker, an error of ours (``RoilqrError`` raised in the actor) is re-raised in
-  the driver as the same one-line error.
-- **Dynamic hand-out.** The next unit goes to whichever worker is free
-  (``ray.wait`` on every call in flight), so a slow node does not hold a phase back.
-- **Stragglers.** A unit running longer than ``straggler_factor`` x the median
-  per-row time of its phase's finished units (x its rows) + ``straggler_floor_s``
-  is also sent to an idle worker; the first result wins (the bits are the same).
-- **Hung workers.** A call running longer than ``worker_timeout_s`` means its
-  worker is hung (stopped, deadlocked, swapping): it is killed with ``ray.kill``,
-  replaced, and its unit re-run; one warning names it.  Every ``ray.wait`` has a
-  deadline, so no run waits forever on one process.
+- **Outcomes as data.** A starting worker's ping is a :class:`~workers.calls.CallResult`;
+  a worker fault (:data:`~workers.calls.WORKER_FAULTS`) counts against its slot,
+  which is refilled, kept vacant or dropped after ``max_failures``.
+- **Hung workers.** :meth:`ActorSlots.kill_hung` kills a worker whose call ran
+  longer than ``worker_timeout_s`` (SIGKILL at once where it runs on this host),
+  replaces it, and logs one warning naming it.
 - **Sharing a cluster.** :meth:`start` starts the workers that fit in the CPUs
   free now (waiting ``placement_wait_s`` at most for CPUs held by others); when
   none fit it starts one worker that reserves no CPU, so a job always makes
@@ -37,10 +33,8 @@ from typing import Any
 
 import numpy as np
 import ray
-from ray.exceptions import ObjectLostError
 
-from .calls import DEFAULT_WORKER_TIMEOUT_S, NoWorkersLeft, PhaseStats, Unit, fetch
-from .dispatch import PhaseRun
+from .calls import DEFAULT_WORKER_TIMEOUT_S, NoWorkersLeft, fetch
 
 logger = logging.getLogger(__name__)
 
@@ -128,7 +122,7 @@ class ActorSlots:
 
     # ------------------------------------------------------------------ workers
 
-    def _spawn(self, slot: Slot | None = None, cpus: float | None = None) -> None:
+    def spawn(self, slot: Slot | None = None, cpus: float | None = None) -> None:
         """A new actor in ``slot`` (a vacant one, or a new id); it joins ``live`` when it answers its ping."""
         if slot is None:
             slot = self._vacant.pop(0) if self._vacant else Slot(self._next_wid)
@@ -137,11 +131,11 @@ class ActorSlots:
         slot.actor, slot.pid, slot.node_id = self.factory(self.worker_cpus if cpus is None else cpus), None, None
         self._pending[slot.actor.ping.remote()] = (slot, time.monotonic() + self.spawn_timeout_s)
 
-    def _settle(self, ref: ray.ObjectRef) -> Slot | None:
+    def settle(self, ref: ray.ObjectRef) -> Slot | None:
         slot, _ = self._pending.pop(ref)
         out = fetch(ref)
         if not out.ok:
-            self._fault(slot, replace=False)
+            self.fault(slot, replace=False)
             return None
         slot.pid, slot.node_id = out.value["pid"], out.value["node_id"]
         self.live.append(slot)
@@ -151,15 +145,15 @@ class ActorSlots:
     def _wait_pending(self, until: float, enough: int) -> None:
         """Settle starting workers until ``enough`` are live or ``until`` (monotonic) passes."""
         while self._pending and len(self.live) < enough:
-            self._expire()
+            self.expire()
             timeout = max(0.0, min([until, *(d for _, d in self._pending.values())]) - time.monotonic())
             ready, _ = ray.wait(list(self._pending), num_returns=1, timeout=timeout)
             if ready:
-                self._settle(ready[0])
+                self.settle(ready[0])
             elif time.monotonic() >= until:
                 break
 
-    def _expire(self) -> None:
+    def expire(self) -> None:
         now = time.monotonic()
         for ref, (slot, deadline) in list(self._pending.items()):
             if deadline <= now:
@@ -171,7 +165,7 @@ class ActorSlots:
     def _anchor(self) -> None:
         """No CPU free: one worker that reserves none, so that this job makes progress on a shared cluster."""
         logger.info("no CPU free for a rollout worker; starting one that reserves no CPU until CPUs free up")
-        self._spawn(cpus=0.0)
+        self.spawn(cpus=0.0)
 
     def start(self) -> None:
         """Start what fits now (at least one worker), within seconds rather than the spawn timeout."""
@@ -184,7 +178,7 @@ class ActorSlots:
             time.sleep(0.1)
         n = min(target, self.free_slots())
         for _ in range(n):
-            self._spawn()
+            self.spawn()
         if n == 0:
             self._anchor()
         # The first worker; if none answers in seconds (another job took the CPUs), add an anchor.
@@ -216,9 +210,9 @@ class ActorSlots:
                 self._kill(slot)
                 self._vacant.append(slot)
         self._collect_orphans()
-        self.hung += self._hung_orphans()
+        self.hung += self.kill_hung_orphans()
         self._wait_pending(time.monotonic(), len(self.live) + len(self._pending))  # settle what answered already
-        self._expire()
+        self.expire()
         target = self.target()
         for ref, (slot, _) in list(self._pending.items())[max(0, target - len(self.live)) :]:
             del self._pending[ref]
@@ -229,7 +223,7 @@ class ActorSlots:
         missing = min(target - len(self.live) - len(self._pending), self.free_slots())
         before = len(self.live)
         for _ in range(max(0, missing)):
-            self._spawn()
+            self.spawn()
         if not self.live and not self._pending and target > 0:
             self._anchor()
         # Workers started since the last iteration (replacements, growth) had a CPU: they
@@ -240,7 +234,7 @@ class ActorSlots:
             ready, fresh = ray.wait(fresh, num_returns=1, timeout=max(0.0, deadline - time.monotonic()))
             for ref in ready:
                 if ref in self._pending:
-                    self._settle(ref)
+                    self.settle(ref)
         self._waited = set(self._pending)
         self.live.sort(key=lambda s: s.wid)
         if len(self.live) > before:
@@ -255,7 +249,7 @@ class ActorSlots:
         while len(self.live) < self.target() and time.monotonic() < deadline:
             missing = min(self.target() - len(self.live) - len(self._pending), self.free_slots())
             for _ in range(max(0, missing)):
-                self._spawn()
+                self.spawn()
             self._wait_pending(min(deadline, time.monotonic() + 0.5), self.target())
         self.live.sort(key=lambda s: s.wid)
         return len(self.live)
@@ -272,7 +266,7 @@ class ActorSlots:
         except Exception:  # already gone
             pass
 
-    def _fault(self, slot: Slot, replace: bool = True) -> None:
+    def fault(self, slot: Slot, replace: bool = True) -> None:
         """Worker ``slot`` failed: count it, and replace it, keep its slot vacant, or drop it."""
         if slot in self.live:
             self.live.remove(slot)
@@ -292,7 +286,7 @@ class ActorSlots:
         # Replace it at once: its CPU frees as soon as Ray sees the process gone (or, if its
         # node died, the replacement waits for a CPU until spawn_timeout_s, then its slot is vacant).
         if replace and len(self.live) + len(self._pending) < self.target():
-            self._spawn(slot)
+            self.spawn(slot)
         else:
             self._vacant.append(slot)
 
@@ -311,37 +305,63 @@ class ActorSlots:
             f"failures, and the cluster has room for {self.capacity()} worker(s) of {self.worker_cpus:g} CPU"
         )
 
-    # ------------------------------------------------------------------ running units
+    # ------------------------------------------------------------------ what a phase hand-out needs
+    # (workers.dispatch.PhaseRun runs units on the live slots through these, and nothing else)
 
-    def run(
-        self,
-        phase: str,
-        units: list[Unit],
-        bind: Callable[[tuple], tuple] | None = None,
-        on_lost: Callable[[ObjectLostError], bool] | None = None,
-    ) -> tuple[list[Any], list[int], PhaseStats]:
-        """Run every unit once; (results in unit order, worker id of each, stats).
-
-        ``bind(args)`` turns a unit's args into the call's args at dispatch time
-        (e.g. to pass the current ref of a shared object); ``on_lost(error)`` says
-        whether a lost object was a shared one that has been published again (the
-        unit re-runs on the same worker without counting a fault).  See
-        :class:`workers.dispatch.PhaseRun`.
-        """
+    def check_open(self) -> None:
         if self.closed:
             raise RuntimeError("the worker pool is closed")
-        return PhaseRun(self, phase, units, bind, on_lost).run()
 
-    def _hung_orphans(self, exclude=()) -> int:
+    def idle(self) -> list[Slot]:
+        """Live slots free for work now: not still running a losing duplicate of a previous phase."""
+        busy = {id(slot) for slot, _ in self._orphans.values()}
+        return [slot for slot in self.live if id(slot) not in busy]
+
+    def refs(self) -> list[ray.ObjectRef]:
+        """The calls in flight that are the slots' own: pings of starting workers and losing duplicates."""
+        return [*self._pending, *self._orphans]
+
+    def owns(self, ref: ray.ObjectRef) -> bool:
+        return ref in self._pending or ref in self._orphans
+
+    def deadlines(self) -> list[float]:
+        """Monotonic times at which a call of the slots' own needs a look (a start's or a duplicate's timeout)."""
+        return [d for _, d in self._pending.values()] + [t0 + self.worker_timeout_s for _, t0 in self._orphans.values()]
+
+    def answered(self, ref: ray.ObjectRef) -> Slot | None:
+        """One of :meth:`refs` returned: the slot now free for work (a worker that joined, a duplicate's), or None."""
+        if ref in self._pending:
+            slot = self.settle(ref)
+            if slot is not None:
+                logger.info("%s joined the pool", slot.describe())
+            return slot
+        slot, _ = self._orphans.pop(ref)
+        if fetch(ref).ok:
+            return slot
+        self.fault(slot)
+        return None
+
+    def adopt(self, ref: ray.ObjectRef, slot: Slot, started: float) -> None:
+        """A losing duplicate still running: its worker stays busy until it returns (or hangs)."""
+        self._orphans[ref] = (slot, started)
+
+    def replace_one(self) -> bool:
+        """Start one replacement even if no CPU shows free (the view may lag); False when no slot is left to fill."""
+        if not (self._vacant or self.target() > len(self.live)):
+            return False
+        self.spawn(self._vacant.pop(0) if self._vacant else None, cpus=None if self.free_slots() >= 1 else 0.0)
+        return True
+
+    def kill_hung_orphans(self, exclude=()) -> int:
         now, found = time.monotonic(), 0
         for ref, (slot, t0) in list(self._orphans.items()):
             if ref not in exclude and now - t0 > self.worker_timeout_s:
                 del self._orphans[ref]
                 found += 1
-                self._hung(slot, "a previous phase", now - t0)
+                self.kill_hung(slot, "a previous phase", now - t0)
         return found
 
-    def _hung(self, slot: Slot, phase: str, seconds: float) -> None:
+    def kill_hung(self, slot: Slot, phase: str, seconds: float) -> None:
         logger.warning(
             "%s is hung: a call of %s ran %.1f s > worker_timeout_s = %g; killing and replacing it",
             slot.describe(),
@@ -356,7 +376,7 @@ class ActorSlots:
                 os.kill(slot.pid, signal.SIGKILL)
             except OSError:
                 pass
-        self._fault(slot)
+        self.fault(slot)
 
 
 __all__ = ["ActorSlots", "Slot"]

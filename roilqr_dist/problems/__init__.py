@@ -8,6 +8,9 @@ plus one line in :data:`PROBLEMS`.
 
 from __future__ import annotations
 
+import numpy as np
+
+from . import kernels
 from .base import Problem, QuadraticCost
 from .burgers import Burgers, BurgersConfig
 from .kuramoto_sivashinsky import KuramotoSivashinsky, KuramotoSivashinskyConfig
@@ -21,9 +24,38 @@ PROBLEMS: dict[str, type[Problem]] = {
 }
 PROBLEM_CONFIGS = {name: cls.Config for name, cls in PROBLEMS.items()}
 
+
+def prewarm() -> list[str]:
+    """Compile (or load from the cache) every numba kernel variant: each built-in problem in 2-D and 3-D, one row
+    and a threaded batch.
+
+    The deploy files run this once at image or node set-up time
+    (``python -c "from roilqr_dist.problems import prewarm; prewarm()"``)
+    so that no run pays the compile cost.  Returns the problems stepped.
+    """
+    saved, kernels.PARALLEL_MIN_WORK = kernels.PARALLEL_MIN_WORK, 0  # tiny batches, through the threaded variants
+    done = []
+    try:
+        for name, overrides in (
+            ("burgers", {}),
+            ("allen_cahn", {}),
+            ("cahn_hilliard", {}),
+            ("allen_cahn", {"dim": 3, "N": 4}),
+            ("cahn_hilliard", {"dim": 3, "N": 4}),
+        ):
+            problem = PROBLEM_CONFIGS[name](**overrides).build()
+            for rows in (1, 2):
+                problem.step(np.repeat(problem.x0[None], rows, axis=0), np.zeros((rows, problem.n_u)))
+            done.append(f"{name} dim={overrides.get('dim', 1 if name == 'burgers' else 2)}")
+    finally:
+        kernels.PARALLEL_MIN_WORK = saved
+    return done
+
+
 __all__ = [
     "PROBLEMS",
     "PROBLEM_CONFIGS",
+    "prewarm",
     "Problem",
     "QuadraticCost",
     "Burgers",

@@ -69,36 +69,6 @@ def threads() -> int:
 _initial_threads()
 
 
-def prewarm() -> list[str]:
-    """Compile (or load from the cache) every kernel variant: each built-in problem in 2-D and 3-D, one row and a
-    threaded batch.
-
-    The deploy files run this once at image or node set-up time
-    (``python -c "from roilqr_dist.problems.kernels import prewarm; prewarm()"``)
-    so that no run pays the compile cost.  Returns the problems stepped.
-    """
-    from ..config import resolve  # here: config imports the problems package
-
-    global PARALLEL_MIN_WORK
-    saved, PARALLEL_MIN_WORK = PARALLEL_MIN_WORK, 0  # tiny batches, but through the threaded variants too
-    done = []
-    try:
-        for name, overrides in (
-            ("burgers", {}),
-            ("allen_cahn", {}),
-            ("cahn_hilliard", {}),
-            ("allen_cahn", {"dim": 3, "N": 4}),
-            ("cahn_hilliard", {"dim": 3, "N": 4}),
-        ):
-            problem = resolve(name, overrides).build_problem()
-            for rows in (1, 2):
-                problem.step(np.repeat(problem.x0[None], rows, axis=0), np.zeros((rows, problem.n_u)))
-            done.append(f"{name} dim={overrides.get('dim', 1 if name == 'burgers' else 2)}")
-    finally:
-        PARALLEL_MIN_WORK = saved
-    return done
-
-
 def _parallel(states: np.ndarray, substeps: int) -> bool:
     rows, cells = states.shape
     return rows > 1 and rows * cells * substeps >= PARALLEL_MIN_WORK and get_num_threads() > 1
