@@ -25,7 +25,7 @@ import pyarrow.parquet as pq
 from roilqr_dist.errors import ConfigError
 from roilqr_dist.policy import FeedbackPolicy
 
-from .storage import SUMMARY_FILE as SUMMARY_FILE  # named in storage, which formats builds on
+from .runstore import SUMMARY_FILE as SUMMARY_FILE  # named where the store checks a run is complete
 from .storage import StoreFile, as_file
 
 CHECKPOINT_FILE = "checkpoint.json"
