@@ -60,7 +60,7 @@ def evaluation_table(
     noise: float,
     seed: int,
     nominal_cost: float,
-    feedback: bool,
+    has_feedback: bool,
 ) -> pa.Table:
     schema = f.evaluation_schema().with_metadata(
         f.metadata(
@@ -70,7 +70,7 @@ def evaluation_table(
             seed=seed,
             episodes=len(closed),
             nominal_cost=nominal_cost,
-            feedback=feedback,
+            has_feedback=has_feedback,
         )
     )
     arrays = [
@@ -115,7 +115,7 @@ class Evaluation:
     closed_loop: np.ndarray  # [E] costs under the feedback law
     open_loop: np.ndarray  # [E] costs under u_bar, same noise draws
     nominal_cost: float
-    feedback: bool  # False: the policy has no gains, so closed loop = open loop
+    has_feedback: bool  # False: the policy has no gains, so closed loop = open loop
     where: str  # "serial" or "ray, N units"
     path: Path | None = None
     stats: dict[str, float] = field(default_factory=dict)
@@ -138,7 +138,7 @@ class Evaluation:
                 f"  cost added by the noise: closed loop {excess_closed:+.4e}, open loop {excess_open:+.4e} "
                 f"(feedback removes {100.0 * (1.0 - excess_closed / excess_open):.3g}% of it)"
             )
-        if not self.feedback:
+        if not self.has_feedback:
             lines.append("  note: this policy has no feedback gains (see the run's log), so closed loop = open loop")
         if self.path is not None:
             lines.append(f"  results in {self.path}")

@@ -162,15 +162,16 @@ def check_problem(problem: Any, spec: str) -> Any:
 
     Required: integer ``n_x``, ``n_u``, ``horizon`` >= 1; ``x0`` and ``goal`` of
     shape (n_x,); ``cost`` with finite ``q``, ``q_terminal``, ``r`` (> 0) and
-    ``cell_volume`` (> 0); a callable ``step``.  Optional: ``stability_limit()``
-    (a float or None), ``grid_shape`` (2-D fields, row-major) or ``grid`` (1-D
+    ``cell_volume`` (> 0); a callable ``step``.  Optional: ``grid_shape`` (2-D fields, row-major) or ``grid`` (1-D
     coordinates) and ``control_names`` for the plots, and ``u_min`` / ``u_max``:
     default actuator limits, a number or n_u numbers (-inf / inf: none), which
     the solver fields of the same names override (checked by
     :func:`roilqr_dist.limits.resolve`).  Under limits the model is still
     stepped slightly outside them: the identification rollouts perturb the
     nominal controls by about ``sigma`` in every direction, so ``step`` must
-    accept controls a little beyond the box.
+    accept controls a little beyond the box.  A model's own ``stability_limit()``
+    (the built-in problems have one) is its business: the solver never calls it,
+    so it is not checked here; a model validates its ``dt`` in its ``Config``.
     """
     if problem is None:
         raise ConfigError(f"{spec}: Config.build() returned None, expected the model")
@@ -195,13 +196,6 @@ def check_problem(problem: Any, spec: str) -> Any:
             )
     if not callable(getattr(problem, "step", None)):
         raise ConfigError(f"{spec}: the model has no step(states, controls) method")
-    limit = getattr(problem, "stability_limit", None)
-    if limit is not None:
-        if not callable(limit):
-            raise ConfigError(f"{spec}: the model's stability_limit must be a method returning a float or None")
-        value = limit()
-        if value is not None and not (isinstance(value, numbers.Real) and value > 0):
-            raise ConfigError(f"{spec}: the model's stability_limit() returned {value!r}, expected a float > 0 or None")
     names = getattr(problem, "control_names", None)
     if names is not None and (len(names) != n_u or not all(isinstance(s, str) for s in names)):
         raise ConfigError(f"{spec}: the model's control_names must be {n_u} strings, got {names!r}")

@@ -10,7 +10,9 @@ feed-forward step eps = 0: the nominal already includes it), clamped to the
 run's actuator limits: ``u_min``, ``u_max`` [n_u] (-inf / inf where a side is
 open; absent for a run without limits, and in files older than them).  With
 ``identity = True`` the basis is the identity (full-order ILQR) and no Phi is
-stored.  This module owns the npz encoding (:meth:`FeedbackPolicy.to_bytes`,
+stored.  ``has_feedback`` is False when the run left no usable gains (K = 0);
+files written before it was named so call that flag ``feedback``, and are read
+the same.  This module owns the npz encoding (:meth:`FeedbackPolicy.to_bytes`,
 :meth:`FeedbackPolicy.from_bytes`); ``driver.formats`` owns where the bytes go.
 It is pure numpy: on a Ray pool each rollout worker runs
 :func:`evaluate_episodes` on its share of the episodes (``driver/evaluate.py``).
@@ -33,7 +35,7 @@ import numpy as np
 
 from .errors import ConfigError
 from .limits import Limits
-from .rollouts import NOISE_STREAM, Nominal, closed_loop, project_rows, stream
+from .rollouts import NOISE_STREAM, Nominal, closed_loop, feedback_law, stream
 
 POLICY_FORMAT = "roilqr-policy/1"
 
@@ -132,7 +134,7 @@ class FeedbackPolicy:
             Phi=None if identity else np.asarray(data["Phi"], dtype=float),
             problem=str(np.asarray(data.get("problem", ""))),
             goal=None if goal is None else np.asarray(goal, dtype=float),
-            has_feedback=bool(np.asarray(data.get("feedback", True))),
+            has_feedback=bool(np.asarray(data.get("has_feedback", data.get("feedback", True)))),
             limits=limits,
         )
 
@@ -142,7 +144,7 @@ class FeedbackPolicy:
             "format": np.array(POLICY_FORMAT),
             "problem": np.array(self.problem),
             "identity": np.array(self.identity),
-            "feedback": np.array(self.has_feedback),
+            "has_feedback": np.array(self.has_feedback),
             "K": self.feedback,
             "k": self.feedforward,
             "u_bar": self.u_bar,
@@ -178,19 +180,15 @@ class FeedbackPolicy:
     def control(self, t: int, x: np.ndarray) -> np.ndarray:
         """u_t for states ``x`` [B, n_x] (or one state [n_x]); returns [B, n_u] (or [n_u]).
 
-        The arithmetic is that of the closed-loop rollout, row by row, so a
-        row's control does not depend on the batch it is in.
+        :func:`~roilqr_dist.rollouts.feedback_law`, as in the closed-loop rollouts.
         """
         x = np.asarray(x, dtype=float)
         single = x.ndim == 1
         rows = x[None, :] if single else x
         if rows.shape[1] != self.n_x:
             raise ValueError(f"policy.control: states have {rows.shape[1]} entries, the policy {self.n_x}")
-        alpha = project_rows(self.Phi, rows - self.x_bar[t])
-        u = self.u_bar[t] + np.zeros((rows.shape[0], self.n_u))
-        u = u + np.stack([self.feedback[t] @ alpha[i] for i in range(rows.shape[0])])
-        if self.limits is not None:
-            u = self.limits.clip(u)
+        u_open = self.u_bar[t] + np.zeros((rows.shape[0], self.n_u))
+        u = feedback_law(u_open, self.feedback[t], self.Phi, rows, self.x_bar[t], self.limits)
         return u[0] if single else u
 
     # ---- rollouts ------------------------------------------------------------

@@ -49,10 +49,6 @@ class Nominal:
         """alpha = Phi^T x for rows x [B, n_x]."""
         return x.copy() if self.modes is None else x @ self.modes
 
-    def lift(self, alpha: np.ndarray) -> np.ndarray:
-        """x = Phi alpha for rows alpha [B, p]."""
-        return alpha.copy() if self.modes is None else alpha @ self.modes.T
-
 
 @dataclass(frozen=True)
 class PerturbSpec:
@@ -234,6 +230,28 @@ def lift_rows(nominal_modes: np.ndarray | None, alpha: np.ndarray) -> np.ndarray
     return np.einsum("ij,kj->ik", alpha, nominal_modes)
 
 
+def feedback_law(
+    u_open: np.ndarray,
+    gain: np.ndarray | None,
+    modes: np.ndarray | None,
+    x: np.ndarray,
+    x_bar: np.ndarray,
+    limits: Limits | None,
+) -> np.ndarray:
+    """The one feedback law: u = u_open + K_t Phi^T (x - x_bar_t) for rows x [B, n_x], clamped to ``limits``.
+
+    ``gain`` K_t [n_u, p] (None: the open loop u_open); ``modes`` Phi [n_x, p]
+    (None: the identity basis).  Row by row, so a row's control does not depend
+    on the batch it is in.  The line search, a saved policy's :meth:`control`
+    and its evaluation episodes all apply it.
+    """
+    u = u_open
+    if gain is not None:
+        alpha = project_rows(modes, x - x_bar)
+        u = u + np.stack([gain @ alpha[i] for i in range(x.shape[0])])
+    return u if limits is None else limits.clip(u)
+
+
 def closed_loop(
     problem: Problem,
     nominal: Nominal,
@@ -263,12 +281,10 @@ def closed_loop(
     alive = np.ones(e, dtype=bool)
     with np.errstate(all="ignore"):
         for t in range(horizon):
-            u = nominal.controls[t] + offsets[:, t]
-            if feedback is not None:
-                alpha = project_rows(nominal.modes, x - nominal.states[t])
-                u = u + np.stack([feedback[t] @ alpha[i] for i in range(e)])
-            if nominal.limits is not None:
-                u = nominal.limits.clip(u)
+            gain = None if feedback is None else feedback[t]
+            u = feedback_law(
+                nominal.controls[t] + offsets[:, t], gain, nominal.modes, x, nominal.states[t], nominal.limits
+            )
             controls[:, t] = u
             x = _step(problem, x, u, f"{what} at t = {t}")
             if x.shape != (e, problem.n_x):

@@ -92,7 +92,7 @@ def test_policy_npz_loads_without_pickle_and_reproduces_the_nominal(burgers_run)
         arrays = {key: data[key] for key in data.files}
     assert all(a.dtype != object for a in arrays.values())
     assert str(arrays["format"]) == "roilqr-policy/1" and str(arrays["problem"]) == "burgers"
-    assert not bool(arrays["identity"]) and bool(arrays["feedback"])
+    assert not bool(arrays["identity"]) and bool(arrays["has_feedback"])
     np.testing.assert_array_equal(arrays["K"], result.gains.feedback)
     np.testing.assert_array_equal(arrays["k"], result.gains.feedforward)
     np.testing.assert_array_equal(arrays["Phi"], result.modes)
@@ -120,6 +120,17 @@ def test_policy_control_is_ubar_plus_K_Phi_T_dx(burgers_run):
     np.testing.assert_allclose(policy.control(t, x), expected, rtol=1e-12, atol=1e-12)
     # a row's control does not depend on the batch it is in
     np.testing.assert_array_equal(policy.control(t, x)[2], policy.control(t, x[2:3])[0])
+
+
+def test_policy_files_named_feedback_for_the_flag_still_read(burgers_run):
+    """Older policy.npz files call the has_feedback flag `feedback`; they read the same, in both states."""
+    from roilqr_dist.policy import FeedbackPolicy
+
+    arrays = read_policy(burgers_run[0] / "policy.npz").to_arrays()
+    for flag in (True, False):
+        older = {k: v for k, v in arrays.items() if k != "has_feedback"} | {"feedback": np.array(flag)}
+        assert FeedbackPolicy.from_arrays(older).has_feedback is flag
+    assert FeedbackPolicy.from_arrays(arrays).has_feedback is True and "feedback" not in arrays
 
 
 def test_plots_and_replot_from_files_alone(burgers_run, capsys):
@@ -193,7 +204,7 @@ def test_gains_are_paired_with_their_own_basis(tmp_path):
     assert result.gain_modes is not None and result.gains.feedback.shape[2] == result.gain_modes.shape[1]
     artifacts.write_all(tmp_path, run_config, problem, result)
     with np.load(tmp_path / "policy.npz", allow_pickle=False) as data:
-        assert bool(data["feedback"])
+        assert bool(data["has_feedback"])
         np.testing.assert_array_equal(data["K"], result.gains.feedback)
         np.testing.assert_array_equal(data["Phi"], result.gain_modes)
 

@@ -66,14 +66,14 @@ class RolloutWorkerImpl:
         cached = reuse_candidate(self._last_candidates, controls)
         return forward(self.problem, controls) if cached is None else cached
 
-    def perturb(self, nominal: Nominal, spec: PerturbSpec, steps: Sequence[int | Block]) -> pa.RecordBatch:
+    def perturb(self, nominal: Nominal, spec: PerturbSpec, blocks: Sequence[int | Block]) -> pa.RecordBatch:
         """Reduced snapshots of the antithetic rollouts at time steps t or blocks (t, first pair, end pair)."""
-        return perturbation_rollouts(self.problem, nominal, spec, list(steps))
+        return perturbation_rollouts(self.problem, nominal, spec, list(blocks))
 
-    def candidates(self, nominal: Nominal, gains: Gains, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Closed-loop costs [E] and applied controls [E, T, n_u] for the step sizes ``steps``."""
+    def candidates(self, nominal: Nominal, gains: Gains, step_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closed-loop costs [E] and applied controls [E, T, n_u] for the line-search step sizes ``step_sizes``."""
         costs, controls, states = closed_loop_candidates(
-            self.problem, nominal, gains, np.asarray(steps, dtype=float), return_states=True
+            self.problem, nominal, gains, np.asarray(step_sizes, dtype=float), return_states=True
         )
         self._last_candidates = (controls, states)
         return costs, controls
