@@ -27,6 +27,9 @@ from .backends import BACKENDS
 PROBLEM_HELP = f"{', '.join(PROBLEMS)}, or module:Class of your own model"
 
 EXIT_FAILED, EXIT_USAGE = 1, 2
+DASHBOARD_HELP = (
+    "dashboard address, http://HEAD:8265 (default: $RAY_API_SERVER_ADDRESS, or $RAY_ADDRESS if it is an http URL)"
+)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -127,22 +130,12 @@ def build_parser() -> argparse.ArgumentParser:
         "(readable by anyone with access to the cluster's Jobs API; default: the cluster uses its own credentials)",
     )
 
-    status = sub.add_parser("status", help="status of a submitted job")
-    status.add_argument("job_id")
-    status.add_argument(
-        "--address",
-        help="dashboard address, http://HEAD:8265 (default: $RAY_API_SERVER_ADDRESS, or $RAY_ADDRESS if it is an "
-        "http URL)",
-    )
-
-    logs = sub.add_parser("logs", help="logs of a submitted job")
-    logs.add_argument("job_id")
-    logs.add_argument(
-        "--address",
-        help="dashboard address, http://HEAD:8265 (default: $RAY_API_SERVER_ADDRESS, or $RAY_ADDRESS if it is an "
-        "http URL)",
-    )
-    logs.add_argument("--follow", action="store_true", help="stream until the job ends")
+    for name, what in (("status", "status"), ("logs", "logs")):
+        job = sub.add_parser(name, help=f"{what} of a submitted job")
+        job.add_argument("job_id")
+        job.add_argument("--address", help=DASHBOARD_HELP)
+        if name == "logs":
+            job.add_argument("--follow", action="store_true", help="stream until the job ends")
 
     fetch = sub.add_parser(
         "fetch", help="copy a finished run from a store URI (or a submitted job's --output) to a local directory"
