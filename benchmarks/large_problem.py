@@ -32,7 +32,7 @@ from typing import Any
 
 import _common as c
 from driver.api import run
-from roilqr_dist import memory
+from roilqr_dist import ram
 from roilqr_dist.config import resolve
 
 LARGE = [("allen_cahn", {"N": 512}), ("allen_cahn", {"dim": 3, "N": 64}), ("cahn_hilliard", {"dim": 3, "N": 64})]
@@ -98,10 +98,8 @@ def solve_once(
     name: str, overrides: dict[str, Any], backend: str = "serial", workers: int | None = None
 ) -> dict[str, Any]:
     cfg = resolve(name, overrides)
-    est = memory.estimate(
-        cfg.problem_config.state_size(), 4 if name != "burgers" else 2, cfg.problem_config.T, cfg.solver
-    )
-    budget, source = memory.budget_bytes()
+    est = ram.estimate(cfg.problem_config.state_size(), 4 if name != "burgers" else 2, cfg.problem_config.T, cfg.solver)
+    budget, source = ram.budget_bytes()
     with TreeRss() as sampler:
         started, cpu = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF)
         res = run(name, set=overrides, backend=backend, workers=workers, progress=False)

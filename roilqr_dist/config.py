@@ -19,7 +19,7 @@ from typing import Any
 
 from . import custom as _custom
 from . import limits as lim
-from . import memory
+from . import ram
 from . import validation as v
 from .errors import ConfigError
 from .problems import PROBLEM_CONFIGS
@@ -269,7 +269,7 @@ def resolve(problem: str, overrides: Mapping[str, Any] = ()) -> RunConfig:
                 f"{problem}: {problem_cls.__name__}({', '.join(f'{k}={v!r}' for k, v in problem_kw.items())}) raised "
                 f"{type(exc).__name__}: {exc}"
             ) from None
-    memory.check(problem, problem_config, solver)  # from the declared size, before anything large exists
+    ram.check(problem, problem_config, solver)  # from the declared size, before anything large exists
     run = RunConfig(problem, problem_config, solver)
     if custom is not None:
         run.limits(custom.build(problem, problem_config))  # build once, check it against the protocol, and its limits

@@ -1,4 +1,6 @@
-"""Peak-memory estimate of a solve, and the budget it must fit, checked before anything large is allocated.
+"""Peak-memory (RAM) estimate of a solve, and the budget it must fit, checked before anything large is allocated.
+
+(Named ``ram``: the solver's ``memory`` is the basis adaptation's remembered trajectories.)
 
 Why: a too-large grid used to die deep in the first forward pass with a
 ``MemoryError`` traceback (``allen_cahn --set N=20000`` wanted 32.8 GiB for
@@ -168,3 +170,16 @@ def check(name: str, problem_config: Any, solver: Any, sizes: tuple[int, int, in
             f"({source}); use a smaller grid or set {ENV}"
         )
     return est
+
+
+__all__ = [
+    "BUDGET_FRACTION",
+    "ENV",
+    "Estimate",
+    "available_bytes",
+    "budget_bytes",
+    "check",
+    "declared_sizes",
+    "estimate",
+    "set_role",
+]

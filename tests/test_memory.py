@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from roilqr_dist import SerialBackend, memory, resolve, solve
+from roilqr_dist import SerialBackend, ram, resolve, solve
 from roilqr_dist.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,13 +73,13 @@ def test_refusal_is_fast_and_allocates_nothing_large(problem, sets):
 
 
 def test_budget_env_var_overrides_and_is_validated(monkeypatch):
-    monkeypatch.setenv(memory.ENV, "0.001")  # 1 MB: even the default burgers (~0.1 MB of states) needs more
-    with pytest.raises(ConfigError, match=memory.ENV):
+    monkeypatch.setenv(ram.ENV, "0.001")  # 1 MB: even the default burgers (~0.1 MB of states) needs more
+    with pytest.raises(ConfigError, match=ram.ENV):
         resolve("allen_cahn", {})
-    monkeypatch.setenv(memory.ENV, "50")
+    monkeypatch.setenv(ram.ENV, "50")
     assert resolve("allen_cahn", {"N": 20000 // 10}).problem_config.N == 2000  # 4e6 states: ~17 GB estimated, under 50
-    monkeypatch.setenv(memory.ENV, "lots")
-    with pytest.raises(ConfigError, match=f"{memory.ENV} must be a number"):
+    monkeypatch.setenv(ram.ENV, "lots")
+    with pytest.raises(ConfigError, match=f"{ram.ENV} must be a number"):
         resolve("burgers", {})
 
 
@@ -90,7 +90,7 @@ def test_large_demonstration_problems_fit_this_budget():
         ("cahn_hilliard", {"dim": 3, "N": 64}),
     ):
         run = resolve(problem, overrides)
-        est = memory.check(problem, run.problem_config, run.solver)
+        est = ram.check(problem, run.problem_config, run.solver)
         assert est is not None and est.total < 4e9  # 262 144 states: about 1-2 GB
 
 
@@ -101,8 +101,8 @@ def test_full_order_at_a_large_grid_is_refused():
 
 def test_worker_share_is_smaller_than_the_driver_estimate():
     solver = dataclasses.replace(resolve("allen_cahn", {"N": 256}).solver, basis="identity")
-    driver = memory.estimate(256 * 256, 4, 10, solver, "driver")
-    worker = memory.estimate(256 * 256, 4, 10, solver, "worker")
+    driver = ram.estimate(256 * 256, 4, 10, solver, "driver")
+    worker = ram.estimate(256 * 256, 4, 10, solver, "worker")
     assert worker.total < driver.total
     assert "identification and gains" in driver.parts and "identification and gains" not in worker.parts
 
@@ -112,7 +112,7 @@ def test_estimate_bounds_the_measured_peak_of_a_solve():
     absurd."""
     run = resolve("allen_cahn", {"N": 96, "max_iter": 2})
     prob = run.build_problem()
-    est = memory.estimate(prob.n_x, prob.n_u, prob.horizon, run.solver, threads=1)
+    est = ram.estimate(prob.n_x, prob.n_u, prob.horizon, run.solver, threads=1)
     prob.step(
         np.repeat(prob.x0[None], 2, axis=0), np.zeros((2, 4))
     )  # compile (or load) the kernels outside the measurement
@@ -125,3 +125,10 @@ def test_estimate_bounds_the_measured_peak_of_a_solve():
         tracemalloc.stop()
     assert peak <= est.total, f"measured {peak / 1e6:.1f} MB > estimate {est.total / 1e6:.1f} MB"
     assert est.total <= 4 * peak, f"estimate {est.total / 1e6:.1f} MB is over 4x the measured {peak / 1e6:.1f} MB"
+
+
+def test_the_old_module_name_is_the_same_module():
+    """``roilqr_dist.memory`` (the name before ``ram``) is an alias: the same module object, so patches reach both."""
+    import importlib
+
+    assert importlib.import_module("roilqr_dist.memory") is ram

@@ -27,7 +27,7 @@ import numpy as np
 import pyarrow as pa
 import ray
 
-from roilqr_dist import config, memory
+from roilqr_dist import config, ram
 from roilqr_dist.policy import evaluate_episodes
 from roilqr_dist.rollouts import (
     Block,
@@ -45,7 +45,7 @@ class RolloutWorkerImpl:
     """The plain class behind :data:`RolloutWorker` (usable in-process, e.g. for debugging)."""
 
     def __init__(self, run_config: Mapping[str, Any]) -> None:
-        memory.set_role("worker")  # check this worker's share of the memory estimate, not the whole solve's
+        ram.set_role("worker")  # check this worker's share of the memory estimate, not the whole solve's
         self.problem = config.from_dict(run_config).build_problem()
         self._last_candidates: tuple[np.ndarray, np.ndarray] | None = None  # applied controls, states
 
