@@ -315,7 +315,7 @@ def load(run_dir: str | Path) -> RunResult:
         states=files.states,
         controls=files.controls,
         gains=gains,
-        modes=files.modes,
+        modes=files.Phi,
         initial_cost=float(summary["initial_cost"]),
         final_cost=float(summary["final_cost"]),
         records=records,

@@ -229,7 +229,7 @@ class RunFiles:
     grid_shape: tuple[int, int] | None
     grid: np.ndarray | None
     goal: np.ndarray | None = None
-    modes: np.ndarray | None = None  # [n_x, p]; None for the identity basis
+    Phi: np.ndarray | None = None  # [n_x, p] the policy's basis; None for the identity basis
     evaluation: dict[str, Any] | None = None
     u_min: np.ndarray | None = None  # [n_u] actuator limits (None: a run without limits)
     u_max: np.ndarray | None = None
@@ -261,7 +261,7 @@ def load(directory) -> RunFiles:
     policy_path = directory / f.POLICY_FILE
     if policy_path.exists():
         policy = files.policy = f.read_policy(policy_path)
-        files.goal, files.modes = policy.goal, policy.Phi
+        files.goal, files.Phi = policy.goal, policy.Phi
         if policy.limits is not None:
             files.u_min, files.u_max = policy.limits.lower_array, policy.limits.upper_array
     eval_path = directory / f.EVALUATION_FILE

@@ -189,13 +189,13 @@ def state(files, path: Path) -> Path:
 
 
 def modes(files, path: Path) -> Path | None:
-    if files.modes is None:
+    if files.Phi is None:
         log.info("modes.png: identity basis (full-order ILQR), no POD modes to plot")
         return None
-    if files.modes.shape[1] == 0:
+    if files.Phi.shape[1] == 0:
         log.info("modes.png: the run built no basis (no iterations), no POD modes to plot")
         return None
-    shown = files.modes[:, : min(4, files.modes.shape[1])]
+    shown = files.Phi[:, : min(4, files.Phi.shape[1])]
     with _style():
         if files.grid_shape is not None and len(files.grid_shape) in (2, 3):
             panels = [(f"mode {j + 1}", _field(shown[:, j], files.grid_shape)) for j in range(shown.shape[1])]
@@ -213,9 +213,7 @@ def modes(files, path: Path) -> Path | None:
             ax.set_ylabel("mode value")
             ax.grid(True, alpha=0.3)
             ax.legend(loc="best")
-        fig.suptitle(
-            f"{_title(files)}: first {shown.shape[1]} of {files.modes.shape[1]} POD modes of the policy's basis"
-        )
+        fig.suptitle(f"{_title(files)}: first {shown.shape[1]} of {files.Phi.shape[1]} POD modes of the policy's basis")
         return _save(fig, path)
 
 

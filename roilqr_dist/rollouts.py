@@ -38,16 +38,16 @@ class Nominal:
 
     states: np.ndarray  # [T+1, n_x]
     controls: np.ndarray  # [T, n_u]
-    modes: np.ndarray | None  # [n_x, p] orthonormal basis, None for the identity
+    Phi: np.ndarray | None  # [n_x, p] orthonormal basis (its columns the modes), None for the identity basis
     limits: Limits | None = None  # actuator limits every closed-loop control is clamped to (None: unbounded)
 
     @property
     def p(self) -> int:
-        return self.states.shape[1] if self.modes is None else self.modes.shape[1]
+        return self.states.shape[1] if self.Phi is None else self.Phi.shape[1]
 
     def project(self, x: np.ndarray) -> np.ndarray:
         """alpha = Phi^T x for rows x [B, n_x]."""
-        return x.copy() if self.modes is None else x @ self.modes
+        return x.copy() if self.Phi is None else x @ self.Phi
 
 
 @dataclass(frozen=True)
@@ -178,7 +178,7 @@ def perturbation_rollouts(
         row = 0
         for t, first, end in group:
             d_alpha, d_u = draw_perturbations(spec, t, p, n_u, range(first, end))
-            dx = lift_rows(nominal.modes, d_alpha)
+            dx = lift_rows(nominal.Phi, d_alpha)
             sl = slice(row, row + end - first)
             np.add(nominal.states[t], dx, out=x_in[0, sl])
             np.subtract(nominal.states[t], dx, out=x_in[1, sl])
@@ -193,7 +193,7 @@ def perturbation_rollouts(
         out = _step(problem, x_in.reshape(2 * rows, -1), u_in.reshape(2 * rows, n_u), what)
         out = _checked(problem, out, what, 2 * rows).reshape(2, rows, problem.n_x)
         diff = (out[0] - out[1]) * 0.5
-        dy_col.append(project_rows(nominal.modes, diff))
+        dy_col.append(project_rows(nominal.Phi, diff))
     return snapshots_to_arrow(p, n_u, t_col, pair_col, da_col, du_col, dy_col)
 
 
@@ -210,7 +210,7 @@ def snapshots_to_arrow(p, n_u, t_col, pair_col, da_col, du_col, dy_col) -> pa.Re
     return pa.RecordBatch.from_arrays(arrays, schema=schema)
 
 
-def project_rows(nominal_modes: np.ndarray | None, dx: np.ndarray) -> np.ndarray:
+def project_rows(Phi: np.ndarray | None, dx: np.ndarray) -> np.ndarray:
     """alpha = Phi^T dx for rows dx [B, n_x], the same bits for a row whatever B and wherever it runs.
 
     Not BLAS: OpenBLAS's result for a row depends on the batch size and on its
@@ -218,36 +218,36 @@ def project_rows(nominal_modes: np.ndarray | None, dx: np.ndarray) -> np.ndarray
     thread), which broke "same bits for any number of workers" at large n_x.
     ``np.einsum`` (no ``optimize``) sums in a fixed order in one thread.
     """
-    if nominal_modes is None:
+    if Phi is None:
         return dx.copy()
-    return np.einsum("ij,jk->ik", dx, nominal_modes)
+    return np.einsum("ij,jk->ik", dx, Phi)
 
 
-def lift_rows(nominal_modes: np.ndarray | None, alpha: np.ndarray) -> np.ndarray:
+def lift_rows(Phi: np.ndarray | None, alpha: np.ndarray) -> np.ndarray:
     """x = Phi alpha for rows alpha [B, p], batch- and thread-invariant like :func:`project_rows`."""
-    if nominal_modes is None:
+    if Phi is None:
         return alpha.copy()
-    return np.einsum("ij,kj->ik", alpha, nominal_modes)
+    return np.einsum("ij,kj->ik", alpha, Phi)
 
 
 def feedback_law(
     u_open: np.ndarray,
     gain: np.ndarray | None,
-    modes: np.ndarray | None,
+    Phi: np.ndarray | None,
     x: np.ndarray,
     x_bar: np.ndarray,
     limits: Limits | None,
 ) -> np.ndarray:
     """The one feedback law: u = u_open + K_t Phi^T (x - x_bar_t) for rows x [B, n_x], clamped to ``limits``.
 
-    ``gain`` K_t [n_u, p] (None: the open loop u_open); ``modes`` Phi [n_x, p]
+    ``gain`` K_t [n_u, p] (None: the open loop u_open); ``Phi`` [n_x, p]
     (None: the identity basis).  Row by row, so a row's control does not depend
     on the batch it is in.  The line search, a saved policy's :meth:`control`
     and its evaluation episodes all apply it.
     """
     u = u_open
     if gain is not None:
-        alpha = project_rows(modes, x - x_bar)
+        alpha = project_rows(Phi, x - x_bar)
         u = u + np.stack([gain @ alpha[i] for i in range(x.shape[0])])
     return u if limits is None else limits.clip(u)
 
@@ -283,7 +283,7 @@ def closed_loop(
         for t in range(horizon):
             gain = None if feedback is None else feedback[t]
             u = feedback_law(
-                nominal.controls[t] + offsets[:, t], gain, nominal.modes, x, nominal.states[t], nominal.limits
+                nominal.controls[t] + offsets[:, t], gain, nominal.Phi, x, nominal.states[t], nominal.limits
             )
             controls[:, t] = u
             x = _step(problem, x, u, f"{what} at t = {t}")
