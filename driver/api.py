@@ -34,7 +34,7 @@ from roilqr_dist.errors import ConfigError
 from roilqr_dist.policy import FeedbackPolicy
 from roilqr_dist.problems import PROBLEMS
 from roilqr_dist.rollouts import Gains
-from roilqr_dist.solver import IterationRecord, LoopState, SolveResult, projected_initial, run_limits, solve
+from roilqr_dist.solver import IterationRecord, LoopState, SolveResult, projected_initial, solve
 
 from . import artifacts, checkpoint, storage
 from . import formats as f
@@ -42,7 +42,7 @@ from .backends import check_backend, check_timeout, check_worker_options, open_b
 from .evaluate import Evaluation, EvaluationOptions, evaluate_dir, evaluate_policy
 from .progress import Progress
 from .resolve import resolve_run
-from .results import read_summary, write_results
+from .results import certificate_from_summary, read_summary, write_results
 
 
 @dataclass(frozen=True)
@@ -111,11 +111,11 @@ class RunResult:
 
 
 # Fields a resumed run may change: they decide when to stop, not what an iteration computes.
-RESUME_FIELDS = ("max_iter", "tol")
+RESUME_FIELDS = ("max_iter", "tol", "gtol")
 
 
 def _extend(run_config: RunConfig, changes: Mapping[str, Any], where: Any) -> RunConfig:
-    """The checkpoint's config with new stopping rules (``max_iter``, ``tol``) and nothing else changed."""
+    """The checkpoint's config with new stopping rules (``max_iter``, ``tol``, ``gtol``) and nothing else changed."""
     if not changes:
         return run_config
     other = sorted(set(changes) - set(RESUME_FIELDS))
@@ -185,7 +185,7 @@ def _note_projection(model: Any, run_config: RunConfig, reporter: Progress) -> N
     """Project the initial guess into the actuator limits (a bad init file fails here, before any cluster starts)."""
     _, projected = projected_initial(model, run_config.solver)
     if projected:
-        box = run_limits(model, run_config.solver).describe()
+        box = run_config.solver.limits(model).describe()
         reporter.note(f"initial guess projected into the actuator limits ({box}): {projected} control value(s) clamped")
 
 
@@ -289,7 +289,13 @@ def run(
         info["wall_seconds"] = time.perf_counter() - wall
         write_results(out_dir, run_config, result, info)  # summary.json last: the run is complete
     reporter.finish(
-        result.final_cost, result.initial_cost, result.iterations, result.stop_reason, result.seconds, out_dir
+        result.final_cost,
+        result.initial_cost,
+        result.iterations,
+        result.stop_reason,
+        result.seconds,
+        out_dir,
+        result.certificate,
     )
     output_location = None if out_dir is None else (out_dir.local_path or out_dir.display)
     return RunResult(
@@ -325,6 +331,7 @@ def load(run_dir: str | Path) -> RunResult:
         simulations=dict(summary.get("simulations", {})),
         rollout_calls=int(summary.get("rollout_calls", 0)),
         limits=policy.limits,
+        certificate=certificate_from_summary(summary.get("certificate")),
     )
     run = summary.get("run", {})
     return RunResult(

@@ -27,7 +27,7 @@ import numpy as np
 import pyarrow as pa
 import ray
 
-from roilqr_dist import config, ram
+from roilqr_dist import certificate, config, ram
 from roilqr_dist.policy import evaluate_episodes
 from roilqr_dist.rollouts import (
     Block,
@@ -77,6 +77,10 @@ class RolloutWorkerImpl:
         )
         self._last_candidates = (controls, states)
         return costs, controls
+
+    def gradient(self, nominal: Nominal, rows: Sequence[tuple[int, int]], stencil: certificate.Stencil) -> np.ndarray:
+        """The tail sums of the certificate's difference rows (roilqr_dist.certificate.tail_sums)."""
+        return certificate.tail_sums(self.problem, nominal.states, nominal.controls, rows, stencil)
 
     def evaluate(
         self, policy_arrays: Mapping[str, Any], noise: float, seed: int, episodes: Sequence[int]
