@@ -16,15 +16,20 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from roilqr_dist.config import load_toml, parse_set
+from roilqr_dist.config import BASES, PRESETS, load_toml, parse_set
 from roilqr_dist.errors import ConfigError, RoilqrError
 from roilqr_dist.problems import PROBLEMS
+from roilqr_dist.validation import is_int
 
 from . import api, artifacts
+from .backends import BACKENDS
 
 PROBLEM_HELP = f"{', '.join(PROBLEMS)}, or module:Class of your own model"
 
 EXIT_FAILED, EXIT_USAGE = 1, 2
+DASHBOARD_HELP = (
+    "dashboard address, http://HEAD:8265 (default: $RAY_API_SERVER_ADDRESS, or $RAY_ADDRESS if it is an http URL)"
+)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -42,7 +47,7 @@ def _int_at_least(minimum: int):
             value = int(text)
         except ValueError:
             value = None
-        if value is None or value < minimum:
+        if value is None or not is_int(value, minimum):
             raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}")
         return value
 
@@ -74,12 +79,10 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         help="any problem or solver field, e.g. N=32, goal=checkerboard, max_iter=50",
     )
     p.add_argument("--config", metavar="FILE.toml", help="TOML file of fields (flat, or under [problem] and [solver])")
-    p.add_argument("--preset", choices=("default", "paper"), help="'paper' reproduces the paper's settings exactly")
-    p.add_argument("--basis", choices=("pod", "identity"), help="pod: RO-ILQR; identity: full-order ILQR")
+    p.add_argument("--preset", choices=PRESETS, help="'paper' reproduces the paper's settings exactly")
+    p.add_argument("--basis", choices=BASES, help="pod: RO-ILQR; identity: full-order ILQR")
     p.add_argument("--seed", type=_non_negative_int, help="seed of the initial guess and all perturbations")
-    p.add_argument(
-        "--backend", choices=("ray", "serial"), default="ray", help="ray: worker pool (default); serial: in-process"
-    )
+    p.add_argument("--backend", choices=BACKENDS, default="ray", help="ray: worker pool (default); serial: in-process")
     p.add_argument(
         "--address", help="join an existing Ray cluster (auto or HOST:PORT); default: start an embedded local one"
     )
@@ -127,22 +130,12 @@ def build_parser() -> argparse.ArgumentParser:
         "(readable by anyone with access to the cluster's Jobs API; default: the cluster uses its own credentials)",
     )
 
-    status = sub.add_parser("status", help="status of a submitted job")
-    status.add_argument("job_id")
-    status.add_argument(
-        "--address",
-        help="dashboard address, http://HEAD:8265 (default: $RAY_API_SERVER_ADDRESS, or $RAY_ADDRESS if it is an "
-        "http URL)",
-    )
-
-    logs = sub.add_parser("logs", help="logs of a submitted job")
-    logs.add_argument("job_id")
-    logs.add_argument(
-        "--address",
-        help="dashboard address, http://HEAD:8265 (default: $RAY_API_SERVER_ADDRESS, or $RAY_ADDRESS if it is an "
-        "http URL)",
-    )
-    logs.add_argument("--follow", action="store_true", help="stream until the job ends")
+    for name, what in (("status", "status"), ("logs", "logs")):
+        job = sub.add_parser(name, help=f"{what} of a submitted job")
+        job.add_argument("job_id")
+        job.add_argument("--address", help=DASHBOARD_HELP)
+        if name == "logs":
+            job.add_argument("--follow", action="store_true", help="stream until the job ends")
 
     fetch = sub.add_parser(
         "fetch", help="copy a finished run from a store URI (or a submitted job's --output) to a local directory"
@@ -166,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--noise", type=float, default=0.01, help="std of the state noise added each step")
     evaluate.add_argument("--episodes", type=_positive_int, default=32)
     evaluate.add_argument("--workers", type=_positive_int)
-    evaluate.add_argument("--backend", choices=("ray", "serial"), default="ray")
+    evaluate.add_argument("--backend", choices=BACKENDS, default="ray")
     evaluate.add_argument("--address")
     evaluate.add_argument("--num-cpus", type=_positive_int)
     evaluate.add_argument("--seed", type=_non_negative_int, default=0)

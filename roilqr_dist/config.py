@@ -19,14 +19,13 @@ from typing import Any
 
 from . import custom as _custom
 from . import limits as lim
-from . import memory
+from . import ram
 from . import validation as v
 from .errors import ConfigError
 from .problems import PROBLEM_CONFIGS
 
 BASES = ("pod", "identity")
 LINE_SEARCHES = ("best", "first")
-PRESETS = ("default", "paper")
 EXPANDING_STEPS = tuple(2.0**e for e in range(2, -11, -1))  # 4, 2, 1, ..., 2^-10
 PAPER_STEPS = tuple(2.0**e for e in range(0, -11, -1))  # 1, ..., 2^-10
 
@@ -45,8 +44,8 @@ class SolverConfig:
     tol: float = 1e-4  # Gamma: stop when cost_m / cost_{m-1} >= 1 - tol
     # The full-order certificate (roilqr_dist.certificate): "converged" only when the relative gap the
     # full gradient predicts, 1/2 g^T H^-1 g / J, is at most gtol; checked when the decrease test would stop.
-    # The prediction was within 0.5-5x of the true gap on the family of benchmarks/family.py: 2e-5 keeps every
-    # certified answer within 1e-4 of the optimum there.
+    # The prediction was 0.5-6x below the true gap on the family of benchmarks/family.py: 2e-5 kept every
+    # certified answer there within 1.1e-4 of the L-BFGS-B optimum (docs/certificate.md).
     gtol: float = 2e-5
     refine: bool = True  # when the check fails, take its full-order step dU = -H^-1 g and go on
     steps: tuple[float, ...] = EXPANDING_STEPS
@@ -101,8 +100,7 @@ class SolverConfig:
             v.non_negative(name, getattr(self, name))
         if self.mu_factor <= 1.0:
             raise ConfigError(f"mu_factor must be > 1, got {self.mu_factor!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ConfigError(f"seed must be an integer >= 0, got {self.seed!r}")
+        v.positive_int("seed", self.seed, 0)
         v.positive("init_std", self.init_std)
         if not isinstance(self.adapt, bool):
             raise ConfigError(f"adapt must be true or false, got {self.adapt!r}")
@@ -129,6 +127,7 @@ PRESET_VALUES: dict[str, dict[str, Any]] = {
         "preset": "paper",
     },
 }
+PRESETS = tuple(PRESET_VALUES)  # "default", "paper"
 
 
 @dataclass(frozen=True)
@@ -283,7 +282,7 @@ def resolve(problem: str, overrides: Mapping[str, Any] = ()) -> RunConfig:
                 f"{problem}: {problem_cls.__name__}({', '.join(f'{k}={v!r}' for k, v in problem_kw.items())}) raised "
                 f"{type(exc).__name__}: {exc}"
             ) from None
-    memory.check(problem, problem_config, solver)  # from the declared size, before anything large exists
+    ram.check(problem, problem_config, solver)  # from the declared size, before anything large exists
     run = RunConfig(problem, problem_config, solver)
     if custom is not None:
         run.limits(custom.build(problem, problem_config))  # build once, check it against the protocol, and its limits
