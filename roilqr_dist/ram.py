@@ -2,9 +2,9 @@
 
 (Named ``ram``: the solver's ``memory`` is the basis adaptation's remembered trajectories.)
 
-Why: a too-large grid used to die deep in the first forward pass with a
-``MemoryError`` traceback (``allen_cahn --set N=20000`` wanted 32.8 GiB for
-one array).  :func:`check` runs where the run config is resolved, from the
+Why: without the check a too-large grid dies deep in the first forward pass
+with a ``MemoryError`` traceback (``allen_cahn --set N=20000`` wants 32.8 GiB
+for one array).  :func:`check` runs where the run config is resolved, from the
 config alone (n_x is known before the model is built), in microseconds, and
 refuses such a problem in one line with the estimated peak and the budget.
 

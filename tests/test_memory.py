@@ -19,7 +19,7 @@ from roilqr_dist.errors import ConfigError
 ROOT = Path(__file__).resolve().parents[1]
 
 TOO_LARGE = [
-    ("allen_cahn", ["N=20000"]),  # 2-D, 4e8 states (used to die in a 32.8 GiB MemoryError)
+    ("allen_cahn", ["N=20000"]),  # 2-D, 4e8 states (unchecked: a 32.8 GiB MemoryError)
     ("allen_cahn", ["N=100000"]),  # 2-D, 1e10 states (149 GiB)
     ("cahn_hilliard", ["dim=3", "N=1000"]),  # 3-D, 1e9 states
     ("examples.heat_plate:HeatPlate", ["N=100000"]),  # a user model that declares state_size()
