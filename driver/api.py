@@ -296,9 +296,11 @@ def run(
     try:
         reporter.start(None if resume_state is None else resume_state.initial_cost, backend, rollouts.workers_alive())
 
+        saver = checkpoint.Writer(out_dir, run_config) if out_dir is not None else None
+
         def step_done(record: IterationRecord, state: LoopState) -> None:
-            if out_dir is not None:
-                checkpoint.save(out_dir, run_config, state)
+            if saver is not None:
+                saver.save(state)
             reporter.iteration(record)
             if on_iteration is not None:
                 on_iteration(record)

@@ -1,72 +1,201 @@
-"""Atomic per-iteration checkpoints: enough to continue a run bit-exactly.
+"""Per-iteration checkpoints: enough to continue a run bit-exactly, cheap to write at any grid size.
 
-One JSON file holds the resolved config, the nominal controls, the
-regularisation, the iteration count and the records.  The iteration count is
-also the position of every keyed random stream (perturbations are drawn from
-(seed, iteration, t)), so nothing else about the random state needs saving.
-JSON floats round-trip exactly (repr), and the atomic writer of
-:mod:`driver.formats` means a killed driver never leaves a half-written file.
+A checkpoint (format ``roilqr-checkpoint/2``) is a unit of files in the results location:
+
+* ``checkpoint-<iteration>-<token>.npz``: the arrays first written at that iteration (``numpy.savez``, no pickle;
+  ``token`` is random per writing process, so no two runs ever share a name);
+* ``checkpoint.json``: the manifest, written last: the resolved config and every field of
+  :class:`~roilqr_dist.solver.LoopState` as JSON, where each array is a reference
+  ``{"$npz": FILE, "key": KEY}`` into one of those files.
+
+The manifest replaces the previous one atomically (:mod:`driver.storage`), and an
+array file is deleted only after a manifest that no longer names it is in place,
+so a kill at any moment leaves a complete, loadable checkpoint, on a local disk
+and in an object store alike (where no multi-object write is atomic).  An array
+that is the same object as one this writer has already written (the basis
+memory's remembered trajectories, ``LoopState.basis_state.memory``) is referenced
+again, not rewritten: at 512² a checkpoint writes the controls and records, not
+two 11 x 262 144 trajectories per iteration.
+
+The codec follows LoopState's type hints: arrays (``np.ndarray``, tuples of them,
+``None``) go to the npz files, scalars, dicts, lists and dataclasses (records, the
+basis state, any record holding small arrays) to JSON, so a new LoopState field
+needs no code here.  JSON floats round-trip exactly (repr, NaN included).  The
+iteration count is also the position of every keyed random stream, so nothing
+else about the random state needs saving.  A ``roilqr-checkpoint/1`` file (all
+JSON) still loads.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
+import dataclasses
+import io
+import logging
+import re
+import secrets
+import types
+import typing
+import zipfile
+from typing import Any
 
 import numpy as np
 
-from roilqr_dist.adaptive import BasisState
 from roilqr_dist.config import RunConfig, from_dict
 from roilqr_dist.errors import ConfigError
-from roilqr_dist.solver import IterationRecord, LoopState
+from roilqr_dist.solver import LoopState
 
 from .formats import CHECKPOINT_FILE, CHECKPOINT_FORMAT, read_json, write_json
-from .storage import open_dir
+from .storage import RunStore, open_dir
+
+log = logging.getLogger(__name__)
+
+LEGACY_FORMAT = "roilqr-checkpoint/1"
+ARRAY_FILE = re.compile(r"^checkpoint-\d+-[0-9a-f]+\.npz$")
+NO_CHECKPOINT = (
+    "{where} has no {name}: the run there stopped before its first iteration's checkpoint, so there is nothing to "
+    "resume; start it again with the same `roilqr run PROBLEM [--set ...] --output {where}`"
+)
 
 
-def save(out_dir: Path, run_config: RunConfig, state: LoopState) -> Path:
-    payload = {
-        "format": CHECKPOINT_FORMAT,
-        "config": run_config.to_dict(),
-        "iteration": state.iteration,
-        "controls": state.controls.tolist(),
-        "mu": state.mu,
-        "initial_cost": state.initial_cost,
-        "seconds": state.seconds,
-        "records": [r.to_dict() for r in state.records],
-        "simulations": state.simulations,
-        "rollout_calls": state.rollout_calls,
-        "feed_forward": None
-        if state.feed_forward is None
-        else state.feed_forward.tolist(),  # box-QP warm start (limits only)
-        "basis_memory": [m.tolist() for m in state.basis_state.memory],  # the adaptation's remembered trajectories
-        "basis_level": state.basis_state.level,
-    }
-    return write_json(open_dir(out_dir) / CHECKPOINT_FILE, payload, indent=1)
+# ---- encoding: values -> JSON with array references ------------------------
 
 
-def load(out_dir: Path) -> tuple[RunConfig, LoopState]:
-    path = open_dir(out_dir) / CHECKPOINT_FILE
-    payload = read_json(path, f"no {CHECKPOINT_FILE} in {str(out_dir)!r}", "--resume: ")
-    if payload.get("format") != CHECKPOINT_FORMAT:
-        raise ConfigError(f"--resume: {path} has format {payload.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+def _encode(value: Any, key: str, put) -> Any:
+    """``value`` as JSON; each array goes through ``put(key, array)``, which returns its reference."""
+    if isinstance(value, np.ndarray):
+        return put(key, value)
+    if isinstance(value, np.generic):
+        return value.item()
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _encode(getattr(value, f.name), f"{key}.{f.name}", put) for f in dataclasses.fields(value)}
+    if isinstance(value, (list, tuple)):
+        return [_encode(v, f"{key}.{i}", put) for i, v in enumerate(value)]
+    if isinstance(value, dict):
+        return {str(k): _encode(v, f"{key}.{k}", put) for k, v in value.items()}
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise TypeError(f"checkpoint: {key} is a {type(value).__name__}, which has no stored form")
+
+
+# ---- decoding: JSON + arrays -> values of the hinted types -------------------
+
+
+def _decode(hint: Any, value: Any, arrays) -> Any:
+    """``value`` rebuilt as ``hint`` (a type hint of LoopState or of a dataclass inside it)."""
+    if isinstance(value, dict) and "$npz" in value:
+        return arrays(value["$npz"], value["key"])
+    if value is None:
+        return None
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in args if a is not type(None)]
+        return _decode(options[0], value, arrays) if len(options) == 1 else value
+    if hint is np.ndarray:
+        return np.asarray(value, dtype=float)  # a roilqr-checkpoint/1 list
+    if dataclasses.is_dataclass(hint):
+        hints = typing.get_type_hints(hint)
+        known = {f.name for f in dataclasses.fields(hint)}
+        return hint(**{k: _decode(hints[k], v, arrays) for k, v in value.items() if k in known})
+    if origin in (tuple, list):
+        fixed = origin is tuple and args and args[-1] is not Ellipsis  # tuple[float, float, int]: one hint each
+        inner = [args[i] if fixed else (args[0] if args else Any) for i in range(len(value))]
+        items = [_decode(h, v, arrays) for h, v in zip(inner, value, strict=True)]
+        return tuple(items) if origin is tuple else items
+    if origin is dict:
+        inner = args[1] if len(args) == 2 else Any
+        return {k: _decode(inner, v, arrays) for k, v in value.items()}
+    if hint in (int, float, str, bool):
+        return hint(value)
+    return value
+
+
+# ---- writing -------------------------------------------------------------------
+
+
+class Writer:
+    """Writes the checkpoints of one run into one results location, each array object once."""
+
+    def __init__(self, out_dir, run_config: RunConfig):
+        self.store: RunStore = open_dir(out_dir)
+        self.config = run_config.to_dict()
+        self.token = secrets.token_hex(4)
+        self._written: dict[int, tuple[np.ndarray, dict[str, str]]] = {}  # id -> (array kept alive, its reference)
+        self._files: set[str] | None = None  # array files in the location that the next manifest may orphan
+
+    def save(self, state: LoopState):
+        """Array file first, manifest last, then delete the array files no manifest names any more."""
+        if self._files is None:
+            self._files = {n for n in self.store.list() if ARRAY_FILE.match(n)}
+        name = f"checkpoint-{state.iteration:04d}-{self.token}.npz"
+        new: dict[str, np.ndarray] = {}
+        seen: dict[int, tuple[np.ndarray, dict[str, str]]] = {}
+
+        def put(key: str, array: np.ndarray) -> dict[str, str]:
+            known = seen.get(id(array)) or self._written.get(id(array))
+            if known is None or known[0] is not array:
+                new[key] = array
+                known = (array, {"$npz": name, "key": key})
+            seen[id(array)] = known
+            return known[1]
+
+        fields = {f.name: _encode(getattr(state, f.name), f.name, put) for f in dataclasses.fields(state)}
+        if new:
+            buffer = io.BytesIO()
+            np.savez(buffer, allow_pickle=False, **new)
+            self.store.write_bytes(name, buffer.getvalue())
+            self._files.add(name)
+        manifest = {"format": CHECKPOINT_FORMAT, "config": self.config, "state": fields}
+        path = write_json(self.store / CHECKPOINT_FILE, manifest, indent=None)
+        self._written = seen  # only what the manifest in place references may be referenced again
+        used = {ref["$npz"] for _, ref in seen.values()}
+        for stale in sorted(self._files - used):
+            self._delete(stale)
+        self._files = used
+        return path
+
+    def _delete(self, name: str) -> None:
+        try:
+            self.store.delete(name)
+        except OSError as exc:  # a leftover file costs space, never correctness: the next writer deletes it
+            log.warning("could not delete %s: %s", self.store.uri(name), exc)
+
+
+def save(out_dir, run_config: RunConfig, state: LoopState):
+    """One checkpoint written by a fresh :class:`Writer` (every array written; a run uses one Writer throughout)."""
+    return Writer(out_dir, run_config).save(state)
+
+
+# ---- reading -------------------------------------------------------------------
+
+
+def load(out_dir) -> tuple[RunConfig, LoopState]:
+    """The config and loop state of the checkpoint in ``out_dir``; anything wrong is one ConfigError line."""
+    store = open_dir(out_dir)
+    path = store / CHECKPOINT_FILE
+    payload = read_json(path, NO_CHECKPOINT.format(where=store.display, name=CHECKPOINT_FILE), "--resume: ")
+    fmt = payload.get("format")
+    if fmt == LEGACY_FORMAT:
+        basis = {"memory": payload.get("basis_memory", []), "level": payload.get("basis_level", 0)}
+        fields = {**payload, "basis_state": basis}
+    elif fmt == CHECKPOINT_FORMAT:
+        fields = payload.get("state")
+    else:
+        raise ConfigError(f"--resume: {path} has format {fmt!r}, expected {CHECKPOINT_FORMAT} (or {LEGACY_FORMAT})")
+    opened: dict[str, dict[str, np.ndarray]] = {}
+
+    def arrays(name: str, key: str) -> np.ndarray:
+        if name not in opened:
+            if not ARRAY_FILE.match(name):
+                raise ValueError(f"{name!r} is not a checkpoint array file")
+            with np.load(io.BytesIO(store.read_bytes(name)), allow_pickle=False) as data:
+                opened[name] = {k: data[k] for k in data.files}
+        return opened[name][key]
+
     try:
         run_config = from_dict(payload["config"])
-        state = LoopState(
-            iteration=int(payload["iteration"]),
-            controls=np.asarray(payload["controls"], dtype=float),
-            mu=float(payload["mu"]),
-            initial_cost=float(payload["initial_cost"]),
-            records=[IterationRecord(**r) for r in payload["records"]],
-            seconds=float(payload["seconds"]),
-        )
-        state.simulations.update({k: int(v) for k, v in payload.get("simulations", {}).items()})
-        state.rollout_calls = int(payload.get("rollout_calls", 0))
-        if payload.get("feed_forward") is not None:
-            state.feed_forward = np.asarray(payload["feed_forward"], dtype=float)
-        state.basis_state = BasisState(
-            tuple(np.asarray(m, dtype=float) for m in payload.get("basis_memory", [])),
-            int(payload.get("basis_level", 0)),
-        )
-    except (KeyError, TypeError, ValueError) as exc:
+        hints = typing.get_type_hints(LoopState)
+        known = {f.name for f in dataclasses.fields(LoopState)}
+        state = LoopState(**{k: _decode(hints[k], v, arrays) for k, v in fields.items() if k in known})
+    except (KeyError, TypeError, ValueError, AttributeError, OSError, zipfile.BadZipFile) as exc:
         raise ConfigError(f"--resume: {path} is incomplete or damaged ({type(exc).__name__}: {exc})") from None
     return run_config, state

@@ -36,7 +36,7 @@ EVALUATION_FILE = "evaluation.parquet"
 EVALUATION_PLOT = "evaluation.png"
 
 SUMMARY_FORMAT = "roilqr-summary/1"
-CHECKPOINT_FORMAT = "roilqr-checkpoint/1"
+CHECKPOINT_FORMAT = "roilqr-checkpoint/2"
 ITERATIONS_FORMAT = "roilqr-iterations/1"
 TRAJECTORY_FORMAT = "roilqr-trajectory/1"
 EVALUATION_FORMAT = "roilqr-evaluation/1"

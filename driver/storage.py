@@ -1,6 +1,7 @@
 """The one filesystem layer for results: a local directory or a prefix in an object store.
 
-Every artifact of a run goes through :class:`RunStore`, built on ``pyarrow.fs``
+Every artifact of a run goes through a :class:`~driver.runstore.RunStore`
+(opened here by :func:`open_dir`, its file operations in :mod:`driver.runstore`), built on ``pyarrow.fs``
 (the convention of Ray Train/Tune's ``storage_path``), so ``--output`` can be a
 local path, ``file://...``, ``s3://bucket/prefix`` (AWS, or an S3-compatible
 store such as MinIO or Ceph through the standard ``AWS_ENDPOINT_URL``),
@@ -29,10 +30,6 @@ argument, exit 2); refused credentials or an unreachable endpoint is a
 from __future__ import annotations
 
 import os
-import re
-import tempfile
-import time
-from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
 from urllib.parse import parse_qsl, urlsplit
@@ -41,24 +38,14 @@ import pyarrow.fs as pafs
 
 from roilqr_dist.errors import ConfigError, RoilqrError
 
-SUMMARY = "summary.json"
+from .runstore import SUMMARY, RunStore, StoreFile, first_line, redact
+
 # (connect timeout s, seconds without a byte before a request fails, attempts).  The check before a run is
 # short and single-attempt, so a wrong endpoint fails in seconds, not after minutes of SDK retries; the
 # writes of a running job retry a little, so a transient hiccup does not cost it its results.
 PROBE_LIMITS, WORK_LIMITS = (2.0, 3.0, 1), (3.0, 10.0, 3)
 # Query options accepted in an s3:// URI (anything else, credentials above all, is refused).
 S3_QUERY = ("region", "endpoint_override", "scheme")
-_SECRET_ENV = ("AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_ACCESS_KEY_ID", "GOOGLE_APPLICATION_CREDENTIALS")
-_TMP = re.compile(r"^\..+\.tmp-\d+")
-
-
-def redact(text: str) -> str:
-    """``text`` with the values of the credential variables masked (a message must never carry one)."""
-    for name in _SECRET_ENV:
-        value = os.environ.get(name)
-        if value and len(value) >= 4:
-            text = text.replace(value, "***")
-    return text
 
 
 def display_uri(uri: str) -> str:
@@ -72,197 +59,6 @@ def display_uri(uri: str) -> str:
 def _bucket(parts) -> str:
     """The URI's authority without user info: the bucket, case kept (``hostname`` would lower-case it)."""
     return parts.netloc.rsplit("@", 1)[-1]
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return redact(text.splitlines()[0] if text else type(exc).__name__)
-
-
-@dataclass(frozen=True)
-class RunStore:
-    """One results directory: files by plain name under ``root`` of ``fs``."""
-
-    fs: pafs.FileSystem
-    root: str  # the directory's path inside fs
-    display: str  # the URI for messages (no secrets)
-    local_path: Path | None  # the directory on this machine, None on an object store
-    object_store: bool = False
-
-    # ---- naming ----
-    def uri(self, name: str = "") -> str:
-        """Where ``name`` lives, for messages."""
-        if not name:
-            return self.display
-        return str(self.local_path / name) if self.local_path is not None else f"{self.display.rstrip('/')}/{name}"
-
-    def _path(self, name: str) -> str:
-        if not name or "/" in name or name in (".", ".."):
-            raise ValueError(f"a results file name is a plain name, got {name!r}")
-        return f"{self.root.rstrip('/')}/{name}" if self.root else name
-
-    def __str__(self) -> str:
-        return self.display
-
-    def __truediv__(self, name: str) -> StoreFile:
-        """``store / "summary.json"``: a file of this directory, usable where a Path was."""
-        return StoreFile(self, name)
-
-    # ---- writing ----
-    def write_bytes(self, name: str, data: bytes) -> str:
-        """Write ``name`` whole so that no reader ever sees part of it; returns its URI."""
-        try:
-            if self.local_path is not None:
-                self._write_local(self.local_path / name, data)
-            elif self.object_store:
-                with self.fs.open_output_stream(self._path(name)) as out:
-                    out.write(data)
-            else:
-                tmp = self._path(f".{name}.tmp-{os.getpid()}")
-                with self.fs.open_output_stream(tmp) as out:
-                    out.write(data)
-                self.fs.move(tmp, self._path(name))
-        except OSError as exc:
-            raise RoilqrError(f"cannot write {self.uri(name)}: {_first_line(exc)}") from None
-        return self.uri(name)
-
-    def write_text(self, name: str, text: str) -> str:
-        return self.write_bytes(name, text.encode())
-
-    @staticmethod
-    def _write_local(path: Path, data: bytes) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-{os.getpid()}", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(data)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.chmod(tmp, 0o644)  # mkstemp makes it 0600; results are meant to be shared
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-
-    # ---- reading ----
-    def read_bytes(self, name: str) -> bytes:
-        """The whole of ``name``; a missing file is a one-line ConfigError naming it."""
-        try:
-            if self.local_path is not None:
-                return (self.local_path / name).read_bytes()
-            return self._read_whole(self._path(name))
-        except FileNotFoundError:
-            raise ConfigError(f"{self.display} has no {name}") from None
-        except OSError as exc:
-            if not self.exists(name):
-                raise ConfigError(f"{self.display} has no {name}") from None
-            raise RoilqrError(f"cannot read {self.uri(name)}: {_first_line(exc)}") from None
-
-    def _read_whole(self, path: str, attempts: int = 5) -> bytes:
-        """One object, all from one version of it.
-
-        A streamed read is several ranged GETs, and an object replaced between
-        them reads as the head of one version and the tail of another.  One GET
-        of the size just looked up returns bytes of a single version; a size that
-        differs before and after means it was replaced meanwhile, so read again.
-        """
-        for attempt in range(attempts):
-            try:
-                with self.fs.open_input_file(path) as src:
-                    size = src.size()
-                    data = src.read()
-                if len(data) == size and self.fs.get_file_info(path).size == size:
-                    return data
-            except OSError:
-                if attempt == attempts - 1 or self.fs.get_file_info(path).type != pafs.FileType.File:
-                    raise
-            time.sleep(0.05 * (attempt + 1))
-        raise OSError(f"{path} kept changing while it was read")
-
-    def read_text(self, name: str) -> str:
-        return self.read_bytes(name).decode()
-
-    def exists(self, name: str) -> bool:
-        if self.local_path is not None:
-            return (self.local_path / name).is_file()
-        try:
-            return self.fs.get_file_info(self._path(name)).type == pafs.FileType.File
-        except OSError as exc:
-            raise RoilqrError(f"cannot reach {self.uri(name)}: {_first_line(exc)}") from None
-
-    def list(self) -> list[str]:
-        """Names of the files in the directory (not temporaries, not subdirectories), sorted."""
-        try:
-            infos = self.fs.get_file_info(pafs.FileSelector(self.root, allow_not_found=True, recursive=False))
-        except OSError as exc:
-            raise RoilqrError(f"cannot list {self.display}: {_first_line(exc)}") from None
-        names = (info.base_name for info in infos if info.type == pafs.FileType.File)
-        return sorted(n for n in names if not _TMP.match(n))
-
-    # ---- fetching ----
-    def copy_to(self, dest_dir, partial: bool = False) -> list[Path]:
-        """Copy every file down to the local ``dest_dir``; summary.json last, so the copy is complete when it is
-        there."""
-        if not partial and not self.exists(SUMMARY):  # written last: its presence means the run is complete
-            raise ConfigError(
-                f"{self.display} has no {SUMMARY} yet (the run is not finished); use --partial to copy what is there"
-            )
-        names = self.list()
-        if not names:
-            raise ConfigError(f"{self.display} holds no files")
-        dest = Path(dest_dir)
-        try:
-            dest.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ConfigError(f"cannot create {str(dest)!r} ({exc.strerror or exc})") from None
-        names.sort(key=lambda n: n == SUMMARY)
-        out = []
-        for name in names:
-            path = dest / name
-            self._write_local(path, self.read_bytes(name))
-            out.append(path)
-        return out
-
-
-@dataclass(frozen=True)
-class StoreFile:
-    """One file of a :class:`RunStore`, with the few Path-like members the readers and writers use."""
-
-    store: RunStore
-    name: str
-
-    @property
-    def parent(self) -> RunStore:
-        return self.store
-
-    @property
-    def stem(self) -> str:
-        return self.name.rsplit(".", 1)[0]
-
-    def exists(self) -> bool:
-        return self.store.exists(self.name)
-
-    def read_bytes(self) -> bytes:
-        return self.store.read_bytes(self.name)
-
-    def read_text(self) -> str:
-        return self.store.read_text(self.name)
-
-    def write_bytes(self, data: bytes) -> StoreFile:
-        self.store.write_bytes(self.name, data)
-        return self
-
-    def write_text(self, text: str) -> StoreFile:
-        return self.write_bytes(text.encode())
-
-    def __str__(self) -> str:
-        return self.store.uri(self.name)
-
-    def __fspath__(self) -> str:
-        """Only a local file has a path here (so numpy, open() and friends work on it)."""
-        if self.store.local_path is None:
-            raise TypeError(f"{self} is in an object store, not a local file")
-        return str(self.store.local_path / self.name)
 
 
 def as_file(path) -> StoreFile:
@@ -335,11 +131,11 @@ def open_dir(uri, create: bool = False) -> RunStore:
             fs, root = pafs.FileSystem.from_uri(text)
         except ValueError as exc:  # pyarrow's ArrowInvalid: unknown scheme, malformed URI
             raise ConfigError(
-                f"{shown}: not a results location ({_first_line(exc)}); use a path, file://, s3://bucket/prefix, "
+                f"{shown}: not a results location ({first_line(exc)}); use a path, file://, s3://bucket/prefix, "
                 "gs://bucket/prefix"
             ) from None
         except OSError as exc:
-            raise RoilqrError(f"cannot open {shown}: {_first_line(exc)}") from None
+            raise RoilqrError(f"cannot open {shown}: {first_line(exc)}") from None
         if isinstance(fs, pafs.LocalFileSystem):
             return _local(Path(root), shown, create)
         store = RunStore(
@@ -415,11 +211,11 @@ def _s3(parts, shown: str) -> tuple[pafs.S3FileSystem, pafs.S3FileSystem, str]:
     try:
         return make(WORK_LIMITS), make(PROBE_LIMITS), f"{bucket}{parts.path}".rstrip("/")
     except (OSError, ValueError) as exc:
-        raise RoilqrError(f"cannot open {shown}: {_first_line(exc)}") from None
+        raise RoilqrError(f"cannot open {shown}: {first_line(exc)}") from None
 
 
 def _remote_error(shown: str, exc: OSError) -> RoilqrError:
-    text = _first_line(exc)
+    text = first_line(exc)
     if any(
         k in text
         for k in ("ACCESS_DENIED", "SIGNATURE_DOES_NOT_MATCH", "INVALID_ACCESS_KEY", "Forbidden", "credentials", "403")
@@ -465,3 +261,6 @@ def _check_remote(store: RunStore, create: bool, probe: pafs.FileSystem | None =
             store.fs.create_dir(store.root, recursive=True)
         except OSError as exc:
             raise _remote_error(store.display, exc) from None
+
+
+__all__ = ["SUMMARY", "RunStore", "StoreFile", "as_file", "check_uri", "display_uri", "open_dir", "open_run", "redact"]

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from driver import checkpoint
 from driver.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -144,7 +145,7 @@ def test_resume_after_killing_the_driver(tmp_path):
     deadline = time.time() + 90
     try:
         while time.time() < deadline:
-            if ckpt.exists() and json.loads(ckpt.read_text())["iteration"] >= 3:
+            if ckpt.exists() and json.loads(ckpt.read_text())["state"]["iteration"] >= 3:
                 break
             time.sleep(0.005)
         proc.send_signal(signal.SIGKILL)
@@ -152,8 +153,7 @@ def test_resume_after_killing_the_driver(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    state = json.loads(ckpt.read_text())
-    assert 3 <= state["iteration"] < 12, "the driver was not killed mid-run"
+    assert 3 <= checkpoint.load(killed_dir)[1].iteration < 12, "the driver was not killed mid-run"
     assert not (killed_dir / "summary.json").exists()
     resumed = run_cli("run", "--resume", str(killed_dir), "--backend", "serial", "--quiet")
     assert resumed.returncode == 0, resumed.stderr
@@ -163,8 +163,7 @@ def test_resume_after_killing_the_driver(tmp_path):
     assert [r["cost"] for r in a["records"]] == [r["cost"] for r in b["records"]]
     assert a["final_cost"] == b["final_cost"] and a["initial_cost"] == b["initial_cost"]
     np.testing.assert_array_equal(
-        np.array(json.loads((tmp_path / "full" / "checkpoint.json").read_text())["controls"]),
-        np.array(json.loads(ckpt.read_text())["controls"]),
+        checkpoint.load(tmp_path / "full")[1].controls, checkpoint.load(killed_dir)[1].controls
     )
 
 

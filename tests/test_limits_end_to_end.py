@@ -84,7 +84,7 @@ def saved_controls(directory):
     with np.load(directory / "policy.npz", allow_pickle=False) as data:
         out["policy.npz u_bar"] = data["u_bar"]
         limits = (data["u_min"], data["u_max"])
-    out["checkpoint.json"] = np.array(json.loads((directory / "checkpoint.json").read_text())["controls"])
+    out["checkpoint"] = checkpoint.load(directory)[1].controls
     return out, limits
 
 
@@ -167,7 +167,7 @@ def test_resume_with_limits_is_bit_identical(tmp_path):
 
     with pytest.raises(Stop), SerialBackend(problem) as backend:
         solve(problem, run.solver, backend, on_iteration=on_iteration)
-    assert json.loads((stopped / "checkpoint.json").read_text())["feed_forward"] is not None
+    assert checkpoint.load(stopped)[1].feed_forward is not None
     assert main(["run", "--resume", str(stopped), "--backend", "serial", "--quiet"]) == 0
     a = json.loads((full / "summary.json").read_text())
     b = json.loads((stopped / "summary.json").read_text())

@@ -11,6 +11,7 @@ import argparse
 import io
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -23,7 +24,7 @@ import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 import pytest
 
-from driver import remote, storage
+from driver import checkpoint, remote, storage
 from driver.cli import build_parser, main
 from roilqr_dist.errors import ConfigError
 
@@ -125,6 +126,28 @@ def _raw_bytes(fs: pafs.S3FileSystem, key: str) -> bytes:
         return src.read()
 
 
+def _iteration(manifest: str) -> int:
+    return json.loads(manifest)["state"]["iteration"]
+
+
+def _unstamped(names) -> list[str]:
+    """File names with a checkpoint array file's iteration and writer token taken out (they differ per run)."""
+    return sorted(re.sub(r"^checkpoint-\d+-[0-9a-f]+\.npz$", "checkpoint-ITER-TOKEN.npz", n) for n in names)
+
+
+def _assert_same_checkpoint(a, b) -> None:
+    """The two checkpoints hold the same loop state (wall times and pool-only record fields aside), bit for bit."""
+    (config_a, state_a), (config_b, state_b) = checkpoint.load(a), checkpoint.load(b)
+    assert config_a == config_b and state_a.iteration == state_b.iteration
+    np.testing.assert_array_equal(state_a.controls, state_b.controls)
+    assert len(state_a.basis_state.memory) == len(state_b.basis_state.memory)
+    for x, y in zip(state_a.basis_state.memory, state_b.basis_state.memory, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert _stable({"records": [r.to_dict() for r in state_a.records]}) == _stable(
+        {"records": [r.to_dict() for r in state_b.records]}
+    )
+
+
 def _raw_names(fs: pafs.S3FileSystem, prefix: str) -> list[str]:
     return sorted(
         i.base_name
@@ -160,7 +183,7 @@ def test_run_to_s3_writes_every_artifact_equal_to_a_local_run(s3_env, tmp_path):
     assert main(["run", *SMALL, "--output", s3_env.uri]) == 0
     fs, prefix = _raw(s3_env.server), s3_env.uri.removeprefix("s3://")
     names = _raw_names(fs, prefix)
-    assert names == sorted(p.name for p in local.iterdir())
+    assert _unstamped(names) == _unstamped(p.name for p in local.iterdir())
     assert {
         "summary.json",
         "checkpoint.json",
@@ -171,10 +194,10 @@ def test_run_to_s3_writes_every_artifact_equal_to_a_local_run(s3_env, tmp_path):
         "state.png",
         "controls.png",
     } <= set(names)
-    for name in ("summary.json", "checkpoint.json"):
-        assert _stable(json.loads(_raw_bytes(fs, f"{prefix}/{name}"))) == _stable(
-            json.loads((local / name).read_text())
-        ), name
+    assert _stable(json.loads(_raw_bytes(fs, f"{prefix}/summary.json"))) == _stable(
+        json.loads((local / "summary.json").read_text())
+    )
+    _assert_same_checkpoint(s3_env.uri, local)
     iterations = pq.read_table(f"{prefix}/iterations.parquet", filesystem=fs)
     reference = pq.read_table(local / "iterations.parquet")
     assert iterations.schema == reference.schema and iterations.schema.metadata == reference.schema.metadata
@@ -206,7 +229,7 @@ def test_resume_from_the_store_after_killing_the_driver(s3_env, tmp_path):
     deadline = time.time() + 120
     try:
         while time.time() < deadline:
-            if store.exists("checkpoint.json") and json.loads(store.read_text("checkpoint.json"))["iteration"] >= 3:
+            if store.exists("checkpoint.json") and _iteration(store.read_text("checkpoint.json")) >= 3:
                 break
             time.sleep(0.02)
         proc.send_signal(signal.SIGKILL)
@@ -214,8 +237,7 @@ def test_resume_from_the_store_after_killing_the_driver(s3_env, tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    state = json.loads(store.read_text("checkpoint.json"))
-    assert 3 <= state["iteration"] < 12, "the driver was not killed mid-run"
+    assert 3 <= checkpoint.load(s3_env.uri)[1].iteration < 12, "the driver was not killed mid-run"
     assert not store.exists("summary.json")
     resumed = _cli("run", "--resume", s3_env.uri, "--backend", "serial", "--quiet")
     assert resumed.returncode == 0, resumed.stderr
@@ -225,8 +247,7 @@ def test_resume_from_the_store_after_killing_the_driver(s3_env, tmp_path):
     assert [r["cost"] for r in a["records"]] == [r["cost"] for r in b["records"]]
     assert a["final_cost"] == b["final_cost"] and a["initial_cost"] == b["initial_cost"]
     np.testing.assert_array_equal(
-        np.array(json.loads((tmp_path / "full" / "checkpoint.json").read_text())["controls"]),
-        np.array(json.loads(store.read_text("checkpoint.json"))["controls"]),
+        checkpoint.load(tmp_path / "full")[1].controls, checkpoint.load(s3_env.uri)[1].controls
     )
 
 
