@@ -85,19 +85,24 @@ def run_solver(
     one (the benchmark connects once), else an embedded cluster for the call,
     and waits for all ``workers`` before the first iteration so that every
     timed iteration runs on the full pool.
+    The run writes what ``roilqr run`` writes (a checkpoint per iteration, inside
+    the solver's time; results and plots after it) into a temporary directory.
     Returns (summary, result, run_config); the summary's ``startup_seconds`` is
-    the call's wall time beyond the solver's own (pool start, cluster start).
+    the call's wall time beyond the solver's own (pool start, cluster start,
+    results and plots).
     """
-    run = api.run(
-        name,
-        set=dict(overrides),
-        backend=backend,
-        workers=workers,
-        max_workers=workers,
-        progress=False,
-        on_iteration=on_iteration,
-        wait_for_workers=backend == "ray",
-    )
+    with tempfile.TemporaryDirectory(prefix="roilqr-bench-") as output:  # what `roilqr run` writes, timed too
+        run = api.run(
+            name,
+            set=dict(overrides),
+            backend=backend,
+            workers=workers,
+            max_workers=workers,
+            output=output,
+            progress=False,
+            on_iteration=on_iteration,
+            wait_for_workers=backend == "ray",
+        )
     problem = run.config.build_problem()
     summary = summarise(run.result, problem)
     summary["problem"] = describe(name, overrides, problem)

@@ -18,11 +18,13 @@ one, bit for bit.
 
     python benchmarks/checkpoint_cost.py             # N = 512 and 64³ (minutes on 2 loaded cores)
     python benchmarks/checkpoint_cost.py --quick     # N = 64 and 16³, into benchmarks/results/quick/
+    python benchmarks/checkpoint_cost.py --smoke --out /tmp/x
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import signal
@@ -38,18 +40,18 @@ from store_overhead import start_moto
 
 import _common as c
 from driver import checkpoint, storage
-from driver.formats import write_json
 from roilqr_dist.backend import SerialBackend
 from roilqr_dist.config import resolve
 from roilqr_dist.solver import LoopState, solve
 
 FULL = [("allen_cahn", {"N": 512}), ("allen_cahn", {"dim": 3, "N": 64})]
 QUICK = [("allen_cahn", {"N": 64}), ("allen_cahn", {"dim": 3, "N": 16})]
+SMOKE = [("allen_cahn", {"N": 16, "max_iter": 2}), ("allen_cahn", {"dim": 3, "N": 8, "max_iter": 2})]
 WRITERS = ("npz, local", "npz, s3", "json, local", "json, s3")
 
 
-def json_save(out_dir, run_config, state: LoopState) -> None:
-    """The roilqr-checkpoint/1 writer: every field, arrays as JSON lists, one file per iteration."""
+def json_save(store: storage.RunStore, run_config, state: LoopState) -> int:
+    """The roilqr-checkpoint/1 writer: every field, arrays as JSON lists, one file per iteration; returns its bytes."""
     payload = {
         "format": "roilqr-checkpoint/1",
         "config": run_config.to_dict(),
@@ -65,47 +67,59 @@ def json_save(out_dir, run_config, state: LoopState) -> None:
         "basis_memory": [m.tolist() for m in state.basis_state.memory],
         "basis_level": state.basis_state.level,
     }
-    write_json(storage.open_dir(out_dir) / "checkpoint.json", payload, indent=1)
+    text = json.dumps(payload, indent=1)
+    store.write_text("checkpoint.json", text)
+    return len(text)
 
 
 class Meter:
-    """One location and codec: seconds per save, bytes written per save."""
+    """One location and codec: seconds each save kept the solver waiting, seconds of writing, bytes per save."""
 
-    def __init__(self, save, store: storage.RunStore) -> None:
-        self.save, self.store, self.seconds, self.bytes = save, store, [], []
+    def __init__(self, store: storage.RunStore, run_config, npz: bool) -> None:
+        self.blocked: list[float] = []
+        self.writing: list[float] = []
+        self.bytes: list[int] = []
+        self.writer = checkpoint.Writer(store, run_config) if npz else None
+        self.store, self.run_config = store, run_config
+        if self.writer is not None:  # time the background part too
+            write = self.writer._write
+
+            def timed(*args) -> None:
+                started = time.perf_counter()
+                write(*args)
+                self.writing.append(time.perf_counter() - started)
+
+            self.writer._write = timed
 
     def __call__(self, state: LoopState) -> None:
-        before = _stored_bytes(self.store)
         started = time.perf_counter()
-        self.save(state)
-        self.seconds.append(time.perf_counter() - started)
-        self.bytes.append(_stored_bytes(self.store) - before)
+        if self.writer is None:
+            size = json_save(self.store, self.run_config, state)
+            self.blocked.append(time.perf_counter() - started)
+            self.writing.append(self.blocked[-1])
+            self.bytes.append(size)
+            return
+        self.writer.save(state)  # waits for the previous save's background write, if it is still going
+        self.blocked.append(time.perf_counter() - started)
 
-
-def _stored_bytes(store: storage.RunStore) -> int:
-    """Bytes of the files in the location (to report what one save adds; deletes count negative)."""
-    import pyarrow.fs as pafs
-
-    infos = store.fs.get_file_info(pafs.FileSelector(store.root, allow_not_found=True))
-    return sum(i.size for i in infos if i.type == pafs.FileType.File)
+    def close(self) -> None:
+        """Wait for the last background write (the solver's caller waits for it too) and count the bytes."""
+        if self.writer is not None:
+            started = time.perf_counter()
+            self.writer.close()
+            self.blocked.append(time.perf_counter() - started)
+            self.bytes = [self.writer.bytes_written // max(len(self.writing), 1)] * len(self.writing)
 
 
 def one_problem(name: str, sets: dict[str, Any], scratch: Path, base: str) -> dict[str, Any]:
     run_config = resolve(name, {"seed": 0, **sets})
     problem = run_config.build_problem()
-    where = {
-        "local": storage.open_dir(scratch / uuid.uuid4().hex[:8], create=True),
-        "s3": storage.open_dir(f"{base}/{uuid.uuid4().hex[:8]}", create=True),
-    }
-    meters = {
-        "npz, local": Meter(checkpoint.Writer(where["local"], run_config).save, where["local"]),
-        "npz, s3": Meter(checkpoint.Writer(where["s3"], run_config).save, where["s3"]),
-    }
-    legacy = {
-        k: storage.open_dir(f"{v}-json" if k == "s3" else f"{v.local_path}-json", create=True) for k, v in where.items()
-    }
-    meters["json, local"] = Meter(lambda s: json_save(legacy["local"], run_config, s), legacy["local"])
-    meters["json, s3"] = Meter(lambda s: json_save(legacy["s3"], run_config, s), legacy["s3"])
+    tag = uuid.uuid4().hex[:8]
+    uris = {"local": str(scratch / tag), "s3": f"{base}/{tag}"}
+    meters = {}
+    for where, uri in uris.items():
+        meters[f"npz, {where}"] = Meter(storage.open_dir(uri, create=True), run_config, npz=True)
+        meters[f"json, {where}"] = Meter(storage.open_dir(f"{uri}-json", create=True), run_config, npz=False)
     in_writes = [0.0]
 
     def on_iteration(record, state: LoopState) -> None:
@@ -113,25 +127,25 @@ def one_problem(name: str, sets: dict[str, Any], scratch: Path, base: str) -> di
         for key in WRITERS:
             meters[key](state)
         in_writes[0] += time.perf_counter() - started
-        print(
-            f"  {name} {sets} iteration {state.iteration}: "
-            + ", ".join(f"{k} {meters[k].seconds[-1]:.3f} s" for k in WRITERS),
-            flush=True,
-        )
+        times = ", ".join(f"{k} {meters[k].blocked[-1]:.3f} s" for k in WRITERS)
+        print(f"  {name} {sets} iteration {state.iteration}: {times}", flush=True)
 
-    started = time.perf_counter()
     with SerialBackend(problem) as backend:
         result = solve(problem, run_config.solver, backend, on_iteration=on_iteration)
-    solver_seconds = time.perf_counter() - started - in_writes[0]
-    _, loaded = checkpoint.load(where["s3"])
-    final = {"controls": result.controls, "memory": loaded.basis_state.memory}
-    exact = bool(np.array_equal(loaded.controls, final["controls"]))
+    solver_seconds = result.seconds - in_writes[0]  # the solve's wall time less the writers' (in on_iteration)
+    for meter in meters.values():
+        meter.close()
+    _, loaded = checkpoint.load(uris["s3"])
+    exact = bool(np.array_equal(loaded.controls, result.controls)) and loaded.iteration == result.iterations
     rows = {
         key: {
-            "seconds_total": float(sum(m.seconds)),
-            "seconds_per_save": [float(s) for s in m.seconds],
+            "seconds_blocked": float(sum(m.blocked)),
+            "seconds_writing": float(sum(m.writing)),
+            "blocked_per_save": m.blocked,
+            "writing_per_save": m.writing,
             "bytes_per_save": m.bytes,
-            "share_of_solver": float(sum(m.seconds)) / solver_seconds,
+            "share_of_solver": float(sum(m.blocked)) / solver_seconds,
+            "writing_share_of_solver": float(sum(m.writing)) / solver_seconds,
         }
         for key, m in meters.items()
     }
@@ -148,12 +162,17 @@ def one_problem(name: str, sets: dict[str, Any], scratch: Path, base: str) -> di
     }
 
 
+def _share(row: dict[str, Any], seconds: str, share: str) -> str:
+    return f"{c.fmt_seconds(row[seconds])} ({100 * row[share]:.2f} %)"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="N = 64 and 16³; results into benchmarks/results/quick/")
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, 2 iterations (for the smoke test)")
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
-    cases = QUICK if args.quick else FULL
+    cases = SMOKE if args.smoke else QUICK if args.quick else FULL
     info = c.machine()
     server, base = start_moto()
     scratch = Path(tempfile.mkdtemp(prefix="rq-ckpt-bench-"))
@@ -163,34 +182,41 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(scratch, ignore_errors=True)
         os.kill(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
-    header = ["problem", "states", "iterations", "solver"] + [f"{w} (share)" for w in WRITERS] + ["MB/save npz → json"]
+    header = ["problem", "states", "iterations", "solver"]
+    header += [f"{w}: waited (share)" for w in WRITERS] + ["npz writing: local, s3 (share)", "MB per save npz / json"]
     rows = []
     for r in runs:
         w = r["writers"]
-        mb = (np.mean(w["npz, local"]["bytes_per_save"]) / 1e6, np.mean(w["json, local"]["bytes_per_save"]) / 1e6)
+        mb = [np.mean(w[k]["bytes_per_save"]) / 1e6 for k in ("npz, local", "json, local")]
         rows.append(
             [
                 f"{r['problem']} {' '.join(f'{k}={v}' for k, v in r['sets'].items())}",
                 r["n_x"],
                 r["iterations"],
                 c.fmt_seconds(r["solver_seconds"]),
-                *[f"{c.fmt_seconds(w[k]['seconds_total'])} ({100 * w[k]['share_of_solver']:.2f} %)" for k in WRITERS],
-                f"{mb[0]:.2f} → {mb[1]:.1f}",
+                *[_share(w[k], "seconds_blocked", "share_of_solver") for k in WRITERS],
+                ", ".join(
+                    _share(w[k], "seconds_writing", "writing_share_of_solver") for k in ("npz, local", "npz, s3")
+                ),
+                f"{mb[0]:.2f} / {mb[1]:.1f}",
             ]
         )
+    command = "python benchmarks/checkpoint_cost.py" + (" --quick" if args.quick else " --smoke" if args.smoke else "")
     md = "\n".join(
         [
             "# Checkpoint writing against solver time",
             "",
-            "`python benchmarks/checkpoint_cost.py" + (" --quick" if args.quick else "") + "`: one serial solve per "
-            "problem (seed 0); after each iteration the same state is saved by the npz writer `roilqr run` uses and "
-            "by the all-JSON `roilqr-checkpoint/1` codec, to local disk and to moto's S3 server on loopback. Share = "
-            "the writer's total over the solver time (the solve's wall time less all these writes). MB/save: the mean "
-            "growth of the location per save (npz: net of the stale array files deleted).",
+            f"`{command}`: one serial solve per problem (seed 0); after each iteration the same state is saved by "
+            "the npz writer `roilqr run` uses (`driver.checkpoint.Writer`) and by a copy of the all-JSON "
+            "`roilqr-checkpoint/1` codec, to local disk and to moto's S3 server on loopback. Waited = the seconds "
+            "the solver was held up by the writer (npz: encoding, plus any wait for the previous background write "
+            "and for the last one at the end; JSON: the whole write); share = that over the solver time (the "
+            "solve's wall time less all four writers). npz writing = the background thread's own seconds. MB per "
+            "save: bytes written per iteration (npz: array file and manifest).",
             "",
             c.table(header, rows),
             "",
-            "Resumed state loaded from the last npz checkpoint equal to the live one: "
+            "Loop state loaded back from the last npz checkpoint equal to the live one (controls, iteration): "
             + ", ".join(str(r["resumed_state_exact"]) for r in runs)
             + ".",
             "",
@@ -198,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
     )
     data = {"settings": {"cases": cases, "store": "moto_server on loopback"}, "machine": info, "runs": runs}
-    json_path, md_path = c.write_results(args.out, "checkpoint_cost", data, md, quick=args.quick)
+    json_path, md_path = c.write_results(args.out, "checkpoint_cost", data, md, quick=args.quick or args.smoke)
     print(md)
     print(f"wrote {json_path} and {md_path}")
     return 0

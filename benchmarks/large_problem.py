@@ -25,6 +25,7 @@ import argparse
 import os
 import resource
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -104,7 +105,8 @@ def solve_once(
     budget, source = memory.budget_bytes()
     with TreeRss() as sampler:
         started, cpu = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF)
-        res = run(name, set=overrides, backend=backend, workers=workers, progress=False)
+        with tempfile.TemporaryDirectory(prefix="roilqr-bench-") as output:  # checkpoints, results, plots
+            res = run(name, set=overrides, backend=backend, workers=workers, output=output, progress=False)
         wall, cpu_end = time.perf_counter() - started, resource.getrusage(resource.RUSAGE_SELF)
     r = res.result
     return {
@@ -191,9 +193,11 @@ def markdown(data: dict[str, Any]) -> str:
         parts += [
             "## 262 144 states, serial and on Ray workers",
             (
-                "Solver = the RO-ILQR loop's wall time; wall = the whole `driver.api.run` call (Ray: cluster start and "
-                "shutdown included). Peak RSS = the largest summed resident set of this process and every process it "
-                "started (Ray: raylet, GCS, workers), sampled every 0.1 s. Driver CPU = user + system seconds of the "
+                "Each solve writes what `roilqr run` writes (a checkpoint per iteration, results, plots) to a "
+                "temporary directory. Solver = the RO-ILQR loop's wall time (checkpoints included); wall = the whole "
+                "`driver.api.run` call (results, plots, and for Ray cluster start and shutdown included). Peak RSS = "
+                "the largest summed resident set of this process and every process it started (Ray: raylet, GCS, "
+                "workers), sampled every 0.1 s. Driver CPU = user + system seconds of the "
                 "driver process, all threads (serial: the whole solve's work, whatever the load; Ray: without the "
                 "workers'). Estimate = `roilqr_dist.memory`'s upper "
                 f"bound for the driver; budget {data['large'][0]['budget_gb']:.3g} GB "

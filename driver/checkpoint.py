@@ -15,7 +15,8 @@ and in an object store alike (where no multi-object write is atomic).  An array
 that is the same object as one this writer has already written (the basis
 memory's remembered trajectories, ``LoopState.basis_state.memory``) is referenced
 again, not rewritten: at 512² a checkpoint writes the controls and records, not
-two 11 x 262 144 trajectories per iteration.
+two 11 x 262 144 trajectories per iteration.  The writing itself runs on a
+background thread while the next iteration computes (:class:`Writer`).
 
 The codec follows LoopState's type hints: arrays (``np.ndarray``, tuples of them,
 ``None``) go to the npz files, scalars, dicts, lists and dataclasses (records, the
@@ -30,12 +31,14 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import logging
 import re
 import secrets
 import types
 import typing
 import zipfile
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -44,16 +47,16 @@ from roilqr_dist.config import RunConfig, from_dict
 from roilqr_dist.errors import ConfigError
 from roilqr_dist.solver import LoopState
 
-from .formats import CHECKPOINT_FILE, CHECKPOINT_FORMAT, read_json, write_json
-from .storage import RunStore, open_dir
+from .formats import CHECKPOINT_FILE, CHECKPOINT_FORMAT, json_default, read_json, write_text
+from .storage import RunStore, open_dir, open_run
 
 log = logging.getLogger(__name__)
 
 LEGACY_FORMAT = "roilqr-checkpoint/1"
 ARRAY_FILE = re.compile(r"^checkpoint-\d+-[0-9a-f]+\.npz$")
 NO_CHECKPOINT = (
-    "{where} has no {name}: the run there stopped before its first iteration's checkpoint, so there is nothing to "
-    "resume; start it again with the same `roilqr run PROBLEM [--set ...] --output {where}`"
+    "{where} has no {name}: a run there stopped before its first iteration's checkpoint (or none ran there), so "
+    "there is nothing to resume; start it again with the same `roilqr run PROBLEM [--set ...] --output {where}`"
 )
 
 
@@ -113,19 +116,30 @@ def _decode(hint: Any, value: Any, arrays) -> Any:
 
 
 class Writer:
-    """Writes the checkpoints of one run into one results location, each array object once."""
+    """Writes the checkpoints of one run into one results location, each array object once.
 
-    def __init__(self, out_dir, run_config: RunConfig):
+    ``save`` encodes the state at once (the solver goes on replacing its fields)
+    and writes it on a background thread, one checkpoint at a time: the next
+    ``save`` and ``close`` (or leaving the ``with`` block) wait for the previous
+    write, so the checkpoint of the last iteration is in place before anything
+    else is written, and a write error surfaces there.  Arrays are never changed
+    in place by the solver (each iteration makes new ones), which is what lets
+    an array object that was written once be referenced from then on.
+    """
+
+    def __init__(self, out_dir, run_config: RunConfig, background: bool = True):
         self.store: RunStore = open_dir(out_dir)
         self.config = run_config.to_dict()
         self.token = secrets.token_hex(4)
+        self.bytes_written = 0
         self._written: dict[int, tuple[np.ndarray, dict[str, str]]] = {}  # id -> (array kept alive, its reference)
         self._files: set[str] | None = None  # array files in the location that the next manifest may orphan
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="checkpoint") if background else None
+        self._pending: Future | None = None
 
-    def save(self, state: LoopState):
-        """Array file first, manifest last, then delete the array files no manifest names any more."""
-        if self._files is None:
-            self._files = {n for n in self.store.list() if ARRAY_FILE.match(n)}
+    def save(self, state: LoopState) -> None:
+        """Queue the checkpoint of ``state``: its new arrays' file first, the manifest last, then the cleanup."""
+        self.wait()
         name = f"checkpoint-{state.iteration:04d}-{self.token}.npz"
         new: dict[str, np.ndarray] = {}
         seen: dict[int, tuple[np.ndarray, dict[str, str]]] = {}
@@ -139,30 +153,62 @@ class Writer:
             return known[1]
 
         fields = {f.name: _encode(getattr(state, f.name), f.name, put) for f in dataclasses.fields(state)}
+        manifest = {"format": CHECKPOINT_FORMAT, "config": self.config, "state": fields}
+        self._written = seen  # only what the manifest about to be in place references may be referenced again
+        used = {ref["$npz"] for _, ref in seen.values()}
+        if self._pool is None:
+            self._write(name, new, manifest, used)
+        else:
+            self._pending = self._pool.submit(self._write, name, new, manifest, used)
+
+    def _write(self, name: str, new: dict[str, np.ndarray], manifest: dict, used: set[str]) -> None:
+        if self._files is None:
+            self._files = {n for n in self.store.list() if ARRAY_FILE.match(n)}
         if new:
             buffer = io.BytesIO()
             np.savez(buffer, allow_pickle=False, **new)
-            self.store.write_bytes(name, buffer.getvalue())
+            self.bytes_written += buffer.tell()
+            self.store.write_bytes(name, buffer.getbuffer())
             self._files.add(name)
-        manifest = {"format": CHECKPOINT_FORMAT, "config": self.config, "state": fields}
-        path = write_json(self.store / CHECKPOINT_FILE, manifest, indent=None)
-        self._written = seen  # only what the manifest in place references may be referenced again
-        used = {ref["$npz"] for _, ref in seen.values()}
-        for stale in sorted(self._files - used):
-            self._delete(stale)
-        self._files = used
-        return path
+        text = json.dumps(manifest, default=json_default)
+        self.bytes_written += len(text)
+        write_text(self.store / CHECKPOINT_FILE, text)
+        for stale in sorted(self._files - used):  # after the manifest that no longer names them is in place
+            try:
+                self.store.delete(stale)
+            except OSError as exc:  # a leftover file costs space, never correctness: the next writer deletes it
+                log.warning("could not delete %s: %s", self.store.uri(stale), exc)
+        self._files = set(used)
 
-    def _delete(self, name: str) -> None:
+    def wait(self) -> None:
+        """Block until the queued checkpoint is written; raise its error if it failed."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            pending.result()
+
+    def close(self) -> None:
         try:
-            self.store.delete(name)
-        except OSError as exc:  # a leftover file costs space, never correctness: the next writer deletes it
-            log.warning("could not delete %s: %s", self.store.uri(name), exc)
+            self.wait()
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown()
+
+    def __enter__(self) -> Writer:
+        return self
+
+    def __exit__(self, kind, exc, tb) -> None:
+        if kind is None:
+            self.close()
+            return
+        try:  # the run failed: still finish the last checkpoint, but report the run's own error
+            self.close()
+        except Exception as error:  # noqa: BLE001
+            log.warning("the last checkpoint was not written: %s", error)
 
 
-def save(out_dir, run_config: RunConfig, state: LoopState):
-    """One checkpoint written by a fresh :class:`Writer` (every array written; a run uses one Writer throughout)."""
-    return Writer(out_dir, run_config).save(state)
+def save(out_dir, run_config: RunConfig, state: LoopState) -> None:
+    """One checkpoint, written before this returns, by a fresh :class:`Writer` (so every array is written)."""
+    Writer(out_dir, run_config, background=False).save(state)
 
 
 # ---- reading -------------------------------------------------------------------
@@ -170,7 +216,7 @@ def save(out_dir, run_config: RunConfig, state: LoopState):
 
 def load(out_dir) -> tuple[RunConfig, LoopState]:
     """The config and loop state of the checkpoint in ``out_dir``; anything wrong is one ConfigError line."""
-    store = open_dir(out_dir)
+    store = open_run(out_dir)
     path = store / CHECKPOINT_FILE
     payload = read_json(path, NO_CHECKPOINT.format(where=store.display, name=CHECKPOINT_FILE), "--resume: ")
     fmt = payload.get("format")

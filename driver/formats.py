@@ -55,7 +55,7 @@ def write_text(path: Path, text: str) -> Path:
 
 
 def write_json(path: Path, data: Any, indent: int = 2) -> Path:
-    return write_text(path, json.dumps(data, indent=indent, default=_json_default))
+    return write_text(path, json.dumps(data, indent=indent, default=json_default))
 
 
 def parquet_bytes(table: pa.Table) -> bytes:
@@ -72,7 +72,7 @@ def write_policy(policy: FeedbackPolicy, path: Path) -> Path:
     return write_bytes(path, policy.to_bytes())
 
 
-def _json_default(value: Any) -> Any:
+def json_default(value: Any) -> Any:
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, np.ndarray):

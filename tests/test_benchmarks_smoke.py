@@ -170,3 +170,14 @@ def test_limits_smoke(tmp_path):
     for r in data["results"]:
         assert r["roilqr"]["inside"] and r["lbfgs"]["inside"]  # every control within the limits
         assert r["roilqr"]["clamped"] <= r["roilqr"]["controls"]
+
+
+@pytest.mark.slow
+def test_checkpoint_cost_smoke(tmp_path):
+    data = run_script("checkpoint_cost.py", tmp_path, timeout=300)
+    assert [r["n_x"] for r in data["runs"]] == [16 * 16, 8**3]
+    for r in data["runs"]:
+        assert r["iterations"] == 2 and r["resumed_state_exact"] and r["solver_seconds"] > 0
+        assert set(r["writers"]) == {"npz, local", "npz, s3", "json, local", "json, s3"}
+        for row in r["writers"].values():
+            assert len(row["writing_per_save"]) == 2 and all(b > 0 for b in row["bytes_per_save"])

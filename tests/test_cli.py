@@ -40,7 +40,7 @@ def run_cli(*argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
         (["run", "burgers", "--set", "noequals"], "--set takes key=value"),
         (["run", "burgers", "--workers", "0"], "--workers"),
         (["run", "burgers", "--config", "/nonexistent.toml"], "no such file"),
-        (["run", "--resume", "/nonexistent-dir"], "no checkpoint.json"),
+        (["run", "--resume", "/nonexistent-dir"], "no results directory '/nonexistent-dir'"),
         (["run", "burgers", "--output", str(ROOT / "pyproject.toml")], "cannot be used as a results directory"),
         (["run", "burgers", "--set", "init=/nonexistent/u.npy"], "cannot read control sequence"),
     ],

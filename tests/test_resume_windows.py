@@ -156,7 +156,7 @@ def test_kill_before_the_first_checkpoint_leaves_a_one_line_message(tmp_path):
     assert resumed.returncode == 2
     lines = resumed.stderr.strip().splitlines()
     assert len(lines) == 1, resumed.stderr
-    assert "stopped before its first iteration's checkpoint" in lines[0]
+    assert f"{out} has no checkpoint.json: a run there stopped before its first iteration's checkpoint" in lines[0]
     assert f"roilqr run PROBLEM [--set ...] --output {out}" in lines[0]
     started = roilqr("run", *PROBLEM, *SERIAL, "--output", str(out))  # starting again there works
     assert started.returncode == 0, started.stderr
