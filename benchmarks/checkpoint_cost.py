@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import readme_tables
 from store_overhead import start_moto
 
 import _common as c
@@ -162,10 +163,6 @@ def one_problem(name: str, sets: dict[str, Any], scratch: Path, base: str) -> di
     }
 
 
-def _share(row: dict[str, Any], seconds: str, share: str) -> str:
-    return f"{c.fmt_seconds(row[seconds])} ({100 * row[share]:.2f} %)"
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="N = 64 and 16³; results into benchmarks/results/quick/")
@@ -182,25 +179,8 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(scratch, ignore_errors=True)
         os.kill(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
-    header = ["problem", "states", "iterations", "solver"]
-    header += [f"{w}: waited (share)" for w in WRITERS] + ["npz writing: local, s3 (share)", "MB per save npz / json"]
-    rows = []
-    for r in runs:
-        w = r["writers"]
-        mb = [np.mean(w[k]["bytes_per_save"]) / 1e6 for k in ("npz, local", "json, local")]
-        rows.append(
-            [
-                f"{r['problem']} {' '.join(f'{k}={v}' for k, v in r['sets'].items())}",
-                r["n_x"],
-                r["iterations"],
-                c.fmt_seconds(r["solver_seconds"]),
-                *[_share(w[k], "seconds_blocked", "share_of_solver") for k in WRITERS],
-                ", ".join(
-                    _share(w[k], "seconds_writing", "writing_share_of_solver") for k in ("npz, local", "npz, s3")
-                ),
-                f"{mb[0]:.2f} / {mb[1]:.1f}",
-            ]
-        )
+    data = {"settings": {"cases": cases, "store": "moto_server on loopback"}, "machine": info, "runs": runs}
+    info["load_average_at_end"] = c.load_average()
     command = "python benchmarks/checkpoint_cost.py" + (" --quick" if args.quick else " --smoke" if args.smoke else "")
     md = "\n".join(
         [
@@ -214,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
             "solve's wall time less all four writers). npz writing = the background thread's own seconds. MB per "
             "save: bytes written per iteration (npz: array file and manifest).",
             "",
-            c.table(header, rows),
+            readme_tables.checkpoint_cost(data),
             "",
             "Loop state loaded back from the last npz checkpoint equal to the live one (controls, iteration): "
             + ", ".join(str(r["resumed_state_exact"]) for r in runs)
@@ -223,7 +203,6 @@ def main(argv: list[str] | None = None) -> int:
             c.machine_line(info),
         ]
     )
-    data = {"settings": {"cases": cases, "store": "moto_server on loopback"}, "machine": info, "runs": runs}
     json_path, md_path = c.write_results(args.out, "checkpoint_cost", data, md, quick=args.quick or args.smoke)
     print(md)
     print(f"wrote {json_path} and {md_path}")

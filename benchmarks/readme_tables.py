@@ -336,6 +336,23 @@ def store_overhead(data: dict[str, Any]) -> str:
     )
 
 
+def checkpoint_cost(data: dict[str, Any]) -> str:
+    """Per problem: solver time, and per writer the seconds the solver waited for it (share of the solver time)."""
+    writers = ("npz, local", "npz, s3", "json, local", "json, s3")
+    rows = []
+    for r in data["runs"]:
+        w = r["writers"]
+        cells = [_size(r["problem"], r["sets"], r["n_x"]), r["iterations"], _seconds(r["solver_seconds"])]
+        cells += [f"{_seconds(w[k]['seconds_blocked'])} ({100 * w[k]['share_of_solver']:.2f} %)" for k in writers]
+        cells.append(", ".join(f"{100 * w[k]['writing_share_of_solver']:.2f} %" for k in ("npz, local", "npz, s3")))
+        mb = [sum(w[k]["bytes_per_save"]) / len(w[k]["bytes_per_save"]) / 1e6 for k in ("npz, local", "json, local")]
+        cells.append(f"{mb[0]:.1f} / {mb[1]:.0f} MB")
+        rows.append(cells)
+    header = ["problem", "iterations", "solver"]
+    header += [f"waited: {k}" for k in writers] + ["npz writing (background): local, s3", "per save: npz / json"]
+    return c.table(header, rows) + f"\n\n{_load(data['machine'])}."
+
+
 Renderer = Callable[[dict[str, Any]], str]
 
 
@@ -384,6 +401,7 @@ RENDERERS: dict[str, tuple[str, Renderer]] = {
     "large_problem": ("large_problem", large_problem),
     "default_problems": ("large_problem", default_problems),
     "store_overhead": ("store_overhead", store_overhead),
+    "checkpoint_cost": ("checkpoint_cost", checkpoint_cost),
     "scaling": ("scaling", scaling),
 }
 

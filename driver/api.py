@@ -19,7 +19,6 @@ iteration, which ``resume=`` continues from bit-exactly.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import time
 from collections.abc import Callable, Mapping
@@ -297,17 +296,14 @@ def run(
     try:
         reporter.start(None if resume_state is None else resume_state.initial_cost, backend, rollouts.workers_alive())
 
-        saver = checkpoint.Writer(out_dir, run_config) if out_dir is not None else contextlib.nullcontext()
-
         def step_done(record: IterationRecord, state: LoopState) -> None:
             if out_dir is not None:
-                saver.save(state)
+                checkpoint.save(out_dir, run_config, state)
             reporter.iteration(record)
             if on_iteration is not None:
                 on_iteration(record)
 
-        with saver:  # leaving it waits for the last checkpoint's background write
-            result = solve(model, run_config.solver, rollouts, on_iteration=step_done, resume=resume_state)
+        result = solve(model, run_config.solver, rollouts, on_iteration=step_done, resume=resume_state)
         workers_final = rollouts.workers_alive()
     finally:
         rollouts.close()

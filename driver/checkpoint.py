@@ -16,7 +16,8 @@ that is the same object as one this writer has already written (the basis
 memory's remembered trajectories, ``LoopState.basis_state.memory``) is referenced
 again, not rewritten: at 512² a checkpoint writes the controls and records, not
 two 11 x 262 144 trajectories per iteration.  The writing itself runs on a
-background thread while the next iteration computes (:class:`Writer`).
+background thread while the next iteration computes (:class:`Writer`); the
+last iteration's checkpoint is in place before the run writes its results.
 
 The codec follows LoopState's type hints: arrays (``np.ndarray``, tuples of them,
 ``None``) go to the npz files, scalars, dicts, lists and dataclasses (records, the
@@ -206,9 +207,34 @@ class Writer:
             log.warning("the last checkpoint was not written: %s", error)
 
 
+# The open Writer of each location: the one of the loop state saved there last.
+_writers: dict[str, tuple[LoopState, Writer]] = {}
+
+
 def save(out_dir, run_config: RunConfig, state: LoopState) -> None:
-    """One checkpoint, written before this returns, by a fresh :class:`Writer` (so every array is written)."""
-    Writer(out_dir, run_config, background=False).save(state)
+    """Checkpoint ``state`` into ``out_dir`` (what ``roilqr run`` calls after every iteration).
+
+    The saves of one loop state (one solve) to one location share a
+    :class:`Writer`, so its arrays are written once and the writing overlaps the
+    next iteration; the save of a state that carries its stop decision (the
+    loop's last) is complete when this returns, and so is any earlier one once a
+    save of another state there, or a :func:`load` of the location, begins.
+    """
+    store = open_dir(out_dir)
+    open_one = _writers.get(store.uri())
+    if open_one is None or open_one[0] is not state:
+        _close(store.uri())
+        open_one = _writers[store.uri()] = (state, Writer(store, run_config))
+    open_one[1].save(state)
+    if state.stop is not None:
+        _close(store.uri())
+
+
+def _close(uri: str) -> None:
+    """Finish and forget the open Writer of the location ``uri`` (its write error, if any, is raised here)."""
+    open_one = _writers.pop(uri, None)
+    if open_one is not None:
+        open_one[1].close()
 
 
 # ---- reading -------------------------------------------------------------------
@@ -217,6 +243,7 @@ def save(out_dir, run_config: RunConfig, state: LoopState) -> None:
 def load(out_dir) -> tuple[RunConfig, LoopState]:
     """The config and loop state of the checkpoint in ``out_dir``; anything wrong is one ConfigError line."""
     store = open_run(out_dir)
+    _close(store.uri())  # a checkpoint still being written here is finished first
     path = store / CHECKPOINT_FILE
     payload = read_json(path, NO_CHECKPOINT.format(where=store.display, name=CHECKPOINT_FILE), "--resume: ")
     fmt = payload.get("format")

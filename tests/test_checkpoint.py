@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +22,9 @@ from roilqr_dist.backend import SerialBackend
 from roilqr_dist.config import resolve
 from roilqr_dist.errors import ConfigError, RoilqrError
 from roilqr_dist.solver import solve
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from checkpoint_cost import json_save  # noqa: E402 - from benchmarks/, on the path just above
 
 SETTINGS = {"n_nodes": 20, "T": 8, "seed": 3}
 
@@ -49,14 +54,18 @@ def deep_equal(a, b, where: str = "state") -> None:
 
 
 def solve_saving(out, background: bool = True):
-    """A real solve that checkpoints into ``out`` after every iteration; the live states it saved, as copies."""
+    """A real solve that checkpoints into ``out`` after every iteration as ``roilqr run`` does
+    (``checkpoint.save``), or with a Writer that writes in the foreground; the live states it saved, as copies."""
     run_config = resolve("burgers", SETTINGS)
     problem = run_config.build_problem()
     states = []
-    with checkpoint.Writer(out, run_config, background=background) as writer, SerialBackend(problem) as backend:
+    with checkpoint.Writer(out, run_config, background=False) as writer, SerialBackend(problem) as backend:
 
         def on_iteration(record, state):
-            writer.save(state)
+            if background:
+                checkpoint.save(out, run_config, state)
+            else:
+                writer.save(state)
             states.append(dataclasses.replace(state, records=list(state.records), simulations=dict(state.simulations)))
 
         solve(problem, run_config.solver, backend, on_iteration=on_iteration)
@@ -114,25 +123,9 @@ def test_the_all_json_format_1_still_loads(tmp_path):
     out = tmp_path / "run"
     run_config, states = solve_saving(out)
     state = states[-1]
-    legacy = {
-        "format": "roilqr-checkpoint/1",
-        "config": run_config.to_dict(),
-        "iteration": state.iteration,
-        "controls": state.controls.tolist(),
-        "mu": state.mu,
-        "initial_cost": state.initial_cost,
-        "seconds": state.seconds,
-        "records": [r.to_dict() for r in state.records],
-        "simulations": state.simulations,
-        "rollout_calls": state.rollout_calls,
-        "feed_forward": None,
-        "basis_memory": [m.tolist() for m in state.basis_state.memory],
-        "basis_level": state.basis_state.level,
-    }
-    old = tmp_path / "old"
-    old.mkdir()
-    (old / "checkpoint.json").write_text(json.dumps(legacy))
-    _, loaded = checkpoint.load(old)
+    old = storage.open_dir(tmp_path / "old", create=True)
+    json_save(old, run_config, state)  # the benchmark's copy of the format-1 writer
+    _, loaded = checkpoint.load(tmp_path / "old")
     for name in ("iteration", "controls", "mu", "initial_cost", "seconds", "records", "simulations", "basis_state"):
         deep_equal(getattr(loaded, name), getattr(state, name), name)
 

@@ -283,6 +283,66 @@ def test_submit_to_a_store_then_fetch(head, s3_env, tmp_path):
     }
 
 
+SUBMIT = textwrap.dedent(
+    """
+    import json, sys, time
+    from ray.job_submission import JobSubmissionClient, JobStatus
+    client = JobSubmissionClient(sys.argv[1])
+    job = client.submit_job(entrypoint=sys.argv[2], runtime_env=json.loads(sys.argv[3]))
+    deadline = time.monotonic() + 240
+    while client.get_job_status(job) not in {JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.STOPPED}:
+        if time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
+    print(json.dumps({"status": str(client.get_job_status(job).value), "logs": client.get_job_logs(job)[-3000:]}))
+    """
+)
+
+
+def _job(env: dict[str, str], dashboard: str, entrypoint: str, runtime_env: dict) -> dict:
+    out = subprocess.run(
+        [sys.executable, "-c", SUBMIT, dashboard, entrypoint, json.dumps(runtime_env)],
+        check=False,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("kill", ["checkpoint.json@3", "iterations.parquet"], ids=["between", "after-last"])
+def test_a_killed_job_resumed_ends_where_the_uninterrupted_run_ends(head, tmp_path, kill):
+    """The job `roilqr submit` sends, SIGKILLed by its own driver at a file event (ROILQR_TEST_KILL_BEFORE in its
+    runtime_env: between iterations, or after the last iteration's checkpoint), then `roilqr run --resume` as a
+    second job: the final cost, records and stop reason of an uninterrupted local serial run, bit for bit."""
+    from driver import remote
+    from driver.cli import build_parser
+
+    env = head.client_env()
+    small = ["--set", "n_nodes=20", "--set", "T=8", "--quiet"]
+    local = _roilqr(env, "run", "burgers", *small, "--backend", "serial", "--output", str(tmp_path / "local"))
+    assert local.returncode == 0, local.stderr
+    out_dir = tmp_path / "job-run"
+    args = build_parser().parse_args(["submit", "burgers", *small, "--output", str(out_dir)])
+    runtime_env = remote.runtime_env(args)
+    runtime_env["env_vars"]["ROILQR_TEST_KILL_BEFORE"] = kill
+    killed = _job(env, head.dashboard, remote.entrypoint(args), runtime_env)
+    assert killed["status"] == "FAILED", killed
+    assert (out_dir / "checkpoint.json").exists() and not (out_dir / "summary.json").exists()
+    resumed = _job(
+        env, head.dashboard, f"roilqr run --resume {out_dir} --address auto --quiet", remote.runtime_env(args)
+    )
+    assert resumed["status"] == "SUCCEEDED", resumed
+    a = json.loads((tmp_path / "local" / "summary.json").read_text())
+    b = json.loads((out_dir / "summary.json").read_text())
+    assert b["run"]["resumed"] is True
+    assert float(b["final_cost"]).hex() == float(a["final_cost"]).hex()
+    assert [float(r["cost"]).hex() for r in b["records"]] == [float(r["cost"]).hex() for r in a["records"]]
+    assert (b["stop_reason"], b["iterations"]) == (a["stop_reason"], a["iterations"])
+
+
 def test_submit_with_a_wrong_token_is_one_clear_line(head):
     env = dict(head.client_env(), RAY_AUTH_TOKEN="0" * 64)
     t0 = time.monotonic()
