@@ -8,7 +8,10 @@ checkpoints, four writers save it one after the other, each timed:
   and location, as ``roilqr run`` uses it (arrays in ``.npz`` files, each array
   object written once, the JSON manifest last, stale array files deleted);
 * **json, local** / **json, s3**: the all-JSON ``roilqr-checkpoint/1`` codec
-  (a copy of it below), one JSON file rewritten every iteration.
+  (a copy of it below), one JSON file rewritten every iteration.  Its size is set
+  by the remembered trajectories, and at 262 144 states one save takes tens of
+  seconds, so it is written at the first iteration of each memory size (0, 1,
+  2 trajectories) and each later save of that size is counted at that time.
 
 The s3 writers go to moto's S3 server on loopback (the client's protocol cost,
 not a network's latency).  The solver time is the solve's wall time minus the
@@ -77,6 +80,8 @@ class Meter:
     """One location and codec: seconds each save kept the solver waiting, seconds of writing, bytes per save."""
 
     def __init__(self, store: storage.RunStore, run_config, npz: bool) -> None:
+        self.samples: dict[int, tuple[float, int]] = {}  # JSON: memory size -> (seconds, bytes) of its first save
+        self.measured: list[bool] = []  # JSON: whether this save was written (else: the sample of its memory size)
         self.blocked: list[float] = []
         self.writing: list[float] = []
         self.bytes: list[int] = []
@@ -92,12 +97,18 @@ class Meter:
 
             self.writer._write = timed
 
-    def __call__(self, state: LoopState) -> None:
+    def __call__(self, state: LoopState, memory: int) -> None:
         started = time.perf_counter()
         if self.writer is None:
-            size = json_save(self.store, self.run_config, state)
-            self.blocked.append(time.perf_counter() - started)
-            self.writing.append(self.blocked[-1])
+            if memory not in self.samples:  # the JSON save's size is set by the remembered trajectories
+                size = json_save(self.store, self.run_config, state)
+                self.samples[memory] = (time.perf_counter() - started, size)
+                self.measured.append(True)
+            else:
+                self.measured.append(False)
+            seconds, size = self.samples[memory]
+            self.blocked.append(seconds)
+            self.writing.append(seconds)
             self.bytes.append(size)
             return
         self.writer.save(state)  # waits for the previous save's background write, if it is still going
@@ -125,8 +136,9 @@ def one_problem(name: str, sets: dict[str, Any], scratch: Path, base: str) -> di
 
     def on_iteration(record, state: LoopState) -> None:
         started = time.perf_counter()
+        memory = len(state.basis_state.memory)
         for key in WRITERS:
-            meters[key](state)
+            meters[key](state, memory)
         in_writes[0] += time.perf_counter() - started
         times = ", ".join(f"{k} {meters[k].blocked[-1]:.3f} s" for k in WRITERS)
         print(f"  {name} {sets} iteration {state.iteration}: {times}", flush=True)
@@ -145,6 +157,7 @@ def one_problem(name: str, sets: dict[str, Any], scratch: Path, base: str) -> di
             "blocked_per_save": m.blocked,
             "writing_per_save": m.writing,
             "bytes_per_save": m.bytes,
+            "measured_per_save": m.measured or [True] * len(m.blocked),
             "share_of_solver": float(sum(m.blocked)) / solver_seconds,
             "writing_share_of_solver": float(sum(m.writing)) / solver_seconds,
         }
@@ -171,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     cases = SMOKE if args.smoke else QUICK if args.quick else FULL
     info = c.machine()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # so that the moto server below is stopped too
     server, base = start_moto()
     scratch = Path(tempfile.mkdtemp(prefix="rq-ckpt-bench-"))
     try:
@@ -190,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
             "the npz writer `roilqr run` uses (`driver.checkpoint.Writer`) and by a copy of the all-JSON "
             "`roilqr-checkpoint/1` codec, to local disk and to moto's S3 server on loopback. Waited = the seconds "
             "the solver was held up by the writer (npz: encoding, plus any wait for the previous background write "
-            "and for the last one at the end; JSON: the whole write); share = that over the solver time (the "
+            "and for the last one at the end; JSON: the whole write, measured once per memory size and counted at "
+            "that time for its later saves); share = that over the solver time (the "
             "solve's wall time less all four writers). npz writing = the background thread's own seconds. MB per "
             "save: bytes written per iteration (npz: array file and manifest).",
             "",

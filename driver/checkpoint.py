@@ -14,8 +14,9 @@ so a kill at any moment leaves a complete, loadable checkpoint, on a local disk
 and in an object store alike (where no multi-object write is atomic).  An array
 that is the same object as one this writer has already written (the basis
 memory's remembered trajectories, ``LoopState.basis_state.memory``) is referenced
-again, not rewritten: at 512² a checkpoint writes the controls and records, not
-two 11 x 262 144 trajectories per iteration.  The writing itself runs on a
+again, not rewritten: at 512² a checkpoint writes what the iteration changed
+(controls, gains, its basis, records), not the remembered 11 x 262 144
+trajectories again.  The writing itself runs on a
 background thread while the next iteration computes (:class:`Writer`); the
 last iteration's checkpoint is in place before the run writes its results.
 

@@ -58,7 +58,7 @@ def test_simulator_smoke(tmp_path):
 
 @pytest.mark.slow
 def test_paper_table_smoke(tmp_path):
-    data = run_script("paper_table.py", tmp_path)
+    data = run_script("paper_table.py", tmp_path, timeout=300)  # six solves, each writing its output
     assert [r["problem"] for r in data["results"]] == ["burgers", "allen_cahn", "cahn_hilliard"]
     for r in data["results"]:
         ro, fo = r["roilqr"], r["ilqr"]
