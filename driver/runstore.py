@@ -1,9 +1,16 @@
-"""The files of one results location: whole-file writes a concurrent reader never sees torn.
+"""A results directory as files by plain name: a local directory or a prefix in an object store.
 
-:class:`RunStore` is a directory of plain-named files under a ``pyarrow.fs``
-filesystem (opened by :func:`driver.storage.open_dir`); :class:`StoreFile` is one
-of its files, usable where a ``Path`` was.  Why each write is safe is told in
-:mod:`driver.storage`.
+:class:`RunStore` is built on ``pyarrow.fs`` (the convention of Ray Train/Tune's
+``storage_path``); :mod:`driver.storage` opens one from a path or URI.  Why each
+write is safe for a concurrent reader:
+
+* local: temporary name in the same directory, fsync, ``os.replace`` (atomic);
+* object store: one object written whole by one ``open_output_stream``; the
+  store publishes it only when the upload completes, so a reader sees the old
+  object or the new one, never a torn one;
+* any other filesystem: temporary name, then ``move`` (a rename there).
+
+Every message names the location with known secret values masked (:func:`redact`).
 """
 
 from __future__ import annotations
@@ -21,7 +28,7 @@ import pyarrow.fs as pafs
 
 from roilqr_dist.errors import ConfigError, RoilqrError
 
-SUMMARY = "summary.json"
+SUMMARY_FILE = "summary.json"  # written last: its presence means the run is complete (re-exported by formats)
 _SECRET_ENV = ("AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_ACCESS_KEY_ID", "GOOGLE_APPLICATION_CREDENTIALS")
 _TMP = re.compile(r"^\..+\.tmp-\d+")
 # A test hook for the resume windows: "PATTERN[@N]" SIGKILLs this process just before its N-th (default first) write
@@ -40,6 +47,7 @@ def redact(text: str) -> str:
 
 
 def first_line(exc: BaseException) -> str:
+    """The exception's first line, secrets masked."""
     text = str(exc).strip()
     return redact(text.splitlines()[0] if text else type(exc).__name__)
 
@@ -110,6 +118,7 @@ class RunStore:
             Path(tmp).unlink(missing_ok=True)
             raise
 
+    # ---- reading ----
     def delete(self, name: str) -> None:
         """Remove ``name`` (gone already is fine); OSError when the location refuses."""
         if self.local_path is not None:
@@ -120,7 +129,6 @@ class RunStore:
         except FileNotFoundError:
             pass
 
-    # ---- reading ----
     def read_bytes(self, name: str) -> bytes:
         """The whole of ``name``; a missing file is a one-line ConfigError naming it."""
         try:
@@ -179,9 +187,10 @@ class RunStore:
     def copy_to(self, dest_dir, partial: bool = False) -> list[Path]:
         """Copy every file down to the local ``dest_dir``; summary.json last, so the copy is complete when it is
         there."""
-        if not partial and not self.exists(SUMMARY):  # written last: its presence means the run is complete
+        if not partial and not self.exists(SUMMARY_FILE):  # written last: its presence means the run is complete
             raise ConfigError(
-                f"{self.display} has no {SUMMARY} yet (the run is not finished); use --partial to copy what is there"
+                f"{self.display} has no {SUMMARY_FILE} yet (the run is not finished); "
+                "use --partial to copy what is there"
             )
         names = self.list()
         if not names:
@@ -191,7 +200,7 @@ class RunStore:
             dest.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise ConfigError(f"cannot create {str(dest)!r} ({exc.strerror or exc})") from None
-        names.sort(key=lambda n: n == SUMMARY)
+        names.sort(key=lambda n: n == SUMMARY_FILE)
         out = []
         for name in names:
             path = dest / name
@@ -250,3 +259,6 @@ class StoreFile:
         if self.store.local_path is None:
             raise TypeError(f"{self} is in an object store, not a local file")
         return str(self.store.local_path / self.name)
+
+
+__all__ = ["SUMMARY_FILE", "RunStore", "StoreFile", "redact"]

@@ -1,19 +1,11 @@
-"""The one filesystem layer for results: a local directory or a prefix in an object store.
+"""Opening a results location: a local directory or a prefix in an object store, from a path or URI.
 
-Every artifact of a run goes through a :class:`~driver.runstore.RunStore`
-(opened here by :func:`open_dir`, its file operations in :mod:`driver.runstore`), built on ``pyarrow.fs``
-(the convention of Ray Train/Tune's ``storage_path``), so ``--output`` can be a
+Every artifact of a run goes through a :class:`~driver.runstore.RunStore` (the
+files and their safe writes, re-exported here), built on ``pyarrow.fs`` (the
+convention of Ray Train/Tune's ``storage_path``), so ``--output`` can be a
 local path, ``file://...``, ``s3://bucket/prefix`` (AWS, or an S3-compatible
 store such as MinIO or Ceph through the standard ``AWS_ENDPOINT_URL``),
 ``gs://bucket/prefix``, or anything ``pyarrow.fs.FileSystem.from_uri`` knows.
-
-Why each write is safe for a concurrent reader:
-
-* local: temporary name in the same directory, fsync, ``os.replace`` (atomic);
-* object store: one object written whole by one ``open_output_stream``; the
-  store publishes it only when the upload completes, so a reader sees the old
-  object or the new one, never a torn one;
-* any other filesystem: temporary name, then ``move`` (a rename there).
 
 Credentials come only from the store's standard chain (for S3: the
 ``AWS_ACCESS_KEY_ID``/``AWS_SECRET_ACCESS_KEY``/``AWS_SESSION_TOKEN`` variables,
@@ -38,7 +30,11 @@ import pyarrow.fs as pafs
 
 from roilqr_dist.errors import ConfigError, RoilqrError
 
-from .runstore import SUMMARY, RunStore, StoreFile, first_line, redact
+from .runstore import SUMMARY_FILE as SUMMARY_FILE
+from .runstore import RunStore as RunStore
+from .runstore import StoreFile as StoreFile
+from .runstore import first_line as _first_line
+from .runstore import redact as redact
 
 # (connect timeout s, seconds without a byte before a request fails, attempts).  The check before a run is
 # short and single-attempt, so a wrong endpoint fails in seconds, not after minutes of SDK retries; the
@@ -131,11 +127,11 @@ def open_dir(uri, create: bool = False) -> RunStore:
             fs, root = pafs.FileSystem.from_uri(text)
         except ValueError as exc:  # pyarrow's ArrowInvalid: unknown scheme, malformed URI
             raise ConfigError(
-                f"{shown}: not a results location ({first_line(exc)}); use a path, file://, s3://bucket/prefix, "
+                f"{shown}: not a results location ({_first_line(exc)}); use a path, file://, s3://bucket/prefix, "
                 "gs://bucket/prefix"
             ) from None
         except OSError as exc:
-            raise RoilqrError(f"cannot open {shown}: {first_line(exc)}") from None
+            raise RoilqrError(f"cannot open {shown}: {_first_line(exc)}") from None
         if isinstance(fs, pafs.LocalFileSystem):
             return _local(Path(root), shown, create)
         store = RunStore(
@@ -211,11 +207,11 @@ def _s3(parts, shown: str) -> tuple[pafs.S3FileSystem, pafs.S3FileSystem, str]:
     try:
         return make(WORK_LIMITS), make(PROBE_LIMITS), f"{bucket}{parts.path}".rstrip("/")
     except (OSError, ValueError) as exc:
-        raise RoilqrError(f"cannot open {shown}: {first_line(exc)}") from None
+        raise RoilqrError(f"cannot open {shown}: {_first_line(exc)}") from None
 
 
 def _remote_error(shown: str, exc: OSError) -> RoilqrError:
-    text = first_line(exc)
+    text = _first_line(exc)
     if any(
         k in text
         for k in ("ACCESS_DENIED", "SIGNATURE_DOES_NOT_MATCH", "INVALID_ACCESS_KEY", "Forbidden", "credentials", "403")
@@ -261,6 +257,3 @@ def _check_remote(store: RunStore, create: bool, probe: pafs.FileSystem | None =
             store.fs.create_dir(store.root, recursive=True)
         except OSError as exc:
             raise _remote_error(store.display, exc) from None
-
-
-__all__ = ["SUMMARY", "RunStore", "StoreFile", "as_file", "check_uri", "display_uri", "open_dir", "open_run", "redact"]
