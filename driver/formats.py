@@ -36,7 +36,7 @@ EVALUATION_FILE = "evaluation.parquet"
 EVALUATION_PLOT = "evaluation.png"
 
 SUMMARY_FORMAT = "roilqr-summary/1"
-CHECKPOINT_FORMAT = "roilqr-checkpoint/1"
+CHECKPOINT_FORMAT = "roilqr-checkpoint/2"
 ITERATIONS_FORMAT = "roilqr-iterations/1"
 TRAJECTORY_FORMAT = "roilqr-trajectory/1"
 EVALUATION_FORMAT = "roilqr-evaluation/1"
@@ -55,7 +55,7 @@ def write_text(path: Path, text: str) -> Path:
 
 
 def write_json(path: Path, data: Any, indent: int = 2) -> Path:
-    return write_text(path, json.dumps(data, indent=indent, default=_json_default))
+    return write_text(path, json.dumps(data, indent=indent, default=json_default))
 
 
 def parquet_bytes(table: pa.Table) -> bytes:
@@ -72,7 +72,7 @@ def write_policy(policy: FeedbackPolicy, path: Path) -> Path:
     return write_bytes(path, policy.to_bytes())
 
 
-def _json_default(value: Any) -> Any:
+def json_default(value: Any) -> Any:
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, np.ndarray):

@@ -15,8 +15,10 @@ Every message names the location with known secret values masked (:func:`redact`
 
 from __future__ import annotations
 
+import fnmatch
 import os
 import re
+import signal
 import tempfile
 import time
 from dataclasses import dataclass
@@ -29,6 +31,10 @@ from roilqr_dist.errors import ConfigError, RoilqrError
 SUMMARY_FILE = "summary.json"  # written last: its presence means the run is complete (re-exported by formats)
 _SECRET_ENV = ("AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_ACCESS_KEY_ID", "GOOGLE_APPLICATION_CREDENTIALS")
 _TMP = re.compile(r"^\..+\.tmp-\d+")
+# A test hook for the resume windows: "PATTERN[@N]" SIGKILLs this process just before its N-th (default first) write
+# of a file whose name matches PATTERN (fnmatch), so a test kills a run at an exact point, not after a sleep.
+KILL_BEFORE_ENV = "ROILQR_TEST_KILL_BEFORE"
+_writes: dict[str, int] = {}
 
 
 def redact(text: str) -> str:
@@ -78,6 +84,7 @@ class RunStore:
     # ---- writing ----
     def write_bytes(self, name: str, data: bytes) -> str:
         """Write ``name`` whole so that no reader ever sees part of it; returns its URI."""
+        _kill_hook(name)
         try:
             if self.local_path is not None:
                 self._write_local(self.local_path / name, data)
@@ -112,6 +119,16 @@ class RunStore:
             raise
 
     # ---- reading ----
+    def delete(self, name: str) -> None:
+        """Remove ``name`` (gone already is fine); OSError when the location refuses."""
+        if self.local_path is not None:
+            (self.local_path / name).unlink(missing_ok=True)
+            return
+        try:
+            self.fs.delete_file(self._path(name))
+        except FileNotFoundError:
+            pass
+
     def read_bytes(self, name: str) -> bytes:
         """The whole of ``name``; a missing file is a one-line ConfigError naming it."""
         try:
@@ -190,6 +207,17 @@ class RunStore:
             self._write_local(path, self.read_bytes(name))
             out.append(path)
         return out
+
+
+def _kill_hook(name: str) -> None:
+    spec = os.environ.get(KILL_BEFORE_ENV)
+    if not spec:
+        return
+    pattern, _, count = spec.partition("@")
+    if fnmatch.fnmatchcase(name, pattern):
+        _writes[pattern] = _writes.get(pattern, 0) + 1
+        if _writes[pattern] == int(count or 1):
+            os.kill(os.getpid(), signal.SIGKILL)
 
 
 @dataclass(frozen=True)

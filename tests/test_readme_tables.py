@@ -26,6 +26,7 @@ GENERATED = {
     "default_problems",
     "store_overhead",
     "scaling",
+    "checkpoint_cost",
 }
 
 
