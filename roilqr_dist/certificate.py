@@ -116,7 +116,7 @@ def balanced_chunks(rows: Sequence[Row], horizon: int, parts: int) -> list[list[
     targets = cumulative[-1] * np.arange(1, parts) / parts
     cuts = sorted(set(int(i) + 1 for i in np.searchsorted(cumulative, targets)))
     bounds = [0] + [c for c in cuts if 0 < c < len(rows)] + [len(rows)]
-    return [rows[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    return [rows[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
 
 
 def tail_sums(
@@ -167,7 +167,7 @@ def assemble(
     """g [T, n_u] from the rows' S+ (and S-) (module docstring)."""
     g = 2.0 * problem.cost.r * np.asarray(controls, dtype=float)
     base = None if stencil.central else nominal_tails(problem, states)
-    for (t, j), row in zip(rows, sums):
+    for (t, j), row in zip(rows, sums, strict=True):
         g[t, j] += (row[0] - row[1]) / (2.0 * stencil.step) if stencil.central else (row[0] - base[t]) / stencil.step
     return g
 
