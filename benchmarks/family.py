@@ -118,8 +118,8 @@ def main() -> None:
         return
     extra = parse_set(args.set)
     optima = json.loads(OPTIMA.read_text())
-    rows = []
-    for name in names:
+    rows, missing = [], [n for n in names if n not in optima]
+    for name in (n for n in names if n in optima):
         best = optima[name]["optimum"]
         for init in INITS:
             run = roilqr(name, init, extra)
@@ -133,16 +133,19 @@ def main() -> None:
                 flush=True,
             )
     header = ["case", "guess", "RO-ILQR cost", "L-BFGS-B optimum", "above", "stop", "verdict", "iterations"]
-    header += ["checks", "refine steps", "simulations (certificate)", "seconds"]
+    header += ["checks", "refine steps", "predicted gap", "simulations (certificate)", "seconds"]
     body = [
         [r["case"], r["init"], f"{r['cost']:.9g}", f"{r['optimum']:.9g}", f"{r['above']:.1e}", r["stop_reason"]]
-        + [r["verdict"], r["iterations"], r["checks"], r["refine_steps"]]
+        + [r["verdict"], r["iterations"], r["checks"], r["refine_steps"], f"{r['measure']:.1e}"]
         + [f"{r['simulations']} ({r['certificate_simulations']})", f"{r['seconds']:.1f}"]
         for r in rows
     ]
+    markdown = c.table(header, body)
+    if missing:
+        markdown += f"\n\nNot run (no L-BFGS-B optimum computed yet): {', '.join(missing)}."
     partial = args.quick or bool(args.case) or bool(extra)  # a subset never replaces the committed full table
-    data = {"machine": c.machine(), "set": extra, "runs": rows}
-    paths = c.write_results(c.DEFAULT_OUT, "family", data, c.table(header, body), quick=partial)
+    data = {"machine": c.machine(), "set": extra, "runs": rows, "not_run": missing}
+    paths = c.write_results(c.DEFAULT_OUT, "family", data, markdown, quick=partial)
     print("wrote", *paths)
 
 
