@@ -1,4 +1,4 @@
-"""The `roilqr` command line: run, resume, submit, status, logs, fetch, plot, evaluate.
+"""The `roilqr` command line: run, resume, submit, status, logs, fetch, plot, evaluate, sweep.
 
 Every failure the user can fix (bad config, bad argument, a simulator that
 blows up, no workers left) ends as one line on stderr and a non-zero exit:
@@ -20,7 +20,7 @@ from roilqr_dist.config import load_toml, parse_set
 from roilqr_dist.errors import ConfigError, RoilqrError
 from roilqr_dist.problems import PROBLEMS
 
-from . import api, artifacts
+from . import api, artifacts, sweep_cli
 
 PROBLEM_HELP = f"{', '.join(PROBLEMS)}, or module:Class of your own model"
 
@@ -170,6 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--address")
     evaluate.add_argument("--num-cpus", type=_positive_int)
     evaluate.add_argument("--seed", type=_non_negative_int, default=0)
+
+    sweep_cli.add_parser(sub, PROBLEM_HELP, _positive_int, _non_negative_int)
     return parser
 
 
@@ -281,6 +283,7 @@ COMMANDS = {
     "fetch": cmd_fetch,
     "plot": cmd_plot,
     "evaluate": cmd_evaluate,
+    "sweep": sweep_cli.cmd_sweep,
 }
 
 
