@@ -104,7 +104,7 @@ def _on_ray(
     from .sweep import _now, child, error_row, solve_one
 
     k, base = spec.workers_per_run, dict(spec.base)
-    task = ray.remote(solve_one).options(num_cpus=0 if k else 1, max_retries=TASK_RETRIES, retry_exceptions=False)
+    task = ray.remote(num_cpus=0 if k else 1, max_retries=TASK_RETRIES, retry_exceptions=False)(solve_one)
     pending, running = deque(todo), {}
     rows: dict[str, dict[str, Any]] = {}
     cpus = float(ray.cluster_resources().get("CPU", 1.0))
