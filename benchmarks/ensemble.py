@@ -5,8 +5,9 @@ this solves --seeds random initial guesses (seed s: init = random, its own
 draw) twice in one run, with nothing written per solve (``output=None``):
 
 * serially, one solve after another in this process (``sweep(backend="serial")``);
-* as a Ray sweep on an embedded cluster of --cpus CPUs (started once, before
-  the timed sweeps), each solve one task solving serially
+* as a Ray sweep on an embedded cluster of --cpus CPUs (started, and its task
+  processes warmed up by tiny solves, before the timed sweeps), each solve one
+  task solving serially
   (``workers_per_run=0``), so --cpus solves run at once;
 
 and reports wall time, utilisation (solve-seconds / (wall x CPUs), over the
@@ -172,7 +173,8 @@ def markdown(data: dict[str, Any]) -> str:
         f"`python benchmarks/ensemble.py{' ' + ' '.join(s['argv']) if s['argv'] else ''}`: {s['seeds']} seeds "
         f"(random initial guesses) per problem, default settings otherwise; nothing written per solve. Serial: one "
         f"solve after another in one process. Ray: an embedded cluster of {s['cpus']} CPUs, one task per solve, each "
-        "solving serially (workers_per_run = 0); the cluster is started once, before the timed sweeps. Span: first "
+        "solving serially (workers_per_run = 0); the cluster is started, and its task processes warmed up by tiny "
+        "solves, before the timed sweeps. Span: first "
         "solve's start to last solve's end; call: the whole sweep() call. Utilisation = solve-seconds / (time x CPUs).",
         c.table(
             [
@@ -250,11 +252,14 @@ def main(argv: list[str] | None = None) -> int:
         "results": [],
     }
     import _runs
+    from driver.sweep import sweep
     from workers.cluster import connect
 
     shutdown = connect(None, args.cpus)  # one cluster for all the Ray sweeps; its start is not timed
     try:
         _runs.warm_up()
+        for p in PROBLEMS:  # start the task processes and their first calls (imports, compiled kernels)
+            sweep(p, seeds=f"0-{args.cpus - 1}", set=SMOKE[p], workers_per_run=0, progress=False)
         results = [measure(p, SMOKE[p] if args.smoke else {}, f"0-{seeds - 1}", args.cpus) for p in PROBLEMS]
     finally:
         shutdown()

@@ -75,7 +75,7 @@ def test_every_solve_equals_its_solo_run_bit_for_bit(scenario):
 
     rows = scenario["rows"]
     assert len(rows) == 8 and not scenario["failed"]
-    for row in rows:
+    for i, row in enumerate(rows):
         ref, got = solo(row["nu"], row["seed"]), load(row["output"])
         assert row["final_cost_hex"] == float.hex(ref.final_cost), row
         assert np.array_equal(got.controls, ref.controls) and np.array_equal(got.states, ref.states)
@@ -85,7 +85,9 @@ def test_every_solve_equals_its_solo_run_bit_for_bit(scenario):
             ref.stop_reason,
             ref.success,
         )
-        assert row["simulations"] == sum(ref.simulations.values())
+        # A resumed run simulates its checkpointed nominal once more (one forward pass of T steps) and counts it.
+        again = FIELDS["T"] if i == VICTIM else 0
+        assert row["simulations"] == sum(ref.simulations.values()) + again
 
 
 def test_at_least_four_solves_ran_at_once(scenario):
