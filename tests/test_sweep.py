@@ -124,36 +124,55 @@ def test_a_sweep_without_output_keeps_its_runs_in_memory_and_writes_nothing(tmp_
 # ---- a killed sweep, resumed ---------------------------------------------------------------------
 
 
+def _processes_with(marker: bytes) -> list[int]:
+    """PIDs whose environment holds ``marker`` (the sweep's own RAY_TMPDIR: its raylet, GCS and workers)."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                if marker in Path(f"/proc/{entry}/environ").read_bytes().split(b"\0"):
+                    pids.append(int(entry))
+            except OSError:
+                continue
+    return pids
+
+
 @pytest.mark.ray
 @pytest.mark.slow
 def test_a_killed_sweep_resumes_skipping_finished_solves_and_continuing_partial_ones(tmp_path):
-    """`roilqr sweep` (embedded Ray, 2 solves at once) gets SIGKILL, with its whole process group, once one
-    solve has finished and another has a checkpoint but no summary; `roilqr sweep --resume DIR` finishes it."""
+    """`roilqr sweep` (embedded Ray, 2 solves at once) gets SIGKILL once a short solve has finished and a long one
+    has a checkpoint; when Ray has cleaned up after it, `roilqr sweep --resume DIR` finishes the sweep."""
     from driver.formats import CHECKPOINT_FILE, SUMMARY_FILE
 
     out = tmp_path / "sweep"
     exe = str(Path(sys.executable).with_name("roilqr"))
-    sets = [f"--set={k}={v}" for k, v in {**FIELDS, "max_iter": 5}.items()]
-    args = ["sweep", "burgers", *sets, "--grid", "nu=0.01,0.02", "--seeds", "0-1"]
+    fields = {**FIELDS, "tol": 0.0}
+    fields.pop("max_iter")
+    sets = [f"--set={k}={v}" for k, v in fields.items()]
+    args = ["sweep", "burgers", *sets, "--grid", "max_iter=2,30", "--seeds", "0-1"]
     with tempfile.TemporaryDirectory(prefix="rqk-", dir="/tmp") as ray_tmp:
         env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_TMPDIR": ray_tmp}
         cmd = [exe, *args, "--workers-per-run", "0", "--num-cpus", "2", "--output", str(out)]
         proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-        finished = partial = []
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline and proc.poll() is None:
-            dirs = [d for d in out.glob("0*") if d.is_dir()] if out.exists() else []
-            finished = [d for d in dirs if (d / SUMMARY_FILE).exists() and (out / "rows" / f"{d.name}.json").exists()]
-            partial = [d for d in dirs if (d / CHECKPOINT_FILE).exists() and not (d / SUMMARY_FILE).exists()]
-            if finished and partial:
+            rows = list((out / "rows").glob("*.json")) if (out / "rows").exists() else []
+            if rows and any((d / CHECKPOINT_FILE).exists() for d in out.glob("*-max_iter=30-*")):
                 os.killpg(proc.pid, signal.SIGKILL)
                 break
             time.sleep(0.02)
         proc.wait(timeout=60)
         assert proc.returncode == -signal.SIGKILL, (proc.returncode, proc.stderr.read().decode()[-3000:])
+        marker = f"RAY_TMPDIR={ray_tmp}".encode()
+        deadline = time.monotonic() + 60  # Ray stops the dead driver's cluster and tasks (fate sharing)
+        while _processes_with(marker) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not _processes_with(marker), "processes of the killed sweep are still running"
         assert not (out / "sweep.parquet").exists()
-        stamps = {d.name: (d / SUMMARY_FILE).stat().st_mtime_ns for d in finished}
-        partial_names = {d.name for d in partial if not (d / SUMMARY_FILE).exists()}
+        finished = {p.stem for p in (out / "rows").glob("*.json")}
+        stamps = {name: (out / name / SUMMARY_FILE).stat().st_mtime_ns for name in finished}
+        partial = {d.name for d in out.glob("0*") if (d / CHECKPOINT_FILE).exists() and not (d / SUMMARY_FILE).exists()}
+        assert finished and partial, (finished, partial)
         resumed = subprocess.run(
             [exe, "sweep", "--resume", str(out), "--num-cpus", "2"],
             env=env,
@@ -162,18 +181,18 @@ def test_a_killed_sweep_resumes_skipping_finished_solves_and_continuing_partial_
             timeout=300,
         )
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert f"({len(stamps)} already done)" in resumed.stdout
+    assert f"({len(finished)} already done)" in resumed.stdout
     for name, stamp in stamps.items():  # finished solves were not run again
         assert (out / name / SUMMARY_FILE).stat().st_mtime_ns == stamp
-    for name in partial_names:  # partial ones continued their checkpoint
+    for name in partial:  # partial ones continued their checkpoint
         assert json.loads((out / name / SUMMARY_FILE).read_text())["run"]["resumed"] is True
     info = json.loads((out / "sweep.json").read_text())
-    assert info["complete"] and info["skipped_as_finished"] == len(stamps)
+    assert info["complete"] and info["skipped_as_finished"] == len(finished)
     import pyarrow.parquet as pq
 
     rows = pq.read_table(out / "sweep.parquet").to_pylist()
-    assert len(rows) == 4
+    assert [(r["max_iter"], r["seed"]) for r in rows] == [(2, 0), (2, 1), (30, 0), (30, 1)]
     for row in rows:
-        ref = solo({**FIELDS, "max_iter": 5, "nu": row["nu"]}, row["seed"])
+        ref = solo({**fields, "max_iter": row["max_iter"]}, row["seed"])
         assert float.hex(row["final_cost"]) == float.hex(ref.final_cost)
         assert np.array_equal(load(row["output"]).controls, ref.controls)
