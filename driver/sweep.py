@@ -211,7 +211,8 @@ def sweep(
         set, config, preset, basis: the fields every solve shares, as for ``run``.
         workers_per_run: each solve's pool size (default 1; 0: serial inside the solve's task).
         max_concurrent: at most this many solves at once (default: as many pools as the cluster's CPUs hold).
-        backend: ``"ray"`` (one task per solve) or ``"serial"`` (one after another in this process).
+        backend: ``"ray"`` (one task per solve) or ``"serial"`` (one after another in this process, each on
+            the serial backend; ``workers_per_run`` is then not used).
         address, num_cpus: the Ray cluster (None: an embedded one with num_cpus CPUs), as for ``run``.
         output: the sweep directory or store URI (None: nothing is written; no checkpoints to restart from).
         resume: a sweep directory or URI to finish: finished solves are skipped, partial ones resumed.
