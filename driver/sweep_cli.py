@@ -35,10 +35,14 @@ def add_parser(sub, problem_help: str, positive_int, non_negative_int) -> argpar
     p.add_argument(
         "--workers-per-run",
         type=non_negative_int,
+        metavar="K",
         help="rollout workers of each solve's pool, one CPU each (default 1; 0: serial inside each solve's task)",
     )
     p.add_argument(
-        "--max-concurrent", type=positive_int, help="at most this many solves at once (default: what the CPUs hold)"
+        "--max-concurrent",
+        type=positive_int,
+        metavar="N",
+        help="at most this many solves at once (default: what the CPUs hold)",
     )
     p.add_argument(
         "--backend", choices=("ray", "serial"), default="ray", help="ray: one task per solve; serial: one by one here"
@@ -75,7 +79,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         result = sweep(args.problem, resume=args.resume, **common)
     else:
         if not args.problem:
-            raise ConfigError("sweep needs a PROBLEM (burgers, allen_cahn, cahn_hilliard or module:Class) or --resume")
+            from roilqr_dist.problems import PROBLEMS
+
+            raise ConfigError(f"sweep needs a PROBLEM ({', '.join(PROBLEMS)} or module:Class) or --resume DIR")
         base = load_toml(args.config) if args.config else {}
         base.update(parse_set(args.sets))
         grid = parse_grid(args.grid)
