@@ -59,6 +59,15 @@ def test_bad_grid_is_one_line_exit_2_and_nothing_written(case, tmp_path, capsys)
     assert "Traceback" not in err and not out.exists()
 
 
+def test_resume_refuses_new_solves_and_a_directory_that_is_no_sweep(tmp_path, capsys):
+    assert cli.main(["sweep", "--resume", str(tmp_path), "--grid", "nu=0.1"]) == 2
+    assert "drop --grid" in capsys.readouterr().err
+    assert cli.main(["sweep", "--resume", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "has no sweep.json" in err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_api_refuses_an_empty_value_list_before_writing(tmp_path):
     from roilqr_dist.errors import ConfigError
 
