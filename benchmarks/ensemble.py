@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import heapq
+import statistics
 import sys
 from pathlib import Path
 from typing import Any
@@ -88,6 +89,7 @@ def measure(problem: str, fields: dict[str, Any], seeds: str, cpus: int) -> dict
 def _phases(run) -> dict[str, Any]:
     """What the cost model needs of one solve: per iteration its phase seconds and perturbation pairs."""
     return {
+        "problem": run.config.problem,
         "horizon": int(run.controls.shape[0]),
         "candidates": len(run.config.solver.steps),
         "iterations": [
@@ -127,12 +129,44 @@ def schedule(durations: list[float], slots: int) -> float:
     return max(free)
 
 
+def robust(solves: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The solves with each phase re-timed at its problem's median rate (per row, per candidate, per iteration).
+
+    On a shared machine a few solves are paused by other work for seconds; the cost
+    model takes medians (as the pool does per phase), so one such pause does not
+    stand for a solve's length.  Each solve keeps its own iterations and pairs.
+    """
+    rates: dict[str, dict[str, float]] = {}
+    for problem in dict.fromkeys(s["problem"] for s in solves):
+        its = [(s, it) for s in solves if s["problem"] == problem for it in s["iterations"]]
+        rates[problem] = {
+            "row": statistics.median(it["rollouts"] / (s["horizon"] * max(it["pairs"], 1)) for s, it in its),
+            "candidate": statistics.median(it["line_search"] / s["candidates"] for s, it in its),
+            "driver": statistics.median(it["driver"] for _, it in its),
+        }
+    out = []
+    for s in solves:
+        r = rates[s["problem"]]
+        its = [
+            {
+                **it,
+                "rollouts": r["row"] * s["horizon"] * max(it["pairs"], 1),
+                "line_search": r["candidate"] * s["candidates"],
+                "driver": r["driver"],
+            }
+            for it in s["iterations"]
+        ]
+        out.append({**s, "iterations": its})
+    return out
+
+
 def prediction(solves: list[dict[str, Any]]) -> dict[str, Any]:
     from workers.costmodel import CostModel
 
     overhead = CostModel().overhead_s
     n, w = PREDICT["solves"], PREDICT["workers"]
-    picked = [solves[i % len(solves)] for i in range(n)]  # the measured solves, cycled (problems interleaved)
+    solves = robust(solves)
+    picked = [solves[i % len(solves)] for i in range(n)]  # the measured solves in order, cycled
     serial_work = sum(solve_seconds(s, 1, overhead) for s in picked)
     rows = []
     for k in PREDICT["per_solve"]:
@@ -211,8 +245,9 @@ def markdown(data: dict[str, Any]) -> str:
     p = data["prediction"]
     parts += [
         f"Cost model: {p['solves']} of these solves (cycled) on {p['workers']} workers, k workers per solve "
-        f"({p['workers']} // k solves at once, handed out in order); per solve and iteration the driver phases as "
-        "measured plus `CostModel.predict` of the perturbation and line-search phases on k workers (call overhead "
+        f"({p['workers']} // k solves at once, handed out in order); per solve and iteration the driver phases plus "
+        "`CostModel.predict` of the perturbation and line-search phases on k workers, each phase at its problem's "
+        "median measured rate (per row, per candidate), with the solve's own iterations and pairs (call overhead "
         f"{p['call_overhead_s'] * 1e3:.2g} ms, the model's default; pool start not modelled). Utilisation = serial "
         f"work ({c.fmt_seconds(p['serial_work_s'])}) / ({p['workers']} x wall).",
         c.table(
@@ -270,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{res['ray']['span_s']:.1f} s (util {res['ray']['utilisation_span']:.2f}), same bits {res['same_bits']}",
             flush=True,
         )
-    data["prediction"] = prediction([s for r in data["results"] for s in r.pop("solve_phases")])
+    data["prediction"] = prediction([s for r in data["results"] for s in r["solve_phases"]])
     target = out / "ensemble_convergence.png" if small else FIGURE
     figure(data["results"], target)
     data["figure"] = str(target.relative_to(c.ROOT)) if target.is_relative_to(c.ROOT) else str(target)
