@@ -38,7 +38,6 @@ from . import formats as f
 from .evaluate import Evaluation, EvaluationOptions, evaluate_dir, evaluate_policy
 from .progress import Progress
 from .results import certificate_from_summary, write_results
-from .sweep import SweepResult, sweep  # many solves at once (driver.sweep)
 
 BACKENDS = ("ray", "serial")
 
@@ -398,4 +397,4 @@ def evaluate(run: RunResult | str | Path, **options: Any) -> Evaluation:
     return evaluate_dir(run, opts)
 
 
-__all__ = ["RunResult", "SweepResult", "evaluate", "load", "resolve_run", "run", "sweep"]
+__all__ = ["RunResult", "evaluate", "load", "resolve_run", "run"]

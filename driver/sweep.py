@@ -2,7 +2,7 @@
 
 ::
 
-    from driver.api import sweep
+    from driver.sweep import sweep
     result = sweep("burgers", grid={"nu": [0.01, 0.02]}, seeds="0-9", set={"max_iter": 20},
                    workers_per_run=2, output="runs/nu-study")
     print(result.table().to_pandas())
