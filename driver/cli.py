@@ -171,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--num-cpus", type=_positive_int)
     evaluate.add_argument("--seed", type=_non_negative_int, default=0)
 
-    sweep_cli.add_parser(sub, PROBLEM_HELP, _positive_int, _non_negative_int)
+    sweep_cli.add_parser(sub, PROBLEM_HELP, _positive_int, _non_negative_int, default_output)
     return parser
 
 

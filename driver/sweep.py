@@ -37,99 +37,19 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlsplit, urlunsplit
 
 import pyarrow as pa
 
 from roilqr_dist.config import load_toml
-from roilqr_dist.errors import ConfigError, RoilqrError, first_line
+from roilqr_dist.errors import ConfigError
 
 from . import storage
-from .formats import CHECKPOINT_FILE, SUMMARY_FILE, parquet_bytes
+from .formats import parquet_bytes
 from .sweep_grid import Solve, SweepSpec
+from .sweep_solve import ROWS, child
 
-SWEEP_JSON, SWEEP_TABLE, ROWS = "sweep.json", "sweep.parquet", "rows"
+SWEEP_JSON, SWEEP_TABLE = "sweep.json", "sweep.parquet"
 _TIMESTAMP = pa.timestamp("us", tz="UTC")
-
-
-def child(location: str | Path, name: str) -> str:
-    """``location/name`` for a path or a store URI (the URI's query, e.g. ``?region=``, kept at the end)."""
-    text = str(location)
-    if "://" not in text:
-        return str(Path(text) / name)
-    parts = urlsplit(text)
-    return urlunsplit(parts._replace(path=f"{parts.path.rstrip('/')}/{name}"))
-
-
-def _now() -> str:
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="microseconds")
-
-
-def error_row(output: str | None, started: str, error: str, wall_s: float) -> dict[str, Any]:
-    """The row of a solve that failed: no cost, ``success`` False, the error's line."""
-    return {
-        "output": output,
-        "started_at": started,
-        "finished_at": _now(),
-        "error": error,
-        "resumed": False,
-        "final_cost": float("nan"),
-        "success": False,
-        "stop_reason": "error",
-        "iterations": 0,
-        "simulations": 0,
-        "costs": [],
-        "wall_s": wall_s,
-        "run": None,
-    }
-
-
-# ---- one solve (in a Ray task, or here for the serial backend) ---------------------------------
-
-
-def solve_one(
-    problem: str, fields: dict[str, Any], seed: int, workers: int, sweep_dir: str | None, name: str
-) -> dict[str, Any]:
-    """Run (or resume, or read back) one solve and return its row; with ``sweep_dir`` it goes to
-    ``sweep_dir/name`` and its row to ``sweep_dir/rows/name.json``.
-
-    A solve whose directory has ``summary.json`` is read back; one with only a
-    checkpoint is resumed from it (a retried task after its process died, or a
-    resumed sweep); anything else starts afresh.  Solver failures come back as a
-    row with ``success`` False and the error's line, so the other solves go on.
-    """
-    from . import api
-
-    started, clock = _now(), time.perf_counter()
-    output = None if sweep_dir is None else child(sweep_dir, name)
-    backend = "ray" if workers else "serial"
-    pool = {"backend": backend, "workers": workers or None, "progress": False}
-    row: dict[str, Any] = {"output": output, "started_at": started, "error": None, "resumed": False}
-    try:
-        store = storage.open_dir(output) if output is not None else None
-        if store is not None and store.exists(SUMMARY_FILE):
-            result, row["resumed"] = api.load(output), True
-        elif store is not None and store.exists(CHECKPOINT_FILE):
-            result, row["resumed"] = api.run(resume=output, **pool), True
-        else:
-            result = api.run(problem, set=fields, seed=seed, output=output, **pool)
-    except RoilqrError as exc:
-        return error_row(output, started, first_line(exc), time.perf_counter() - clock)
-    row.update(
-        final_cost=float(result.final_cost),
-        success=bool(result.success),
-        stop_reason=str(result.stop_reason),
-        iterations=int(result.iterations),
-        simulations=int(sum(result.simulations.values())),
-        costs=[float(result.initial_cost), *(float(r.cost) for r in result.records)],
-        wall_s=time.perf_counter() - clock,
-        finished_at=_now(),
-    )
-    if sweep_dir is None:
-        row["run"] = result  # nothing written: the caller gets the whole run
-    else:
-        write_row(sweep_dir, name, row)
-    return row
 
 
 # ---- the result -----------------------------------------------------------------------------
@@ -303,11 +223,6 @@ def _finished_rows(output: str | Path, solves: list[Solve]) -> dict[str, dict[st
     return out
 
 
-def write_row(output: str, name: str, row: dict[str, Any]) -> None:
-    """``rows/NAME.json``: a finished solve's row, what a resumed sweep reads instead of running it again."""
-    storage.open_dir(child(output, ROWS), create=True).write_text(f"{name}.json", json.dumps(row))
-
-
 def _write_outputs(store: storage.RunStore, result: SweepResult, backend: str, skipped: int) -> None:
     store.write_bytes(SWEEP_TABLE, parquet_bytes(result.table()))
     rows = result.rows
@@ -335,4 +250,4 @@ def _write_outputs(store: storage.RunStore, result: SweepResult, backend: str, s
     sweep_plots.draw(store, result)
 
 
-__all__ = ["SweepResult", "child", "solve_one", "sweep"]
+__all__ = ["SweepResult", "sweep"]

@@ -15,7 +15,8 @@ import sys
 from roilqr_dist.config import load_toml, parse_set
 
 
-def add_parser(sub, problem_help: str, positive_int, non_negative_int) -> argparse.ArgumentParser:
+def add_parser(sub, problem_help: str, positive_int, non_negative_int, default_output) -> argparse.ArgumentParser:
+    """The `sweep` sub-command; ``default_output(name)`` names the sweep directory when --output is not given."""
     p = sub.add_parser("sweep", help="many solves at once: a grid of fields times a list of seeds, on Ray")
     p.add_argument("problem", nargs="?", help=problem_help)
     p.add_argument(
@@ -54,13 +55,13 @@ def add_parser(sub, problem_help: str, positive_int, non_negative_int) -> argpar
     )
     p.add_argument("--resume", metavar="DIR|URI", help="finish the sweep in DIR: skip finished solves, resume others")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(default_output=default_output)
     return p
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from roilqr_dist.errors import ConfigError
 
-    from .cli import default_output
     from .sweep import sweep
     from .sweep_grid import parse_grid
 
@@ -92,7 +93,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             set=base,
             preset=args.preset,
             basis=args.basis,
-            output=args.output or default_output(f"sweep-{args.problem}"),
+            output=args.output or args.default_output(f"sweep-{args.problem}"),
             **common,
         )
     if result.failed:

@@ -1,6 +1,6 @@
 """Running a sweep's solves: Ray tasks that keep the cluster busy, or one after another in this process.
 
-Each solve is one task calling :func:`driver.sweep.solve_one`.  A task with a
+Each solve is one task calling :func:`driver.sweep_solve.solve_one`.  A task with a
 pool reserves no CPU (its ``k`` workers one each); a serial one reserves one.
 How many run at once is the number of pools the cluster's CPUs hold (read
 again every time a solve finishes, so a cluster that grows gets more), or
@@ -19,6 +19,7 @@ from typing import Any
 from roilqr_dist.errors import first_line
 
 from .sweep_grid import Solve, SweepSpec
+from .sweep_solve import _now, child, error_row, solve_one
 
 TASK_RETRIES = 3  # a solve's task whose process dies (killed, node lost) is started again this often
 
@@ -76,8 +77,6 @@ def run_solves(
     skipped: int,
 ) -> tuple[dict[str, dict[str, Any]], float]:
     """Run ``todo``; returns {name: row} and the CPUs the solves had (the cluster's, or 1 for serial)."""
-    from .sweep import solve_one
-
     reporter = Reporter(len(todo), skipped, quiet=not progress)
     sweep_dir, base = _absolute(output), dict(spec.base)
     if backend == "serial":
@@ -100,8 +99,6 @@ def _on_ray(
 ) -> tuple[dict[str, dict[str, Any]], float]:
     import ray
     from ray.exceptions import RayError
-
-    from .sweep import _now, child, error_row, solve_one
 
     k, base = spec.workers_per_run, dict(spec.base)
     task = ray.remote(num_cpus=0 if k else 1, max_retries=TASK_RETRIES, retry_exceptions=False)(solve_one)
