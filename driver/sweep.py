@@ -5,7 +5,7 @@
     from driver.sweep import sweep
     result = sweep("burgers", grid={"nu": [0.01, 0.02]}, seeds="0-9", set={"max_iter": 20},
                    workers_per_run=2, output="runs/nu-study")
-    print(result.table().to_pandas())
+    print(result.table())  # sweep.parquet as a pyarrow Table
 
 On Ray (``backend="ray"``) every solve is one Ray task that calls ``run()``
 with its own pool of ``workers_per_run`` workers (0: the serial backend inside
