@@ -44,6 +44,7 @@ from roilqr_dist.config import load_toml
 from roilqr_dist.errors import ConfigError
 
 from . import storage
+from .backends import check_backend
 from .formats import parquet_bytes
 from .sweep_grid import Solve, SweepSpec
 from .sweep_solve import ROWS, child
@@ -138,11 +139,8 @@ def sweep(
         resume: a sweep directory or URI to finish: finished solves are skipped, partial ones resumed.
         progress: one line per finished solve, with the count and an ETA.
     """
-    from .api import BACKENDS
-
     wall = time.perf_counter()
-    if backend not in BACKENDS:
-        raise ConfigError(f"backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
+    check_backend(backend)
     if max_concurrent is not None and (
         isinstance(max_concurrent, bool) or not isinstance(max_concurrent, int) or max_concurrent < 1
     ):

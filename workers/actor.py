@@ -27,7 +27,7 @@ import numpy as np
 import pyarrow as pa
 import ray
 
-from roilqr_dist import certificate, config, memory
+from roilqr_dist import certificate, config, ram
 from roilqr_dist.policy import evaluate_episodes
 from roilqr_dist.rollouts import (
     Block,
@@ -45,7 +45,7 @@ class RolloutWorkerImpl:
     """The plain class behind :data:`RolloutWorker` (usable in-process, e.g. for debugging)."""
 
     def __init__(self, run_config: Mapping[str, Any]) -> None:
-        memory.set_role("worker")  # check this worker's share of the memory estimate, not the whole solve's
+        ram.set_role("worker")  # check this worker's share of the memory estimate, not the whole solve's
         self.problem = config.from_dict(run_config).build_problem()
         self._last_candidates: tuple[np.ndarray, np.ndarray] | None = None  # applied controls, states
 
@@ -66,14 +66,14 @@ class RolloutWorkerImpl:
         cached = reuse_candidate(self._last_candidates, controls)
         return forward(self.problem, controls) if cached is None else cached
 
-    def perturb(self, nominal: Nominal, spec: PerturbSpec, steps: Sequence[int | Block]) -> pa.RecordBatch:
+    def perturb(self, nominal: Nominal, spec: PerturbSpec, blocks: Sequence[int | Block]) -> pa.RecordBatch:
         """Reduced snapshots of the antithetic rollouts at time steps t or blocks (t, first pair, end pair)."""
-        return perturbation_rollouts(self.problem, nominal, spec, list(steps))
+        return perturbation_rollouts(self.problem, nominal, spec, list(blocks))
 
-    def candidates(self, nominal: Nominal, gains: Gains, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Closed-loop costs [E] and applied controls [E, T, n_u] for the step sizes ``steps``."""
+    def candidates(self, nominal: Nominal, gains: Gains, step_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closed-loop costs [E] and applied controls [E, T, n_u] for the line-search step sizes ``step_sizes``."""
         costs, controls, states = closed_loop_candidates(
-            self.problem, nominal, gains, np.asarray(steps, dtype=float), return_states=True
+            self.problem, nominal, gains, np.asarray(step_sizes, dtype=float), return_states=True
         )
         self._last_candidates = (controls, states)
         return costs, controls
