@@ -64,4 +64,6 @@ def test_three_jobs_at_once_all_succeed_equal_serial_and_none_waits_for_a_worker
         assert summary["iterations"] == ref.iterations
         assert [r["cost"] for r in summary["records"]] == [r.cost for r in ref.records]
         waits.append(summary["run"]["first_worker_seconds"])
-    assert max(waits) <= 10.0, waits
+    # Sitting out another job would cost the pool's 60 s spawn timeout; starting the workers themselves (three
+    # jobs' drivers and actors on 2 cores) took up to 14 s in a full CI run, so half the timeout separates the two.
+    assert max(waits) <= 30.0, waits
