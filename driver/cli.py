@@ -1,4 +1,4 @@
-"""The `roilqr` command line: run, resume, submit, status, logs, fetch, plot, evaluate.
+"""The `roilqr` command line: run, resume, submit, status, logs, fetch, plot, evaluate, sweep.
 
 Every failure the user can fix (bad config, bad argument, a simulator that
 blows up, no workers left) ends as one line on stderr and a non-zero exit:
@@ -21,7 +21,7 @@ from roilqr_dist.errors import ConfigError, RoilqrError
 from roilqr_dist.problems import PROBLEMS
 from roilqr_dist.validation import is_int
 
-from . import api, artifacts
+from . import api, artifacts, sweep_cli
 from .backends import BACKENDS
 
 PROBLEM_HELP = f"{', '.join(PROBLEMS)}, or module:Class of your own model"
@@ -163,6 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--address")
     evaluate.add_argument("--num-cpus", type=_positive_int)
     evaluate.add_argument("--seed", type=_non_negative_int, default=0)
+
+    sweep_cli.add_parser(sub, PROBLEM_HELP, _positive_int, _non_negative_int, default_output)
     return parser
 
 
@@ -274,6 +276,7 @@ COMMANDS = {
     "fetch": cmd_fetch,
     "plot": cmd_plot,
     "evaluate": cmd_evaluate,
+    "sweep": sweep_cli.cmd_sweep,
 }
 
 

@@ -180,3 +180,23 @@ def test_checkpoint_cost_smoke(tmp_path):
         assert set(r["writers"]) == {"npz, local", "npz, s3", "json, local", "json, s3"}
         for row in r["writers"].values():
             assert len(row["writing_per_save"]) == 2 and all(b > 0 for b in row["bytes_per_save"])
+
+
+@pytest.mark.slow
+@pytest.mark.ray
+def test_ensemble_smoke(tmp_path):
+    def listing():
+        return [sorted(p.name for p in d.iterdir()) for d in (BENCH / "results", ROOT / "docs" / "images")]
+
+    before = listing()
+    data = run_script("ensemble.py", tmp_path, timeout=400)
+    assert [r["problem"] for r in data["results"]] == ["burgers", "allen_cahn", "cahn_hilliard"]
+    for r in data["results"]:
+        assert r["solves"] == 2 and r["same_bits"]  # the Ray sweep's solves are the serial ones, bit for bit
+        assert len(r["costs"]) == 2 and all(c[0] >= c[-1] for c in r["costs"])
+        assert 0 < r["ray"]["utilisation_span"] <= 1.05 and r["serial"]["span_s"] > 0
+    rows = data["prediction"]["rows"]
+    assert data["prediction"]["solves"] == 1000 and data["prediction"]["workers"] == 256
+    assert [p["workers_per_solve"] for p in rows][0] == 1 and all(0 < p["utilisation"] <= 1 for p in rows)
+    assert (tmp_path / "ensemble_convergence.png").stat().st_size > 0
+    assert listing() == before  # nothing into benchmarks/results/ or docs/images/
