@@ -175,16 +175,20 @@ def _killer(victim_dir: Path, title: str, out: dict) -> None:
     from driver.formats import CHECKPOINT_FILE, SUMMARY_FILE
 
     deadline = time.monotonic() + 400
-    while time.monotonic() < deadline:
-        if (victim_dir / CHECKPOINT_FILE).exists():
-            pid = _title_pid(title)
-            if pid is not None:
-                out["checkpoint_iteration"] = json.loads((victim_dir / CHECKPOINT_FILE).read_text())["iteration"]
-                out["summary_at_kill"] = (victim_dir / SUMMARY_FILE).exists()
-                os.kill(pid, signal.SIGKILL)
-                out["killed_pid"] = pid
-                return
-        time.sleep(0.02)
+    try:
+        while time.monotonic() < deadline:
+            if (victim_dir / CHECKPOINT_FILE).exists():
+                pid = _title_pid(title)
+                if pid is not None:
+                    manifest = json.loads((victim_dir / CHECKPOINT_FILE).read_text())  # written whole (renamed in)
+                    out["checkpoint_iteration"] = manifest["state"]["iteration"]
+                    out["summary_at_kill"] = (victim_dir / SUMMARY_FILE).exists()
+                    os.kill(pid, signal.SIGKILL)
+                    out["killed_pid"] = pid
+                    return
+            time.sleep(0.02)
+    except Exception as exc:  # a watcher that dies says why in the test's failure, not silently
+        out["watcher_error"] = repr(exc)
 
 
 def _main(out_dir: Path, s3_uri: str) -> None:
