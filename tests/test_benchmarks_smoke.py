@@ -110,8 +110,11 @@ def test_scaling_smoke(tmp_path):
         "RAY_USAGE_STATS_ENABLED": "0",
         "RAY_AUTH_MODE": "disabled",
     }  # a throwaway embedded cluster, as in conftest.py
-    data = run_script("scaling.py", tmp_path, "--max-workers", "2", env=env, timeout=240)
-    assert [case["case"] for case in data["results"]] == ["allen_cahn-256", "allen_cahn-512", "burgers"]
+    # Two of the three cases (a grid and a 1-D problem): every pool spawns its actors, the cost of this test.
+    data = run_script(
+        "scaling.py", tmp_path, "--max-workers", "2", "--cases", "allen_cahn-256", "burgers", env=env, timeout=240
+    )
+    assert [case["case"] for case in data["results"]] == ["allen_cahn-256", "burgers"]
     assert data["all_bit_identical"]
     for case in data["results"]:
         assert [(r["backend"], r["workers"]) for r in case["rows"]] == [("serial", 0), ("ray", 1), ("ray", 2)]

@@ -179,16 +179,13 @@ def _free_port() -> int:
 def test_default_backend_is_an_embedded_ray_cluster(tmp_path):
     """`roilqr run burgers` with no backend options: starts a local Ray cluster, solves on the pool, shuts it down."""
     out = tmp_path / "ray-run"
-    done = run_cli(
-        "run", "burgers", "--set", "max_iter=3", "--num-cpus", "2", "--quiet", "--output", str(out), timeout=180
-    )
+    small = ["--set", "n_nodes=20", "--set", "T=8", "--set", "max_iter=3"]  # the backend is what is tested
+    done = run_cli("run", "burgers", *small, "--num-cpus", "2", "--quiet", "--output", str(out), timeout=180)
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["run"]["backend"] == "ray" and summary["run"]["address"] == "embedded"
     assert summary["run"]["workers"] == 2
-    serial = run_cli(
-        "run", "burgers", "--set", "max_iter=3", "--backend", "serial", "--quiet", "--output", str(tmp_path / "serial")
-    )
+    serial = run_cli("run", "burgers", *small, "--backend", "serial", "--quiet", "--output", str(tmp_path / "serial"))
     assert serial.returncode == 0, serial.stderr
     reference = json.loads((tmp_path / "serial" / "summary.json").read_text())
     assert [r["cost"] for r in summary["records"]] == [r["cost"] for r in reference["records"]]
