@@ -1,4 +1,4 @@
-"""The public Python API: ``run``, ``load`` and ``evaluate``, the way the CLI uses them.
+"""The public Python API: ``run``, ``load``, ``evaluate`` and ``control``, the way the CLI uses them.
 
 One call solves a problem, the way ``scipy.optimize.minimize`` does::
 
@@ -39,6 +39,7 @@ from roilqr_dist.solver import IterationRecord, LoopState, SolveResult, projecte
 from . import artifacts, checkpoint, storage
 from . import formats as f
 from .backends import check_backend, check_timeout, check_worker_options, open_backend
+from .control import ControlResult, control
 from .evaluate import Evaluation, EvaluationOptions, evaluate_dir, evaluate_policy
 from .progress import Progress
 from .resolve import resolve_run
@@ -366,4 +367,4 @@ def evaluate(run: RunResult | str | Path, **options: Any) -> Evaluation:
     return evaluate_dir(run, opts)
 
 
-__all__ = ["RunResult", "evaluate", "load", "resolve_run", "run"]
+__all__ = ["ControlResult", "RunResult", "control", "evaluate", "load", "resolve_run", "run"]

@@ -1,4 +1,4 @@
-"""The `roilqr` command line: run, resume, submit, status, logs, fetch, plot, evaluate.
+"""The `roilqr` command line: run, resume, submit, status, logs, fetch, plot, evaluate, control.
 
 Every failure the user can fix (bad config, bad argument, a simulator that
 blows up, no workers left) ends as one line on stderr and a non-zero exit:
@@ -163,7 +163,54 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--address")
     evaluate.add_argument("--num-cpus", type=_positive_int)
     evaluate.add_argument("--seed", type=_non_negative_int, default=0)
+    add_control_parser(sub)
     return parser
+
+
+# ---- roilqr control (driver.control) -------------------------------------------------------------------------
+
+
+def add_control_parser(sub) -> None:
+    """`roilqr control MODEL|RUN_DIR`: open loop, feedback and receding-horizon replanning on a plant."""
+    p = sub.add_parser("control", help="close the loop on a plant that is not the model: open loop, feedback, MPC")
+    p.add_argument("model", nargs="?", metavar="MODEL|RUN_DIR", help=f"{PROBLEM_HELP}, or a finished run's directory")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE", help="model fields")
+    p.add_argument("--plant-set", dest="plant_sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="plant fields that differ from the model's, e.g. nu=0.06 (repeatable)")  # fmt: skip
+    p.add_argument("--plant", metavar="pkg.mod:Class", help="another model as the plant")
+    p.add_argument("--noise", type=float, default=0.0, help="std of the process noise added to the plant each step")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--replan-every", type=int, default=1, metavar="K", help="replan at t = K, 2K, ...")
+    p.add_argument("--replan-iterations", type=int, default=3, metavar="M", help="most solver iterations a replan")
+    p.add_argument("--horizon", type=int, metavar="H", help="replan a window of H steps (terminal weight at its end)")
+    p.add_argument("--steps", type=int, metavar="S", help="episode length with --horizon (default: the model's T)")
+    p.add_argument("--modes", nargs="+", metavar="MODE", help="open_loop feedback mpc (default: all three)")
+    p.add_argument("--seed", type=_non_negative_int, help="the solver's seed (and the noise's), as for run")
+    p.add_argument("--backend", choices=BACKENDS, default="ray")
+    p.add_argument("--address")
+    p.add_argument("--workers", type=_positive_int)
+    p.add_argument("--num-cpus", type=_positive_int)
+    p.add_argument("--output", metavar="DIR|URI", help="where control.json, control.parquet, control.png go")
+    p.add_argument("--resume", metavar="DIR|URI", help="continue the control run in DIR from its last replan")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def cmd_control(args: argparse.Namespace) -> int:
+    options = {
+        "noise": args.noise, "episodes": args.episodes, "replan_every": args.replan_every,
+        "replan_iterations": args.replan_iterations, "horizon": args.horizon, "steps": args.steps,
+        "backend": args.backend, "address": args.address, "workers": args.workers, "num_cpus": args.num_cpus,
+    }  # fmt: skip
+    if args.modes:
+        options["modes"] = args.modes
+    if args.resume:
+        api.control(resume=args.resume, progress=not args.quiet)
+        return 0
+    api.control(
+        args.model, set=parse_set(args.sets), plant_set=parse_set(args.plant_sets), plant=args.plant,
+        seed=args.seed, output=args.output, progress=not args.quiet, **options,
+    )  # fmt: skip
+    return 0
 
 
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
@@ -274,6 +321,7 @@ COMMANDS = {
     "fetch": cmd_fetch,
     "plot": cmd_plot,
     "evaluate": cmd_evaluate,
+    "control": cmd_control,
 }
 
 

@@ -27,7 +27,7 @@ import numpy as np
 import pyarrow as pa
 import ray
 
-from roilqr_dist import certificate, config, ram
+from roilqr_dist import certificate, horizon, ram
 from roilqr_dist.policy import evaluate_episodes
 from roilqr_dist.rollouts import (
     Block,
@@ -46,7 +46,8 @@ class RolloutWorkerImpl:
 
     def __init__(self, run_config: Mapping[str, Any]) -> None:
         ram.set_role("worker")  # check this worker's share of the memory estimate, not the whole solve's
-        self.problem = config.from_dict(run_config).build_problem()
+        self._base = horizon.build_problem({**run_config, horizon.VIEW_KEY: None})
+        self.problem = horizon.view(self._base, _spec(run_config.get(horizon.VIEW_KEY)))
         self._last_candidates: tuple[np.ndarray, np.ndarray] | None = None  # applied controls, states
 
     def ping(self) -> dict:
@@ -55,6 +56,16 @@ class RolloutWorkerImpl:
         if ray.is_initialized():
             node_id = ray.get_runtime_context().get_node_id()
         return {"pid": os.getpid(), "node_id": node_id}
+
+    def set_view(self, spec: Mapping[str, Any] | None) -> int:
+        """Roll out the sub-problem ``spec`` (a :class:`~roilqr_dist.horizon.HorizonSpec` dict) from now on.
+
+        A receding-horizon replan sends its start state and time; the model is
+        built once, the view is cheap.  Returns the new horizon.
+        """
+        self.problem = horizon.view(self._base, _spec(spec))
+        self._last_candidates = None
+        return self.problem.horizon
 
     def forward(self, controls: np.ndarray) -> np.ndarray:
         """States [T+1, n_x] under open-loop ``controls`` [T, n_u].
@@ -87,6 +98,10 @@ class RolloutWorkerImpl:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Closed- and open-loop costs of the noisy ``episodes`` (see roilqr_dist.policy.evaluate_episodes)."""
         return evaluate_episodes(self.problem, policy_arrays, noise, seed, list(episodes))
+
+
+def _spec(data: Mapping[str, Any] | None) -> horizon.HorizonSpec | None:
+    return None if data is None else horizon.HorizonSpec.from_dict(data)
 
 
 # One CPU each; Ray neither restarts the actor nor retries its calls: the pool

@@ -33,8 +33,7 @@ import pyarrow as pa
 import ray
 from ray.exceptions import ObjectLostError
 
-from roilqr_dist import certificate
-from roilqr_dist import config as _config
+from roilqr_dist import certificate, horizon
 from roilqr_dist.backend import RolloutBackend
 from roilqr_dist.rollouts import Gains, Nominal, PerturbSpec
 from roilqr_dist.validation import is_int
@@ -123,7 +122,7 @@ class WorkerPool(RolloutBackend):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise ValueError(f"{name} must be a number > 0, got {value!r}")
         self._run_config = dict(run_config_dict)
-        self.problem = _config.from_dict(self._run_config).build_problem()  # ConfigError here, in the driver
+        self.problem = horizon.build_problem(self._run_config)  # ConfigError here, in the driver
         run_config = self._run_config
 
         def factory(cpus: float):
@@ -164,6 +163,21 @@ class WorkerPool(RolloutBackend):
     first_worker_seconds = property(
         lambda self: self.slots.first_worker_s
     )  # how long the start waited for its first worker
+
+    def set_view(self, spec: horizon.HorizonSpec | None) -> None:
+        """Solve the sub-problem ``spec`` from now on (a receding-horizon replan; None: the run's own problem).
+
+        Every live worker rebuilds its view from the plain spec, and a worker
+        started later (growth, a replacement) gets it in its run config.
+        """
+        data = None if spec is None else spec.to_dict()
+        self._run_config[horizon.VIEW_KEY] = data  # the factory's dict: replacements start on the view
+        self.problem = horizon.build_problem(self._run_config)
+        self._nominal, self._nominal_ref, self._candidate_owners = None, None, []
+        calls = [(slot, slot.actor.set_view.remote(data)) for slot in list(self.slots.live)]
+        for slot, ref in calls:
+            if not fetch(ref).ok:
+                self.slots.fault(slot)  # its replacement starts on the view
 
     def wait_for_workers(self, timeout_s: float = 60.0) -> int:
         """Block until the pool has its target number of workers (or ``timeout_s``); the number live.

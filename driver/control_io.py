@@ -1,0 +1,247 @@
+"""Files of a control run (``roilqr control``): its checkpoint, control.json, control.parquet and control.png.
+
+A control run's location (a directory or store URI, :mod:`driver.storage`) holds
+
+- ``control-settings.json`` and ``control-first.npz`` (the model, plant and
+  options; the first plan), written once the first plan exists;
+- ``control-checkpoint.npz``: after each completed replan, the episode and
+  time it was taken at, the plan and every mpc trajectory so far, written
+  whole (one atomic object), so a killed run resumes from its last completed
+  replan and ends with the same bits;
+- the results, ``control.json`` last: ``{"settings", "modes": {mode: {"mean",
+  "std", "costs"}}, "replans": {...}}`` (plant cost: the model's cost function
+  on the plant's trajectory), ``control.parquet`` (``roilqr-control/1``: one
+  row per (episode, mode, t)) and ``control.png``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from roilqr_dist.errors import ConfigError
+from roilqr_dist.policy import FeedbackPolicy
+
+from . import formats as f
+from . import storage
+
+SETTINGS_FILE, FIRST_FILE, CHECKPOINT_FILE = "control-settings.json", "control-first.npz", "control-checkpoint.npz"
+RESULT_FILE, TABLE_FILE, PLOT_FILE = "control.json", "control.parquet", "control.png"
+CONTROL_FORMAT = "roilqr-control/1"
+
+
+def mean_std(costs: np.ndarray) -> str:
+    return f"{np.mean(costs):.6e} \u00b1 {np.std(costs, ddof=1) if len(costs) > 1 else 0.0:.3e}"
+
+
+def summary(settings: dict[str, Any], modes: dict, first) -> dict[str, Any]:
+    """control.json's content: settings, plant cost per mode, and the replans' count and timings."""
+    out: dict[str, Any] = {"settings": settings, "modes": {}}
+    for mode, ep in modes.items():
+        costs = [float(c) for c in ep.costs]
+        std = float(np.std(costs, ddof=1)) if len(costs) > 1 else 0.0
+        out["modes"][mode] = {"mean": float(np.mean(costs)), "std": std, "costs": costs}
+    replans = {"first_plan_seconds": first.seconds, "first_plan_iterations": first.iterations}
+    if "mpc" in modes:
+        info = modes["mpc"].info
+        done = info[..., 0] > 0
+        replans.update(
+            count=int(done.sum()),
+            mean_seconds=float(info[..., 2][done].mean()) if done.any() else math.nan,
+            mean_iterations=float(info[..., 1][done].mean()) if done.any() else math.nan,
+        )
+        replans["seconds_ratio"] = replans["mean_seconds"] / first.seconds if first.seconds > 0 else math.nan
+    out["replans"] = replans
+    return out
+
+
+def _is_run(model: Any) -> storage.RunStore | None:
+    text = str(model)
+    if "://" not in text and not Path(text).is_dir():
+        return None
+    store = storage.open_dir(text)
+    return store if store.exists(storage.SUMMARY_FILE) else None
+
+
+def open_model_run(model: Any):
+    """(run config, first Plan) of a finished run's directory or URI, or None when ``model`` is not one."""
+    from . import api
+    from .control import Plan
+
+    if model is None or not isinstance(model, (str, os.PathLike)) or _is_run(model) is None:
+        return None
+    run = api.load(model)
+    return run.config, Plan(0, run.policy, run.iterations, float(run.result.seconds), float(run.final_cost))
+
+
+def read_settings(resume: Any) -> dict[str, Any]:
+    store = storage.open_run(resume)
+    if not store.exists(SETTINGS_FILE):
+        raise ConfigError(f"resume: {store.display} holds no control run ({SETTINGS_FILE} is missing)")
+    return json.loads(store.read_text(SETTINGS_FILE))
+
+
+def _npz(arrays: dict[str, np.ndarray]) -> bytes:
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def _unpack(data: bytes) -> dict[str, np.ndarray]:
+    with np.load(io.BytesIO(data), allow_pickle=False) as arrays:
+        return {key: arrays[key] for key in arrays.files}
+
+
+def _plan_arrays(plan, prefix: str) -> dict[str, np.ndarray]:
+    out = {f"{prefix}{k}": v for k, v in plan.policy.to_arrays().items()}
+    out[f"{prefix}meta"] = np.array([plan.t0, plan.iterations, plan.seconds, plan.cost], dtype=float)
+    return out
+
+
+def _plan_from(arrays: dict[str, np.ndarray], prefix: str):
+    from .control import Plan
+
+    policy = FeedbackPolicy.from_arrays({k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)})
+    t0, iterations, seconds, cost = arrays[f"{prefix}meta"]
+    return Plan(int(t0), policy, int(iterations), float(seconds), float(cost))
+
+
+class ControlStore:
+    """The checkpoint and result files of one control run."""
+
+    def __init__(self, store: storage.RunStore, settings: dict[str, Any], created: bool) -> None:
+        self.store, self.settings, self.created = store, settings, created
+
+    @classmethod
+    def open(cls, output: Any, settings: dict[str, Any]) -> ControlStore:
+        local = "://" not in str(output) or str(output).startswith("file://")
+        created = local and not Path(str(output).removeprefix("file://")).exists()
+        store = storage.open_dir(output, create=True)
+        if store.exists(SETTINGS_FILE) and json.loads(store.read_text(SETTINGS_FILE)) != _plain(settings):
+            raise ConfigError(f"output: {store.display} holds another control run; resume it or choose another output")
+        return cls(store, settings, created)
+
+    def remove_if_empty(self) -> None:
+        path = self.store.local_path
+        if self.created and path is not None and path.is_dir() and not any(path.iterdir()):
+            path.rmdir()
+
+    def load_first(self):
+        if not self.store.exists(FIRST_FILE):
+            return None
+        return _plan_from(_unpack(self.store.read_bytes(FIRST_FILE)), "first_")
+
+    def save_first(self, plan) -> None:
+        if not self.store.exists(FIRST_FILE):
+            self.store.write_bytes(FIRST_FILE, _npz(_plan_arrays(plan, "first_")))
+            self.store.write_text(SETTINGS_FILE, json.dumps(_plain(self.settings), indent=2))
+
+    def save_mpc(self, episode: int, t: int, replans: int, plan, mpc) -> None:
+        arrays = _plan_arrays(plan, "plan_")
+        arrays.update(position=np.array([episode, t, replans]), states=mpc.states, controls=mpc.controls, info=mpc.info)
+        self.store.write_bytes(CHECKPOINT_FILE, _npz(arrays))
+
+    def load_mpc(self):
+        """(episode, t, replans, plan, Episodes) of the last completed replan, or None."""
+        from .control import Episodes
+
+        if not self.store.exists(CHECKPOINT_FILE):
+            return None
+        arrays = _unpack(self.store.read_bytes(CHECKPOINT_FILE))
+        episode, t, replans = (int(x) for x in arrays["position"])
+        mpc = Episodes(arrays["states"].copy(), arrays["controls"].copy(), arrays["info"].copy())
+        return episode, t, replans, _plan_from(arrays, "plan_"), mpc
+
+    def write_results(self, result, model) -> str:
+        table = control_table(result, model)
+        self.store.write_bytes(TABLE_FILE, f.parquet_bytes(table))
+        try:
+            control_plot(result, model, self.store / PLOT_FILE)
+        except ImportError:
+            pass  # no matplotlib: the numbers are written
+        data = _plain(result.summary())
+        self.store.write_text(RESULT_FILE, json.dumps(data, indent=2))  # last: the run is complete
+        return self.store.local_path or self.store.display
+
+
+def _plain(data: Any) -> Any:
+    """JSON-safe (tuples as lists, numpy scalars as numbers), as a file read back would be."""
+    return json.loads(json.dumps(data, default=f.json_default))
+
+
+def control_plot(result, model, path) -> None:
+    """control.png: the plant cost of every episode per mode, and episode 0's distance to the goal over t."""
+    from .plots import LINESTYLES, Figure, _save, _style
+
+    with _style():
+        fig = Figure(figsize=(11, 4.2))
+        left, right = fig.subplots(1, 2)
+        names = list(result.modes)
+        for i, mode in enumerate(names):
+            costs = result.modes[mode].costs
+            left.scatter(np.full(len(costs), i), costs, s=14, alpha=0.7)
+            left.errorbar(i + 0.15, np.mean(costs), yerr=np.std(costs), fmt="o", color="k", capsize=4)
+            ep = result.modes[mode]
+            dist = np.sqrt(model.cost.cell_volume * np.sum((ep.states[0] - model.goal) ** 2, axis=1))
+            right.plot(np.arange(len(dist)), dist, LINESTYLES[i % len(LINESTYLES)], label=mode)
+        left.set_xticks(range(len(names)), names)
+        left.set_ylabel("plant cost J")
+        left.set_title(f"plant cost, {len(next(iter(result.modes.values())).costs)} episode(s)")
+        right.set_xlabel("t")
+        right.set_ylabel("|x_t - goal| (grid norm)")
+        right.set_title("episode 0: plant state against the goal")
+        right.legend()
+        fig.tight_layout()
+        _save(fig, path)
+
+
+def control_schema(n_u: int) -> pa.Schema:
+    return pa.schema(
+        [
+            pa.field("episode", pa.int32(), nullable=False),
+            pa.field("mode", pa.string(), nullable=False),
+            pa.field("t", pa.int32(), nullable=False),
+            pa.field("stage_cost", pa.float64(), nullable=False),
+            pa.field("u", pa.list_(pa.float64(), n_u)),  # null at t = S (no control after the last state)
+            pa.field("replanned", pa.bool_(), nullable=False),
+            pa.field("replan_iterations", pa.int32(), nullable=False),
+            pa.field("replan_seconds", pa.float64(), nullable=False),
+            pa.field("pod_modes", pa.int32(), nullable=False),
+        ]
+    )
+
+
+def control_table(result, model) -> pa.Table:
+    """One row per (episode, mode, t), t = 0..S: the stage cost q w |x_t - g|^2 + r |u_t|^2 and the replan facts."""
+    from .control import plant_cost
+
+    columns: dict[str, list] = {name: [] for name in control_schema(1).names}
+    for mode, ep in result.modes.items():
+        e_count, steps, n_u = ep.controls.shape
+        modes_default = 0 if mode == "open_loop" else result.first_plan.policy.p
+        for e in range(e_count):
+            _, stages = plant_cost(model, ep.states[e], ep.controls[e])
+            info = np.vstack([ep.info[e], np.zeros((1, ep.info.shape[2]))])
+            columns["episode"] += [e] * (steps + 1)
+            columns["mode"] += [mode] * (steps + 1)
+            columns["t"] += list(range(steps + 1))
+            columns["stage_cost"] += [float(s) for s in stages]
+            columns["u"] += [list(map(float, u)) for u in ep.controls[e]] + [None]
+            columns["replanned"] += [bool(x) for x in info[:, 0]]
+            columns["replan_iterations"] += [int(x) for x in info[:, 1]]
+            columns["replan_seconds"] += [float(x) for x in info[:, 2]]
+            pods = info[:, 3] if mode == "mpc" else np.full(steps + 1, modes_default)
+            columns["pod_modes"] += [int(x) for x in pods]
+    n_u = next(iter(result.modes.values())).controls.shape[2]
+    schema = control_schema(n_u).with_metadata(f.metadata(CONTROL_FORMAT, problem=result.settings["model"]["problem"]))
+    return pa.Table.from_pydict(columns, schema=schema)
+
+
+__all__ = ["ControlStore", "control_plot", "control_table", "open_model_run", "read_settings", "summary"]

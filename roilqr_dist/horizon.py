@@ -1,0 +1,113 @@
+"""A model seen from another start: the sub-problem a receding-horizon replan solves.
+
+A replan at time t0 re-solves the model's problem from the observed state x
+over the steps left.  :class:`SubProblem` is that problem for any model, with
+no change to the model: the same simulator, goal and cost, another ``x0`` and
+``horizon``.  Two horizons (:class:`HorizonSpec`):
+
+- shrinking (``window = False``): H = T - t0 steps, the terminal weight stays
+  at the model's final time T;
+- window (``window = True``): H steps ahead of t0, the terminal weight at
+  t0 + H and the goal held, so a controller can regulate past T.
+
+The protocol's dynamics and costs are time-invariant (``step`` takes no t, the
+goal and weights are constants), so a step t of the sub-problem is step t0 + t
+of the model and nothing else needs shifting; ``t0`` is kept on the view for
+models and records that read it.  This is the one place the time shift lives.
+
+A Ray worker rebuilds a view from plain data (``RunConfig.to_dict()`` plus
+``{"view": HorizonSpec.to_dict()}``, see :func:`build_problem`), as it builds a
+problem today; no model object is pickled.  Pure numpy: never imports Ray.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import config as _config
+from . import validation as v
+from .errors import ConfigError
+from .problems.base import Problem
+
+VIEW_KEY = "view"  # the key of a run-config dict that carries a HorizonSpec
+
+
+@dataclass(frozen=True)
+class HorizonSpec:
+    """Where a sub-problem starts (state ``x0`` at time ``t0``) and how many steps it looks ahead."""
+
+    x0: tuple[float, ...]
+    t0: int
+    horizon: int
+    window: bool = False
+
+    def __post_init__(self) -> None:
+        v.positive_int("t0", self.t0, 0)
+        v.positive_int("horizon", self.horizon, 1)
+
+    @classmethod
+    def of(cls, x0: np.ndarray, t0: int, horizon: int, window: bool = False) -> HorizonSpec:
+        return cls(tuple(float(a) for a in np.asarray(x0, dtype=float).ravel()), int(t0), int(horizon), bool(window))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (floats round-trip exactly through JSON and Ray's serialiser)."""
+        return {"x0": list(self.x0), "t0": self.t0, "horizon": self.horizon, "window": self.window}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> HorizonSpec:
+        return cls(tuple(float(a) for a in data["x0"]), int(data["t0"]), int(data["horizon"]), bool(data["window"]))
+
+
+def steps_left(model_horizon: int, t0: int, window: int | None) -> int:
+    """H of a replan at t0: T - t0 (shrinking), or the window length."""
+    return int(window) if window else model_horizon - t0
+
+
+class SubProblem(Problem):
+    """``base`` from state ``spec.x0`` at time ``spec.t0`` over ``spec.horizon`` steps (same simulator and cost)."""
+
+    def __init__(self, base: Problem, spec: HorizonSpec) -> None:
+        x0 = np.asarray(spec.x0, dtype=float)
+        if x0.shape != (base.n_x,):
+            raise ConfigError(
+                f"{base.name}: a sub-problem's start state has {x0.size} entries, the model n_x = {base.n_x}"
+            )
+        if not spec.window and spec.t0 + spec.horizon != base.horizon:
+            raise ConfigError(
+                f"{base.name}: a shrinking horizon from t0 = {spec.t0} has {base.horizon - spec.t0} steps, "
+                f"got {spec.horizon}"
+            )
+        self.base, self.spec, self.t0 = base, spec, spec.t0
+        self.config = getattr(base, "config", None)
+        self.name = base.name
+        self.n_x, self.n_u, self.horizon = base.n_x, base.n_u, spec.horizon
+        self.x0, self.goal, self.cost = x0, base.goal, base.cost
+        self.control_names = getattr(base, "control_names", None)
+        for attr in ("grid", "grid_shape", "u_min", "u_max"):
+            if hasattr(base, attr):
+                setattr(self, attr, getattr(base, attr))
+
+    def step(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        return self.base.step(states, controls)
+
+    def stability_limit(self) -> float | None:
+        return self.base.stability_limit()
+
+
+def view(base: Problem, spec: HorizonSpec | None) -> Problem:
+    """``base`` itself (no spec), or its sub-problem."""
+    return base if spec is None else SubProblem(base, spec)
+
+
+def build_problem(run_config: Mapping[str, Any]) -> Problem:
+    """The problem of a run-config dict, seen through its ``"view"`` entry when it has one (what a worker builds)."""
+    base = _config.from_dict(run_config).build_problem()
+    spec = run_config.get(VIEW_KEY)
+    return view(base, None if spec is None else HorizonSpec.from_dict(spec))
+
+
+__all__ = ["VIEW_KEY", "HorizonSpec", "SubProblem", "build_problem", "steps_left", "view"]
