@@ -8,7 +8,8 @@ Three modes are compared under the same process-noise draws (keyed by
 - ``mpc``: at t = k, 2k, ... the controller observes the plant state and
   re-solves the model's problem from it (a :class:`roilqr_dist.horizon.SubProblem`:
   the remaining steps with the terminal weight at T, or a window of H steps),
-  warm-started from the previous plan shifted by k steps, its trajectory
+  warm-started from the previous plan shifted by k steps (the controls its
+  law applies to the model from the observed state), its trajectory
   remembered in the snapshot set, for at most ``replan_iterations``
   iterations; the new plan's law runs until the next replan.
 
@@ -222,6 +223,22 @@ def first_plan(planner: Planner, window: int | None) -> Plan:
     return _plan_of(planner.run_config, problem, result, 0, time.perf_counter() - started, None)
 
 
+def warm_start(model, previous: Plan, x: np.ndarray, t: int, steps: int) -> np.ndarray:
+    """The previous plan's law run on the model from the observed ``x`` (then its last control held), [steps, n_u].
+
+    What the law would apply is a better start than the shifted u_bar: the
+    replan's cost starts at the law's and the solver never increases it.
+    """
+    covered = min(steps, previous.policy.horizon - (t - previous.t0))
+    try:
+        controls, _ = apply_plan(model, previous, x, t, covered, None, "closed", "a replan's warm start")
+    except SimulationError:  # the model blows up under the law from x: start from the shifted u_bar
+        return previous.shifted_controls(t, steps)
+    if covered < steps:
+        controls = np.vstack([controls, np.repeat(controls[-1:], steps - covered, axis=0)])
+    return controls
+
+
 def replan(planner: Planner, previous: Plan, x: np.ndarray, t: int, seed: int, episode: int, index: int) -> Plan:
     """The model's problem from the observed ``x`` at ``t``, warm-started from ``previous`` shifted to t."""
     o, model = planner.options, planner.model
@@ -231,7 +248,8 @@ def replan(planner: Planner, previous: Plan, x: np.ndarray, t: int, seed: int, e
         planner.run_config.solver, max_iter=o.replan_iterations, refine=False, seed=replan_seed(seed, episode, index)
     )
     memory = (previous.policy.x_bar[t - previous.t0 :],)  # the previous plan's path: its basis directions
-    warm = LoopState(0, previous.shifted_controls(t, steps), cfg.mu_init, float("nan"), basis_state=BasisState(memory))
+    warm = LoopState(0, warm_start(model, previous, x, t, steps), cfg.mu_init, float("nan"))
+    warm.basis_state = BasisState(memory)
     started = time.perf_counter()
     problem, result = planner.solve(spec, cfg, warm)
     return _plan_of(planner.run_config, problem, result, t, time.perf_counter() - started, previous)

@@ -1,0 +1,153 @@
+"""Receding-horizon RO-ILQR on a mismatched plant: open loop, feedback and MPC every 1, 2, 5 steps.
+
+For each model a first plan is solved once (serially, into a run directory),
+then ``driver.api.control`` closes the loop on plants whose parameters differ
+from the model's: Burgers with plant nu = 0.04 and 0.06 (model 0.05),
+Allen-Cahn with plant gamma -20 % and +20 %, each with process noise 0 and a
+small noise, 16 episodes (the same noise draws in every mode).  The table is
+the plant cost (the model's cost function on the plant's trajectory), mean and
+standard deviation over the episodes.  The timing part runs one episode of
+MPC every step from a cold first plan, serially and on an embedded Ray pool
+of 2 workers, and reports the mean seconds per replan against that cold solve.
+
+    nice -n 10 python benchmarks/control.py            # ~15 min on 2 shared cores
+    python benchmarks/control.py --quick               # small sizes, 2 episodes, serial: results/quick/
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import _common as c
+from driver.api import control, run
+
+FULL = {
+    "burgers": {"set": {}, "field": "nu", "plants": (0.04, 0.06), "noise": 0.02},
+    "allen_cahn": {"set": {"N": 20}, "field": "gamma", "plants": (0.4, 0.6), "noise": 0.02},
+}
+QUICK = {
+    "burgers": {"set": {"n_nodes": 12, "T": 6}, "field": "nu", "plants": (0.06,), "noise": 0.02},
+    "allen_cahn": {"set": {"N": 10, "T": 4}, "field": "gamma", "plants": (0.6,), "noise": 0.02},
+}
+EVERY = (1, 2, 5)
+
+
+def _stats(result, mode: str) -> dict[str, Any]:
+    costs = result.modes[mode].costs
+    return {"mean": float(costs.mean()), "std": float(costs.std(ddof=1)) if len(costs) > 1 else 0.0}
+
+
+def cases(name: str, spec: dict[str, Any], episodes: int, work: Path) -> tuple[dict, list[dict]]:
+    """The first plan of ``name`` and the plant cost of every (plant, noise) case."""
+    run_dir = work / name
+    started = time.perf_counter()
+    first = run(name, set=spec["set"], backend="serial", progress=False, output=run_dir)
+    plan = {"seconds": first.result.seconds, "wall_seconds": time.perf_counter() - started}
+    plan.update(iterations=first.iterations, cost=first.final_cost, certified=first.success)
+    out = []
+    for value in spec["plants"]:
+        for noise in (0.0, spec["noise"]):
+            common = {"plant_set": {spec["field"]: value}, "noise": noise, "episodes": episodes, "progress": False}
+            row: dict[str, Any] = {"plant": {spec["field"]: value}, "noise": noise}
+            base = control(run_dir, backend="serial", replan_every=1, **common)
+            row["open_loop"], row["feedback"], row["mpc_1"] = (
+                _stats(base, m) for m in ("open_loop", "feedback", "mpc")
+            )
+            row["replan_seconds_1"] = base.summary()["replans"]["mean_seconds"]
+            for k in EVERY[1:]:
+                mpc = control(run_dir, backend="serial", replan_every=k, modes=["mpc"], **common)
+                row[f"mpc_{k}"] = _stats(mpc, "mpc")
+            m = {key: row[key]["mean"] for key in ("open_loop", "feedback", "mpc_1")}
+            row["mpc_below_feedback_below_open_loop"] = m["mpc_1"] < m["feedback"] < m["open_loop"]
+            out.append(row)
+            print(
+                f"{name} {row['plant']} noise {noise}: " + ", ".join(f"{k} {v:.6e}" for k, v in m.items()), flush=True
+            )
+    return plan, out
+
+
+def timing(name: str, spec: dict[str, Any], backend: str) -> dict[str, Any]:
+    """One episode of MPC every step from a cold first plan: the cold solve's and a replan's seconds."""
+    value = spec["plants"][-1]
+    extra = {"workers": 2, "num_cpus": 2} if backend == "ray" else {}
+    result = control(
+        name, set=spec["set"], plant_set={spec["field"]: value}, backend=backend, modes=["mpc"], progress=False,
+        **extra,
+    )  # fmt: skip
+    replans = result.summary()["replans"]
+    return {
+        "backend": backend,
+        "workers": result.settings.get("workers"),
+        "cold_solve_seconds": replans["first_plan_seconds"],
+        "replan_seconds": replans["mean_seconds"],
+        "replan_iterations": replans["mean_iterations"],
+        "ratio": replans["seconds_ratio"],
+    }
+
+
+def markdown(data: dict[str, Any]) -> str:
+    def ms(s: dict[str, float]) -> str:
+        return f"{s['mean']:.5g} ± {s['std']:.2g}"
+
+    rows = []
+    for name, problem in data["problems"].items():
+        for r in problem["cases"]:
+            plant = ", ".join(f"{k} = {v:g}" for k, v in r["plant"].items())
+            cells = [ms(r[m]) for m in ("open_loop", "feedback", "mpc_1", "mpc_2", "mpc_5")]
+            rows.append(
+                [name, plant, f"{r['noise']:g}", *cells, "yes" if r["mpc_below_feedback_below_open_loop"] else "no"]
+            )
+    header = ["model", "plant", "noise", "open loop", "feedback", "MPC k=1", "MPC k=2", "MPC k=5", "MPC<fb<open"]
+    times = []
+    for name, problem in data["problems"].items():
+        for t in problem["timing"]:
+            times.append(
+                [name, t["backend"], t["workers"], c.fmt_seconds(t["cold_solve_seconds"]),
+                 c.fmt_seconds(t["replan_seconds"]), c.fmt(t["replan_iterations"]), f"{t['ratio']:.1%}"]
+            )  # fmt: skip
+    theader = ["model", "backend", "workers", "cold solve", "mean replan", "replan iterations", "replan / cold"]
+    return "\n\n".join(
+        [
+            "# Receding-horizon control on a mismatched plant",
+            f"Plant cost, mean ± std over {data['episodes']} episodes (command: `{data['command']}`).",
+            c.table(header, rows),
+            "Seconds per replan (one episode, MPC every step) against the cold solve of the first plan:",
+            c.table(theader, times),
+            c.machine_line(data["machine"]),
+        ]
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small sizes, 2 episodes, serial only")
+    parser.add_argument("--smoke", action="store_true", help="the same as --quick (the smoke tests' flag)")
+    parser.add_argument("--episodes", type=int, default=16)
+    c.add_out_argument(parser)
+    args = parser.parse_args()
+    quick = args.quick or args.smoke
+    specs, episodes = (QUICK, 2) if quick else (FULL, args.episodes)
+    data: dict[str, Any] = {"machine": c.machine(), "episodes": episodes, "problems": {}}
+    data["command"] = "python benchmarks/control.py" + (" --quick" if quick else "")
+    work = Path(tempfile.mkdtemp(prefix="roilqr-control-"))
+    try:
+        for name, spec in specs.items():
+            plan, rows = cases(name, spec, episodes, work)
+            backends = ("serial",) if quick else ("serial", "ray")
+            data["problems"][name] = {
+                "model": spec["set"], "first_plan": plan, "cases": rows,
+                "timing": [timing(name, spec, b) for b in backends],
+            }  # fmt: skip
+            json_path, _ = c.write_results(args.out, "control", data, markdown(data), quick=quick)  # after each model
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    print(f"results in {json_path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,85 @@
+"""`roilqr control` on the command line: bad input is one line (exit 2, 1 for a failed plant) with nothing
+written, and a run SIGKILLed just before a checkpoint write resumes to the uninterrupted run's bits."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from driver.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ["--set", "n_nodes=12", "--set", "T=6", "--backend", "serial", "--quiet"]
+KILL = "ROILQR_TEST_KILL_BEFORE"
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--plant-set", "viscosity=0.06"], "unknown plant field 'viscosity'"),
+        (["--plant-set", "n_nodes=10"], "(n_x, n_u) = (10, 2)"),
+        (["--replan-every", "0"], "replan_every must be an integer >= 1"),
+        (["--horizon", "0"], "horizon must be an integer >= 1"),
+        (["--noise", "-0.1"], "noise must be a finite number >= 0"),
+        (["--modes", "mpc", "closed"], "modes must be one of open_loop, feedback, mpc"),
+        (["--steps", "9"], "steps needs horizon"),
+    ],
+)
+def test_bad_input_is_one_line_and_writes_nothing(extra, needle, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["control", "burgers", *SMALL, *extra, "--output", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err, err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("plant, needle", [("RaisingBurgers", "the rig tripped"), ("NanBurgers", "non-finite")])
+def test_a_failing_plant_is_one_line_exit_1(plant, needle, tmp_path, capsys, monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))
+    out = tmp_path / "out"
+    argv = ["control", "burgers", *SMALL, "--plant", f"control_plants:{plant}", "--plant-set", "n_nodes=12"]
+    assert main([*argv, "--plant-set", "T=6", "--output", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err and "open_loop mode of episode 0" in err, err
+    assert not out.exists() or not any(out.iterdir())
+
+
+def _control(*args: str, kill: str | None = None) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != KILL}
+    env.update(PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
+    if kill:
+        env[KILL] = kill
+    return subprocess.run(
+        [sys.executable, "-m", "driver", "control", *args],
+        env=env, cwd=ROOT, capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+
+
+@pytest.mark.slow
+def test_resume_after_sigkill_gives_the_same_bits(tmp_path):
+    """Killed just before its 4th checkpoint (episode 1's second replan), resumed: the same costs and rows."""
+    args = [
+        "burgers", *SMALL, "--plant-set", "nu=0.06", "--noise", "0.01", "--episodes", "2",
+        "--replan-every", "2", "--replan-iterations", "2",
+    ]  # fmt: skip
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert _control(*args, "--output", str(whole)).returncode == 0
+    proc = _control(*args, "--output", str(killed), kill="control-checkpoint.npz@4")
+    assert proc.returncode == -9, proc.stderr
+    assert not (killed / "control.json").exists() and (killed / "control-checkpoint.npz").exists()
+    proc = _control("--resume", str(killed), "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    a, b = (json.loads((d / "control.json").read_text()) for d in (whole, killed))
+    for mode in ("open_loop", "feedback", "mpc"):
+        assert [c.hex() for c in a["modes"][mode]["costs"]] == [c.hex() for c in b["modes"][mode]["costs"]]
+    drop = ["replan_seconds"]  # wall time
+    ta, tb = (pq.read_table(d / "control.parquet").drop_columns(drop) for d in (whole, killed))
+    assert ta.equals(tb)
+    assert a["replans"]["count"] == b["replans"]["count"] == 2 * 2
