@@ -83,3 +83,28 @@ def test_resume_after_sigkill_gives_the_same_bits(tmp_path):
     ta, tb = (pq.read_table(d / "control.parquet").drop_columns(drop) for d in (whole, killed))
     assert ta.equals(tb)
     assert a["replans"]["count"] == b["replans"]["count"] == 2 * 2
+
+
+def _tree(path: Path) -> dict[str, int]:
+    return {str(p.relative_to(path)): p.stat().st_mtime_ns for p in path.rglob("*")} if path.exists() else {}
+
+
+@pytest.mark.slow
+def test_benchmark_quick_writes_only_its_out(tmp_path):
+    """benchmarks/control.py --quick: every case and timing row, into --out, nothing into benchmarks/results/."""
+    results = ROOT / "benchmarks" / "results"
+    before = _tree(results)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "control.py"), "--quick", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=600, cwd=ROOT, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert _tree(results) == before
+    data = json.loads((tmp_path / "control.json").read_text())
+    assert set(data["problems"]) == {"burgers", "allen_cahn"}
+    for problem in data["problems"].values():
+        assert len(problem["cases"]) == 2  # one plant, noise 0 and small
+        for case in problem["cases"]:
+            assert all(case[m]["mean"] > 0 for m in ("open_loop", "feedback", "mpc_1", "mpc_2", "mpc_5"))
+        assert problem["timing"][0]["backend"] == "serial" and problem["timing"][0]["replan_seconds"] > 0
+    assert (tmp_path / "control.md").read_text().startswith("# Receding-horizon control")
