@@ -1,4 +1,4 @@
-"""Plants for tests/test_control*.py that fail on purpose: one raises, one returns NaN, after a few steps."""
+"""A plant for tests/test_control*.py that fails on purpose after a few steps: it raises, or returns NaN."""
 
 from __future__ import annotations
 
@@ -12,12 +12,16 @@ from roilqr_dist.problems.burgers import Burgers, BurgersConfig
 @dataclass(frozen=True)
 class FailingConfig(BurgersConfig):
     fail_after: int = 2  # steps that work before the plant fails
+    how: str = "raise"  # raise | nonfinite (return NaN)
 
     def build(self):
-        return self.plant(self)
+        return FailingBurgers(self)
 
 
-class _Failing(Burgers):
+class FailingBurgers(Burgers):
+    Config = FailingConfig
+    name = "failing_burgers"
+
     def __init__(self, config) -> None:
         super().__init__(config)
         self.calls = 0
@@ -25,34 +29,8 @@ class _Failing(Burgers):
     def step(self, states, controls):
         self.calls += 1
         out = super().step(states, controls)
-        return self.fail(out) if self.calls > self.config.fail_after else out
-
-
-@dataclass(frozen=True)
-class RaisingConfig(FailingConfig):
-    plant = None
-
-
-class RaisingBurgers(_Failing):
-    Config = RaisingConfig
-    name = "raising_burgers"
-
-    def fail(self, out):
-        raise RuntimeError("the rig tripped")
-
-
-@dataclass(frozen=True)
-class NanConfig(FailingConfig):
-    plant = None
-
-
-class NanBurgers(_Failing):
-    Config = NanConfig
-    name = "nan_burgers"
-
-    def fail(self, out):
+        if self.calls <= self.config.fail_after:
+            return out
+        if self.config.how == "raise":
+            raise RuntimeError("the rig tripped")
         return np.full_like(out, np.nan)
-
-
-RaisingConfig.plant = RaisingBurgers
-NanConfig.plant = NanBurgers

@@ -40,12 +40,12 @@ def test_bad_input_is_one_line_and_writes_nothing(extra, needle, tmp_path, capsy
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("plant, needle", [("RaisingBurgers", "the rig tripped"), ("NanBurgers", "non-finite")])
-def test_a_failing_plant_is_one_line_exit_1(plant, needle, tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize("how, needle", [("raise", "the rig tripped"), ("nonfinite", "non-finite")])
+def test_a_failing_plant_is_one_line_exit_1(how, needle, tmp_path, capsys, monkeypatch):
     monkeypatch.syspath_prepend(str(Path(__file__).parent))
     out = tmp_path / "out"
-    argv = ["control", "burgers", *SMALL, "--plant", f"control_plants:{plant}", "--plant-set", "n_nodes=12"]
-    assert main([*argv, "--plant-set", "T=6", "--output", str(out)]) == 1
+    argv = ["control", "burgers", *SMALL, "--plant", "control_plants:FailingBurgers", "--plant-set", f"how={how}"]
+    assert main([*argv, "--plant-set", "n_nodes=12", "--output", str(out)]) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err and "open_loop mode of episode 0" in err, err
     assert not out.exists() or not any(out.iterdir())
