@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -37,15 +37,14 @@ from roilqr_dist import horizon as hz
 from roilqr_dist.adaptive import BasisState
 from roilqr_dist.backend import SerialBackend
 from roilqr_dist.config import RunConfig, from_dict, resolve
-from roilqr_dist.cost import state_weights
 from roilqr_dist.errors import ConfigError, SimulationError
-from roilqr_dist.policy import FeedbackPolicy
 from roilqr_dist.rollouts import NOISE_STREAM, closed_loop, stream
 from roilqr_dist.solver import LoopState, solve
 from roilqr_dist.validation import non_negative, one_of, optional_int, positive_int
 
 from . import artifacts, control_io
 from .backends import check_backend, check_worker_options, open_backend
+from .control_io import Episodes, Plan, plant_cost
 from .progress import Progress
 
 MODES = ("open_loop", "feedback", "mpc")
@@ -91,34 +90,6 @@ class ControlOptions:
         return {**dataclasses.asdict(self), "modes": list(self.modes)}
 
 
-@dataclass(frozen=True)
-class Plan:
-    """A plan from time ``t0``: its feedback law (x_bar, u_bar, K, Phi) and how long it took."""
-
-    t0: int
-    policy: FeedbackPolicy
-    iterations: int = 0
-    seconds: float = 0.0
-    cost: float = float("nan")  # the model's predicted cost of the plan
-
-    def shifted_controls(self, t: int, length: int) -> np.ndarray:
-        """u_bar from time t on, [length, n_u]; past the plan's end the last control is held."""
-        u = self.policy.u_bar[t - self.t0 :]
-        if u.shape[0] < length:
-            u = np.vstack([u, np.repeat(u[-1:], length - u.shape[0], axis=0)])
-        return u[:length].copy()
-
-
-@dataclass
-class Episodes:
-    """The plant trajectories of one mode: states [E, S+1, n_x], controls [E, S, n_u], per-step info [E, S, 4]."""
-
-    states: np.ndarray
-    controls: np.ndarray
-    info: np.ndarray
-    costs: np.ndarray = field(default_factory=lambda: np.empty(0))
-
-
 def plant_config(model: RunConfig, plant: str | None, plant_set: Mapping[str, Any]) -> RunConfig:
     """The plant's config: the model's problem with ``plant_set`` fields changed, or another model by import path."""
     plant_set = dict(plant_set or {})
@@ -152,14 +123,6 @@ def noise_draws(sigma: float, seed: int, episode: int, steps: int, n_x: int) -> 
 def replan_seed(seed: int, episode: int, replan: int) -> int:
     """The solver seed of a replan: its perturbation streams are keyed by (seed, episode, replan, iteration, t)."""
     return int(np.random.SeedSequence(seed, spawn_key=(REPLAN_STREAM, episode, replan)).generate_state(1)[0])
-
-
-def plant_cost(model, states: np.ndarray, controls: np.ndarray) -> tuple[float, np.ndarray]:
-    """The model's cost function on a plant trajectory: (J, stage costs [S+1]), terminal weight at the last step."""
-    err = states - model.goal
-    stages = state_weights(model.cost, controls.shape[0]) * np.einsum("ti,ti->t", err, err)
-    stages[:-1] += model.cost.r * np.einsum("ti,ti->t", controls, controls)
-    return float(stages.sum()), stages
 
 
 def apply_plan(plant, plan: Plan, x: np.ndarray, t: int, n: int, noise: np.ndarray | None, loop: str, what: str):

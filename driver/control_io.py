@@ -20,21 +20,60 @@ import io
 import json
 import math
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
+from roilqr_dist.cost import state_weights
 from roilqr_dist.errors import ConfigError
 from roilqr_dist.policy import FeedbackPolicy
 
 from . import formats as f
 from . import storage
+from .results import read_summary
 
 SETTINGS_FILE, FIRST_FILE, CHECKPOINT_FILE = "control-settings.json", "control-first.npz", "control-checkpoint.npz"
 RESULT_FILE, TABLE_FILE, PLOT_FILE = "control.json", "control.parquet", "control.png"
 CONTROL_FORMAT = "roilqr-control/1"
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A plan from time ``t0``: its feedback law (x_bar, u_bar, K, Phi) and how long it took."""
+
+    t0: int
+    policy: FeedbackPolicy
+    iterations: int = 0
+    seconds: float = 0.0
+    cost: float = float("nan")  # the model's predicted cost of the plan
+
+    def shifted_controls(self, t: int, length: int) -> np.ndarray:
+        """u_bar from time t on, [length, n_u]; past the plan's end the last control is held."""
+        u = self.policy.u_bar[t - self.t0 :]
+        if u.shape[0] < length:
+            u = np.vstack([u, np.repeat(u[-1:], length - u.shape[0], axis=0)])
+        return u[:length].copy()
+
+
+@dataclass
+class Episodes:
+    """The plant trajectories of one mode: states [E, S+1, n_x], controls [E, S, n_u], per-step info [E, S, 4]."""
+
+    states: np.ndarray
+    controls: np.ndarray
+    info: np.ndarray
+    costs: np.ndarray = field(default_factory=lambda: np.empty(0))
+
+
+def plant_cost(model, states: np.ndarray, controls: np.ndarray) -> tuple[float, np.ndarray]:
+    """The model's cost function on a plant trajectory: (J, stage costs [S+1]), terminal weight at the last step."""
+    err = states - model.goal
+    stages = state_weights(model.cost, controls.shape[0]) * np.einsum("ti,ti->t", err, err)
+    stages[:-1] += model.cost.r * np.einsum("ti,ti->t", controls, controls)
+    return float(stages.sum()), stages
 
 
 def mean_std(costs: np.ndarray) -> str:
@@ -72,13 +111,15 @@ def _is_run(model: Any) -> storage.RunStore | None:
 
 def open_model_run(model: Any):
     """(run config, first Plan) of a finished run's directory or URI, or None when ``model`` is not one."""
-    from . import api
-    from .control import Plan
-
-    if model is None or not isinstance(model, (str, os.PathLike)) or _is_run(model) is None:
+    if model is None or not isinstance(model, (str, os.PathLike)):
         return None
-    run = api.load(model)
-    return run.config, Plan(0, run.policy, run.iterations, float(run.result.seconds), float(run.final_cost))
+    directory = _is_run(model)
+    if directory is None:
+        return None
+    run_config, data = read_summary(directory)
+    policy = f.read_policy(directory / f.POLICY_FILE)
+    iterations = len(data.get("records", []))
+    return run_config, Plan(0, policy, iterations, float(data["seconds"]), float(data["final_cost"]))
 
 
 def read_settings(resume: Any) -> dict[str, Any]:
@@ -105,9 +146,7 @@ def _plan_arrays(plan, prefix: str) -> dict[str, np.ndarray]:
     return out
 
 
-def _plan_from(arrays: dict[str, np.ndarray], prefix: str):
-    from .control import Plan
-
+def _plan_from(arrays: dict[str, np.ndarray], prefix: str) -> Plan:
     policy = FeedbackPolicy.from_arrays({k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)})
     t0, iterations, seconds, cost = arrays[f"{prefix}meta"]
     return Plan(int(t0), policy, int(iterations), float(seconds), float(cost))
@@ -150,8 +189,6 @@ class ControlStore:
 
     def load_mpc(self):
         """(episode, t, replans, plan, Episodes) of the last completed replan, or None."""
-        from .control import Episodes
-
         if not self.store.exists(CHECKPOINT_FILE):
             return None
         arrays = _unpack(self.store.read_bytes(CHECKPOINT_FILE))
@@ -220,8 +257,6 @@ def control_schema(n_u: int) -> pa.Schema:
 
 def control_table(result, model) -> pa.Table:
     """One row per (episode, mode, t), t = 0..S: the stage cost q w |x_t - g|^2 + r |u_t|^2 and the replan facts."""
-    from .control import plant_cost
-
     columns: dict[str, list] = {name: [] for name in control_schema(1).names}
     for mode, ep in result.modes.items():
         e_count, steps, n_u = ep.controls.shape
