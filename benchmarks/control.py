@@ -7,8 +7,10 @@ Allen-Cahn with plant gamma -20 % and +20 %, each with process noise 0 and a
 small noise, 16 episodes (the same noise draws in every mode).  The table is
 the plant cost (the model's cost function on the plant's trajectory), mean and
 standard deviation over the episodes.  The timing part runs one episode of
-MPC every step from a cold first plan, serially and on an embedded Ray pool
-of 2 workers, and reports the mean seconds per replan against that cold solve.
+MPC every step, serially and on an embedded Ray pool of 2 workers, and
+reports the mean seconds per replan against a cold solve of the first plan
+on the same backend (timed after a warm-up solve, so that neither pays for
+the pool's start or the workers' first kernel calls).
 
     nice -n 10 python benchmarks/control.py            # ~15 min on 2 shared cores
     python benchmarks/control.py --quick               # small sizes, 2 episodes, serial: results/quick/
@@ -25,6 +27,9 @@ from typing import Any
 
 import _common as c
 from driver.api import control, run
+from driver.control import ControlOptions, Planner, first_plan, mpc_episodes, plant_config
+from driver.progress import Progress
+from roilqr_dist.config import resolve
 
 FULL = {
     "burgers": {"set": {}, "field": "nu", "plants": (0.04, 0.06), "noise": 0.02},
@@ -72,25 +77,40 @@ def cases(name: str, spec: dict[str, Any], episodes: int, work: Path) -> tuple[d
 
 
 def timing(name: str, spec: dict[str, Any], backend: str) -> dict[str, Any]:
-    """One episode of MPC every step from a cold first plan: the cold solve's and a replan's seconds."""
-    value = spec["plants"][-1]
-    extra = {"workers": 2, "num_cpus": 2} if backend == "ray" else {}
-    result = control(
-        name, set=spec["set"], plant_set={spec["field"]: value}, backend=backend, modes=["mpc"], progress=False,
-        **extra,
-    )  # fmt: skip
-    replans = result.summary()["replans"]
+    """One episode of MPC every step: a replan's seconds against a cold solve of the first plan on the same backend.
+
+    The cold solve is timed a second time on the open backend, so neither side pays for starting the pool
+    or the workers' first kernel calls.
+    """
+    model = resolve(name, spec["set"])
+    base = model.build_problem()
+    options = ControlOptions(
+        modes=("mpc",), backend=backend, **({"workers": 2, "num_cpus": 2} if backend == "ray" else {})
+    )
+    plant = plant_config(model, None, {spec["field"]: spec["plants"][-1]}).build_problem()
+    planner = Planner(model, base, options)
+    try:
+        first_plan(planner, None)  # warm-up: pool start, compiled kernels
+        first = first_plan(planner, None)
+        mpc = mpc_episodes(planner, plant, first, model.solver.seed, base.horizon, None, Progress(name, 0, quiet=True))
+        workers = planner.workers()
+    finally:
+        planner.close()
+    done = mpc.info[0, :, 0] > 0
+    replan_s = float(mpc.info[0, done, 2].mean())
     return {
         "backend": backend,
-        "workers": result.settings.get("workers"),
-        "cold_solve_seconds": replans["first_plan_seconds"],
-        "replan_seconds": replans["mean_seconds"],
-        "replan_iterations": replans["mean_iterations"],
-        "ratio": replans["seconds_ratio"],
+        "workers": workers,
+        "cold_solve_seconds": first.seconds,
+        "replan_seconds": replan_s,
+        "replan_iterations": float(mpc.info[0, done, 1].mean()),
+        "ratio": replan_s / first.seconds,
     }
 
 
-def markdown(data: dict[str, Any]) -> str:
+def tables(data: dict[str, Any]) -> str:
+    """The plant-cost table and the replan-timing table (docs/performance.md renders them through readme_tables)."""
+
     def ms(s: dict[str, float]) -> str:
         return f"{s['mean']:.5g} ± {s['std']:.2g}"
 
@@ -111,13 +131,16 @@ def markdown(data: dict[str, Any]) -> str:
                  c.fmt_seconds(t["replan_seconds"]), c.fmt(t["replan_iterations"]), f"{t['ratio']:.1%}"]
             )  # fmt: skip
     theader = ["model", "backend", "workers", "cold solve", "mean replan", "replan iterations", "replan / cold"]
+    return c.table(header, rows) + "\n\n" + c.table(theader, times)
+
+
+def markdown(data: dict[str, Any]) -> str:
     return "\n\n".join(
         [
             "# Receding-horizon control on a mismatched plant",
-            f"Plant cost, mean ± std over {data['episodes']} episodes (command: `{data['command']}`).",
-            c.table(header, rows),
-            "Seconds per replan (one episode, MPC every step) against the cold solve of the first plan:",
-            c.table(theader, times),
+            f"Plant cost, mean ± std over {data['episodes']} episodes, and seconds per replan (one episode, MPC "
+            f"every step) against the cold solve of the first plan (command: `{data['command']}`).",
+            tables(data),
             c.machine_line(data["machine"]),
         ]
     )

@@ -399,6 +399,13 @@ def scaling(data: dict[str, Any]) -> str:
     )
 
 
+def _control_tables(data: dict[str, Any]) -> str:
+    """benchmarks/control.py renders its own two tables (plant cost per mode, seconds per replan)."""
+    import control as control_benchmark  # benchmarks/control.py, on the path beside this script
+
+    return control_benchmark.tables(data)
+
+
 #: Block name -> (result file stem in benchmarks/results/, renderer); one JSON may feed several tables.
 RENDERERS: dict[str, tuple[str, Renderer]] = {
     "paper_table": ("paper_table", paper_table),
@@ -411,6 +418,7 @@ RENDERERS: dict[str, tuple[str, Renderer]] = {
     "store_overhead": ("store_overhead", store_overhead),
     "checkpoint_cost": ("checkpoint_cost", checkpoint_cost),
     "scaling": ("scaling", scaling),
+    "control": ("control", _control_tables),
 }
 
 

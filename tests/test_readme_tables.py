@@ -27,6 +27,7 @@ GENERATED = {
     "store_overhead",
     "scaling",
     "checkpoint_cost",
+    "control",
 }
 
 
