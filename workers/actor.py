@@ -1,7 +1,8 @@
 """The Ray actor that runs rollouts of one problem on one CPU.
 
-A worker is built from plain data (``RunConfig.to_dict()``), so the pool can
-create one on any node of a cluster.  Its surface is narrow and typed; each
+A worker is built from plain data (``RunConfig.to_dict()``, with a
+:class:`~roilqr_dist.horizon.HorizonSpec` under ``"view"`` for a replan's
+sub-problem), so the pool can create one on any node of a cluster.  Its surface is narrow and typed; each
 call is one work unit of a phase and returns reduced data only (the snapshot
 RecordBatch, or costs and controls of the line search), never the full state
 trajectories of the perturbation rollouts.

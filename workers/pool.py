@@ -14,6 +14,9 @@ adapter only says what a unit is:
   nearly equal work (a row at t rolls T - t steps);
 - evaluation: a contiguous run of episodes.
 
+A receding-horizon replan re-views the workers' problem (:meth:`WorkerPool.set_view`:
+another start state, start time and horizon, as plain data) instead of starting new ones.
+
 How many units a phase gets comes from :class:`workers.costmodel.CostModel`
 (measured per-row time and per-call overhead: overhead < 5 % of the phase,
 every worker busy).  The draws are keyed by (seed, iteration, t), a block takes
