@@ -352,13 +352,9 @@ def control(
     }  # fmt: skip
     store = control_io.ControlStore.open(output, settings) if output is not None else None
     reporter = Progress(run_config.problem, 0, quiet=not progress)
+    planner = None
     try:
         planner = Planner(run_config, base, opts)
-    except BaseException:
-        if store is not None:
-            store.remove_if_empty()
-        raise
-    try:
         reporter.note(f"controller backend {opts.backend}, {planner.workers()} worker(s); plant {plant_model.name}")
         if first is None and store is not None:
             first = store.load_first()
@@ -371,8 +367,13 @@ def control(
         if "mpc" in opts.modes:
             modes["mpc"] = mpc_episodes(planner, plant_model, first, seed_, steps, store, reporter)
         settings["workers"] = planner.workers()
+    except BaseException:
+        if store is not None:
+            store.remove_if_empty()  # a run that failed before its first file leaves no empty directory
+        raise
     finally:
-        planner.close()
+        if planner is not None:
+            planner.close()
     result = ControlResult(settings, {m: modes[m] for m in opts.modes}, first)
     if store is not None:
         result = dataclasses.replace(result, output=store.write_results(result, base))

@@ -48,7 +48,7 @@ def test_a_failing_plant_is_one_line_exit_1(how, needle, tmp_path, capsys, monke
     assert main([*argv, "--plant-set", "n_nodes=12", "--output", str(out)]) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err and "open_loop mode of episode 0" in err, err
-    assert not out.exists() or not any(out.iterdir())
+    assert not out.exists()
 
 
 def _control(*args: str, kill: str | None = None) -> subprocess.CompletedProcess:
