@@ -1,0 +1,110 @@
+"""`roilqr control` on the command line: bad input is one line (exit 2, 1 for a failed plant) with nothing
+written, and a run SIGKILLed just before a checkpoint write resumes to the uninterrupted run's bits."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from driver.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ["--set", "n_nodes=12", "--set", "T=6", "--backend", "serial", "--quiet"]
+KILL = "ROILQR_TEST_KILL_BEFORE"
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--plant-set", "viscosity=0.06"], "unknown plant field 'viscosity'"),
+        (["--plant-set", "n_nodes=10"], "(n_x, n_u) = (10, 2)"),
+        (["--replan-every", "0"], "replan_every must be an integer >= 1"),
+        (["--horizon", "0"], "horizon must be an integer >= 1"),
+        (["--noise", "-0.1"], "noise must be a finite number >= 0"),
+        (["--modes", "mpc", "closed"], "modes must be one of open_loop, feedback, mpc"),
+        (["--steps", "9"], "steps needs horizon"),
+    ],
+)
+def test_bad_input_is_one_line_and_writes_nothing(extra, needle, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["control", "burgers", *SMALL, *extra, "--output", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err, err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how, needle", [("raise", "the rig tripped"), ("nonfinite", "non-finite")])
+def test_a_failing_plant_is_one_line_exit_1(how, needle, tmp_path, capsys, monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))
+    out = tmp_path / "out"
+    argv = ["control", "burgers", *SMALL, "--plant", "control_plants:FailingBurgers", "--plant-set", f"how={how}"]
+    assert main([*argv, "--plant-set", "n_nodes=12", "--output", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err and "open_loop mode of episode 0" in err, err
+    assert not out.exists()
+
+
+def _control(*args: str, kill: str | None = None) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != KILL}
+    env.update(PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
+    if kill:
+        env[KILL] = kill
+    return subprocess.run(
+        [sys.executable, "-m", "driver", "control", *args],
+        env=env, cwd=ROOT, capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+
+
+@pytest.mark.slow
+def test_resume_after_sigkill_gives_the_same_bits(tmp_path):
+    """Killed just before its 4th checkpoint (episode 1's second replan), resumed: the same costs and rows."""
+    args = [
+        "burgers", *SMALL, "--plant-set", "nu=0.06", "--noise", "0.01", "--episodes", "2",
+        "--replan-every", "2", "--replan-iterations", "2",
+    ]  # fmt: skip
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert _control(*args, "--output", str(whole)).returncode == 0
+    proc = _control(*args, "--output", str(killed), kill="control-checkpoint.npz@4")
+    assert proc.returncode == -9, proc.stderr
+    assert not (killed / "control.json").exists() and (killed / "control-checkpoint.npz").exists()
+    proc = _control("--resume", str(killed), "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    a, b = (json.loads((d / "control.json").read_text()) for d in (whole, killed))
+    for mode in ("open_loop", "feedback", "mpc"):
+        assert [c.hex() for c in a["modes"][mode]["costs"]] == [c.hex() for c in b["modes"][mode]["costs"]]
+    drop = ["replan_seconds"]  # wall time
+    ta, tb = (pq.read_table(d / "control.parquet").drop_columns(drop) for d in (whole, killed))
+    assert ta.equals(tb)
+    assert a["replans"]["count"] == b["replans"]["count"] == 2 * 2
+
+
+def _tree(path: Path) -> dict[str, int]:
+    return {str(p.relative_to(path)): p.stat().st_mtime_ns for p in path.rglob("*")} if path.exists() else {}
+
+
+@pytest.mark.slow
+def test_benchmark_quick_writes_only_its_out(tmp_path):
+    """benchmarks/control.py --quick: every case and timing row, into --out, nothing into benchmarks/results/."""
+    results = ROOT / "benchmarks" / "results"
+    before = _tree(results)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "control.py"), "--quick", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=600, cwd=ROOT, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert _tree(results) == before
+    data = json.loads((tmp_path / "control.json").read_text())
+    assert set(data["problems"]) == {"burgers", "allen_cahn"}
+    for problem in data["problems"].values():
+        assert len(problem["cases"]) == 2  # one plant, noise 0 and small
+        for case in problem["cases"]:
+            assert all(case[m]["mean"] > 0 for m in ("open_loop", "feedback", "mpc_1", "mpc_2", "mpc_5"))
+        assert problem["timing"][0]["backend"] == "serial" and problem["timing"][0]["replan_seconds"] > 0
+    assert (tmp_path / "control.md").read_text().startswith("# Receding-horizon control")
