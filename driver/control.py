@@ -11,7 +11,10 @@ Three modes are compared under the same process-noise draws (keyed by
   warm-started from the previous plan shifted by k steps (the controls its
   law applies to the model from the observed state), its trajectory
   remembered in the snapshot set, for at most ``replan_iterations``
-  iterations; the new plan's law runs until the next replan.
+  iterations; the new plan's law runs until the next replan.  By default
+  (``offset = True``) the replan is offset-free: it adds the estimate d of
+  the model's one-step error on the plant to every model step (see
+  :func:`offset_estimate`).
 
 Every mode's plant steps go through :func:`roilqr_dist.rollouts.closed_loop`
 (the line search's and ``evaluate``'s rollout).  A replan is an ordinary
@@ -36,7 +39,7 @@ import numpy as np
 from roilqr_dist import horizon as hz
 from roilqr_dist.adaptive import BasisState
 from roilqr_dist.backend import SerialBackend
-from roilqr_dist.config import RunConfig, from_dict, resolve
+from roilqr_dist.config import RunConfig, from_dict
 from roilqr_dist.errors import ConfigError, SimulationError
 from roilqr_dist.rollouts import NOISE_STREAM, closed_loop, stream
 from roilqr_dist.solver import LoopState, solve
@@ -44,7 +47,7 @@ from roilqr_dist.validation import non_negative, one_of, optional_int, positive_
 
 from . import artifacts, control_io
 from .backends import check_backend, check_worker_options, open_backend
-from .control_io import Episodes, Plan, plant_cost
+from .control_io import Episodes, Plan, check_plant, plant_config, plant_cost
 from .progress import Progress
 
 MODES = ("open_loop", "feedback", "mpc")
@@ -60,6 +63,7 @@ class ControlOptions:
     episodes: int = 1
     replan_every: int = 1
     replan_iterations: int = 3
+    offset: bool = True  # mpc replans add the estimated model error d to every model step
     horizon: int | None = None  # window length H (None: shrinking horizon to the model's T)
     steps: int | None = None  # episode length S (None: T)
     modes: tuple[str, ...] = MODES
@@ -90,29 +94,6 @@ class ControlOptions:
         return {**dataclasses.asdict(self), "modes": list(self.modes)}
 
 
-def plant_config(model: RunConfig, plant: str | None, plant_set: Mapping[str, Any]) -> RunConfig:
-    """The plant's config: the model's problem with ``plant_set`` fields changed, or another model by import path."""
-    plant_set = dict(plant_set or {})
-    if plant is None:
-        fields = dataclasses.asdict(model.problem_config)
-        unknown = sorted(set(plant_set) - set(fields))
-        if unknown:
-            raise ConfigError(
-                f"plant_set: unknown plant field {unknown[0]!r} for {model.problem}; allowed: {', '.join(fields)}"
-            )
-        return resolve(model.problem, {**fields, **plant_set})
-    return resolve(plant, plant_set)
-
-
-def check_plant(model, plant) -> None:
-    """A plant must have the model's n_x and n_u (one line otherwise)."""
-    if (plant.n_x, plant.n_u) != (model.n_x, model.n_u):
-        raise ConfigError(
-            f"plant {plant.name} has (n_x, n_u) = {(plant.n_x, plant.n_u)}, the model {model.name} "
-            f"{(model.n_x, model.n_u)}; a plant must match the model's state and control sizes"
-        )
-
-
 def noise_draws(sigma: float, seed: int, episode: int, steps: int, n_x: int) -> np.ndarray | None:
     """Process noise of one episode [S, n_x], as ``roilqr evaluate`` draws it (None for sigma = 0)."""
     if sigma == 0:
@@ -125,12 +106,15 @@ def replan_seed(seed: int, episode: int, replan: int) -> int:
     return int(np.random.SeedSequence(seed, spawn_key=(REPLAN_STREAM, episode, replan)).generate_state(1)[0])
 
 
-def apply_plan(plant, plan: Plan, x: np.ndarray, t: int, n: int, noise: np.ndarray | None, loop: str, what: str):
-    """``n`` plant steps from state ``x`` at time ``t`` under ``plan`` (closed or open loop): (controls, states)."""
+def apply_plan(plant, plan: Plan, x, t: int, n: int, noise, loop: str, what: str, offset: np.ndarray | None = None):
+    """``n`` plant steps from state ``x`` at time ``t`` under ``plan`` (closed or open loop): (controls, states).
+
+    ``offset`` is added to every step (a model corrected by its estimated error, for a replan's warm start).
+    """
     j = t - plan.t0
     policy = plan.policy
     nominal = dataclasses.replace(policy.nominal, states=policy.x_bar[j : j + n + 1], controls=policy.u_bar[j : j + n])
-    view = hz.SubProblem(plant, hz.HorizonSpec.of(x, t, n, window=True))
+    view = hz.SubProblem(plant, hz.HorizonSpec.of(x, t, n, window=True, offset=offset))
     gains = policy.feedback[j : j + n] if loop == "closed" else None
     rows = None if noise is None else noise[None, t : t + n]
     costs, controls, states = closed_loop(view, nominal, gains, np.zeros((1, n, plant.n_u)), rows, what=what)
@@ -186,7 +170,7 @@ def first_plan(planner: Planner, window: int | None) -> Plan:
     return _plan_of(planner.run_config, problem, result, 0, time.perf_counter() - started, None)
 
 
-def warm_start(model, previous: Plan, x: np.ndarray, t: int, steps: int) -> np.ndarray:
+def warm_start(model, previous: Plan, x: np.ndarray, t: int, steps: int, offset: np.ndarray | None) -> np.ndarray:
     """The previous plan's law run on the model from the observed ``x`` (then its last control held), [steps, n_u].
 
     What the law would apply is a better start than the shifted u_bar: the
@@ -194,7 +178,7 @@ def warm_start(model, previous: Plan, x: np.ndarray, t: int, steps: int) -> np.n
     """
     covered = min(steps, previous.policy.horizon - (t - previous.t0))
     try:
-        controls, _ = apply_plan(model, previous, x, t, covered, None, "closed", "a replan's warm start")
+        controls, _ = apply_plan(model, previous, x, t, covered, None, "closed", "a replan's warm start", offset)
     except SimulationError:  # the model blows up under the law from x: start from the shifted u_bar
         return previous.shifted_controls(t, steps)
     if covered < steps:
@@ -202,16 +186,28 @@ def warm_start(model, previous: Plan, x: np.ndarray, t: int, steps: int) -> np.n
     return controls
 
 
-def replan(planner: Planner, previous: Plan, x: np.ndarray, t: int, seed: int, episode: int, index: int) -> Plan:
-    """The model's problem from the observed ``x`` at ``t``, warm-started from ``previous`` shifted to t."""
+def offset_estimate(model, states: np.ndarray, controls: np.ndarray, t: int) -> np.ndarray:
+    """The model's last one-step error on the plant, d = x_t - f(x_{t-1}, u_{t-1}) (one model simulation).
+
+    A replan adds d to every model step, held constant over its horizon: the standard constant-disturbance
+    model of offset-free MPC, right for an error that persists (a reaction-rate mismatch); one the
+    dynamics damp (a viscosity mismatch) it overpredicts (docs/control.md).  d holds the last noise draw
+    too: an exponential average of the estimates (weights 0.5, 0.2) was measured and did no better.
+    Exactly 0 when plant = model without noise (f is deterministic).
+    """
+    return states[t] - model.step(states[t - 1][None, :], controls[t - 1][None, :])[0]
+
+
+def replan(planner: Planner, previous: Plan, x, t: int, seed: int, episode: int, index: int, offset=None) -> Plan:
+    """The model's problem from the observed ``x`` at ``t`` (its steps plus ``offset``), warm-started from t."""
     o, model = planner.options, planner.model
     steps = hz.steps_left(model.horizon, t, o.horizon)
-    spec = hz.HorizonSpec.of(x, t, steps, window=o.horizon is not None)
+    spec = hz.HorizonSpec.of(x, t, steps, window=o.horizon is not None, offset=offset)
     cfg = dataclasses.replace(
         planner.run_config.solver, max_iter=o.replan_iterations, refine=False, seed=replan_seed(seed, episode, index)
     )
     memory = (previous.policy.x_bar[t - previous.t0 :],)  # the previous plan's path: its basis directions
-    warm = LoopState(0, warm_start(model, previous, x, t, steps), cfg.mu_init, float("nan"))
+    warm = LoopState(0, warm_start(model, previous, x, t, steps, offset), cfg.mu_init, float("nan"))
     warm.basis_state = BasisState(memory)
     started = time.perf_counter()
     problem, result = planner.solve(spec, cfg, warm)
@@ -258,7 +254,8 @@ def mpc_episodes(planner: Planner, plant, first: Plan, seed: int, steps: int, st
         while t < steps:
             if t > 0 and t % o.replan_every == 0 and (t > plan.t0):
                 replans += 1
-                plan = replan(planner, plan, mpc.states[e, t], t, seed, e, replans)
+                offset = offset_estimate(model, mpc.states[e], mpc.controls[e], t) if o.offset else None
+                plan = replan(planner, plan, mpc.states[e, t], t, seed, e, replans, offset)
                 mpc.info[e, t, :3] = (1, plan.iterations, plan.seconds)
                 reporter.note(
                     f"episode {e} t = {t}: replan {replans}, {plan.iterations} iterations, model cost "
@@ -317,7 +314,7 @@ def control(
     """Episodes of a closed loop between a controller planning with ``model`` and a plant (see ``roilqr control``).
 
     ``options`` are :class:`ControlOptions`' fields (``noise``, ``episodes``,
-    ``replan_every``, ``replan_iterations``, ``horizon``, ``steps``, ``modes``,
+    ``replan_every``, ``replan_iterations``, ``offset``, ``horizon``, ``steps``, ``modes``,
     ``backend``, ``address``, ``workers``, ``num_cpus``).  ``model`` is a
     problem name or import path (with ``set``), or a finished run's directory
     or URI (its result is the first plan).  ``output`` gets control.json,

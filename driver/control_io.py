@@ -1,5 +1,7 @@
 """Files of a control run (``roilqr control``): its checkpoint, control.json, control.parquet and control.png.
 
+It also holds the plant's config (:func:`plant_config`, :func:`check_plant`).
+
 A control run's location (a directory or store URI, :mod:`driver.storage`) holds
 
 - ``control-settings.json`` and ``control-first.npz`` (the model, plant and
@@ -16,10 +18,12 @@ A control run's location (a directory or store URI, :mod:`driver.storage`) holds
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +31,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from roilqr_dist.config import RunConfig, resolve
 from roilqr_dist.cost import state_weights
 from roilqr_dist.errors import ConfigError
 from roilqr_dist.policy import FeedbackPolicy
@@ -76,6 +81,29 @@ def plant_cost(model, states: np.ndarray, controls: np.ndarray) -> tuple[float, 
     return float(stages.sum()), stages
 
 
+def plant_config(model: RunConfig, plant: str | None, plant_set: Mapping[str, Any]) -> RunConfig:
+    """The plant's config: the model's problem with ``plant_set`` fields changed, or another model by import path."""
+    plant_set = dict(plant_set or {})
+    if plant is None:
+        fields = dataclasses.asdict(model.problem_config)
+        unknown = sorted(set(plant_set) - set(fields))
+        if unknown:
+            raise ConfigError(
+                f"plant_set: unknown plant field {unknown[0]!r} for {model.problem}; allowed: {', '.join(fields)}"
+            )
+        return resolve(model.problem, {**fields, **plant_set})
+    return resolve(plant, plant_set)
+
+
+def check_plant(model, plant) -> None:
+    """A plant must have the model's n_x and n_u (one line otherwise)."""
+    if (plant.n_x, plant.n_u) != (model.n_x, model.n_u):
+        raise ConfigError(
+            f"plant {plant.name} has (n_x, n_u) = {(plant.n_x, plant.n_u)}, the model {model.name} "
+            f"{(model.n_x, model.n_u)}; a plant must match the model's state and control sizes"
+        )
+
+
 def mean_std(costs: np.ndarray) -> str:
     return f"{np.mean(costs):.6e} \u00b1 {np.std(costs, ddof=1) if len(costs) > 1 else 0.0:.3e}"
 
@@ -97,6 +125,8 @@ def summary(settings: dict[str, Any], modes: dict, first) -> dict[str, Any]:
             mean_iterations=float(info[..., 1][done].mean()) if done.any() else math.nan,
         )
         replans["seconds_ratio"] = replans["mean_seconds"] / first.seconds if first.seconds > 0 else math.nan
+        # one model simulation per replan estimates the offset (on top of each replan's solve)
+        replans["offset_simulations"] = replans["count"] if settings["options"].get("offset", False) else 0
     out["replans"] = replans
     return out
 

@@ -10,6 +10,10 @@ no change to the model: the same simulator, goal and cost, another ``x0`` and
 - window (``window = True``): H steps ahead of t0, the terminal weight at
   t0 + H and the goal held, so a controller can regulate past T.
 
+An optional additive ``offset`` d (the spec's, [n_x]) makes every model step
+x_{s+1} = f(x_s, u_s) + d: an offset-free MPC's estimate of the model's
+one-step error on the plant, held constant over the sub-problem's horizon.
+
 The protocol's dynamics and costs are time-invariant (``step`` takes no t, the
 goal and weights are constants), so a step t of the sub-problem is step t0 + t
 of the model and nothing else needs shifting; ``t0`` is kept on the view for
@@ -44,22 +48,34 @@ class HorizonSpec:
     t0: int
     horizon: int
     window: bool = False
+    offset: tuple[float, ...] | None = None  # d added to every model step (None: the model's own steps)
 
     def __post_init__(self) -> None:
         v.positive_int("t0", self.t0, 0)
         v.positive_int("horizon", self.horizon, 1)
 
     @classmethod
-    def of(cls, x0: np.ndarray, t0: int, horizon: int, window: bool = False) -> HorizonSpec:
-        return cls(tuple(float(a) for a in np.asarray(x0, dtype=float).ravel()), int(t0), int(horizon), bool(window))
+    def of(
+        cls, x0: np.ndarray, t0: int, horizon: int, window: bool = False, offset: np.ndarray | None = None
+    ) -> HorizonSpec:
+        return cls(_floats(x0), int(t0), int(horizon), bool(window), None if offset is None else _floats(offset))
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (floats round-trip exactly through JSON and Ray's serialiser)."""
-        return {"x0": list(self.x0), "t0": self.t0, "horizon": self.horizon, "window": self.window}
+        offset = None if self.offset is None else list(self.offset)
+        return {"x0": list(self.x0), "t0": self.t0, "horizon": self.horizon, "window": self.window, "offset": offset}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> HorizonSpec:
-        return cls(tuple(float(a) for a in data["x0"]), int(data["t0"]), int(data["horizon"]), bool(data["window"]))
+        offset = data.get("offset")
+        return cls(
+            _floats(data["x0"]), int(data["t0"]), int(data["horizon"]), bool(data["window"]),
+            None if offset is None else _floats(offset),
+        )  # fmt: skip
+
+
+def _floats(values: Any) -> tuple[float, ...]:
+    return tuple(float(a) for a in np.asarray(values, dtype=float).ravel())
 
 
 def steps_left(model_horizon: int, t0: int, window: int | None) -> int:
@@ -81,6 +97,11 @@ class SubProblem(Problem):
                 f"{base.name}: a shrinking horizon from t0 = {spec.t0} has {base.horizon - spec.t0} steps, "
                 f"got {spec.horizon}"
             )
+        self.offset = None if spec.offset is None else np.asarray(spec.offset, dtype=float)
+        if self.offset is not None and self.offset.shape != (base.n_x,):
+            raise ConfigError(
+                f"{base.name}: a sub-problem's offset has {self.offset.size} entries, the model n_x = {base.n_x}"
+            )
         self.base, self.spec, self.t0 = base, spec, spec.t0
         self.config = getattr(base, "config", None)
         self.name = base.name
@@ -92,7 +113,8 @@ class SubProblem(Problem):
                 setattr(self, attr, getattr(base, attr))
 
     def step(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
-        return self.base.step(states, controls)
+        nxt = self.base.step(states, controls)
+        return nxt if self.offset is None else nxt + self.offset
 
     def stability_limit(self) -> float | None:
         return self.base.stability_limit()

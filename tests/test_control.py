@@ -4,8 +4,12 @@ Truth: with plant = model and no noise, the first plan's law replays its
 nominal exactly (feedback == open loop, to the bit, at the solver's certified
 cost), and replanning the remaining steps from states on the optimal path can
 only keep the optimum (Bellman), so mpc's plant cost equals the certified
-open-loop optimum within the solver's tol.  The time shift of the horizon view
-is checked against the model's own stage costs.
+open-loop optimum within the solver's tol; the offset-free replans' model
+error is then exactly 0.  The time shift of the horizon view is checked
+against the model's own stage costs, its offset against the base model's step.
+Under mismatch the independent truth is the plant's own certified optimum
+(the best open-loop cost on the plant): an offset-free MPC must land closer
+to it than the first plan's feedback law and than replans of the model alone.
 """
 
 from __future__ import annotations
@@ -18,7 +22,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from driver.api import control, run
+from driver.control import offset_estimate
 from roilqr_dist import horizon as hz
+from roilqr_dist.config import resolve
 from roilqr_dist.cost import stage_costs, trajectory_cost
 from roilqr_dist.errors import ConfigError
 from roilqr_dist.problems import BurgersConfig
@@ -50,6 +56,55 @@ def test_horizon_view_is_the_models_tail():
         assert cost == pytest.approx(stages[t:].sum(), rel=1e-12)
     with pytest.raises(ConfigError, match="shrinking horizon"):
         hz.SubProblem(model, hz.HorizonSpec.of(states[2], 2, 3))
+
+
+def test_offset_view_adds_d_to_every_step_and_travels_as_plain_data():
+    """A view with offset d steps as base + d (to the bit); its dict rebuilds it (what a worker gets)."""
+    model = BurgersConfig(**SMALL).build()
+    rng = np.random.default_rng(1)
+    d = rng.normal(0, 0.1, model.n_x)
+    x, u = rng.normal(0, 1, (3, model.n_x)), rng.normal(0, 0.3, (3, model.n_u))
+    spec = hz.HorizonSpec.of(model.x0, 2, 4, window=True, offset=d)
+    assert np.array_equal(hz.SubProblem(model, spec).step(x, u), model.step(x, u) + d)
+    rebuilt = hz.HorizonSpec.from_dict(json.loads(json.dumps(spec.to_dict())))
+    assert rebuilt == spec and hz.HorizonSpec.from_dict(hz.HorizonSpec.of(x[0], 1, 5).to_dict()).offset is None
+    worker = hz.build_problem({**resolve("burgers", SMALL).to_dict(), hz.VIEW_KEY: spec.to_dict()})
+    assert np.array_equal(worker.step(x, u), model.step(x, u) + d)
+    with pytest.raises(ConfigError, match="offset has 3 entries"):
+        hz.SubProblem(model, hz.HorizonSpec.of(model.x0, 0, 6, offset=d[:3]))
+
+
+def test_offset_estimate_is_the_one_step_error():
+    """d = x_t - f(x_{t-1}, u_{t-1}): exactly 0 on the model's own trajectory, the plant's step error otherwise."""
+    model, plant = BurgersConfig(**SMALL).build(), BurgersConfig(**{**SMALL, "nu": 0.06}).build()
+    controls = np.random.default_rng(0).normal(0, 0.3, (model.horizon, model.n_u))
+    states = forward(model, controls)
+    for t in (1, 4):
+        assert not np.any(offset_estimate(model, states, controls, t))
+    plant_states = forward(plant, controls)
+    d = offset_estimate(model, plant_states, controls, 3)
+    expected = plant.step(plant_states[2:3], controls[2:3])[0] - model.step(plant_states[2:3], controls[2:3])[0]
+    assert np.array_equal(d, expected) and np.linalg.norm(d) > 1e-3
+
+
+@pytest.mark.slow
+def test_offset_mpc_lands_closest_to_the_plants_optimum():
+    """Allen-Cahn, plant gamma +20 %, no noise: J(plant optimum) <= J(mpc, offset) < J(mpc, no offset), J(feedback).
+
+    The plant's own certified optimum is the best any controller can do without noise (within tol); the
+    reaction-rate mismatch's one-step error persists along the trajectory, so the offset corrects most of it.
+    """
+    model, plant = {"N": 10, "T": 4}, {"gamma": 0.6}
+    best = run("allen_cahn", set={**model, **plant}, backend="serial", progress=False)
+    assert best.success, best.message
+    opts = {"set": model, "plant_set": plant, "backend": "serial", "progress": False}
+    result = control("allen_cahn", **opts)
+    plain = control("allen_cahn", modes=["mpc"], offset=False, **opts)
+    assert result.settings["options"]["offset"] and result.summary()["replans"]["offset_simulations"] == 3
+    mpc, fb, no_offset = (r.modes[m].costs[0] for r, m in ((result, "mpc"), (result, "feedback"), (plain, "mpc")))
+    assert mpc >= best.final_cost * (1 - TOL)
+    assert mpc - best.final_cost < 0.1 * (fb - best.final_cost), (mpc, fb, best.final_cost)
+    assert mpc - best.final_cost < 0.1 * (no_offset - best.final_cost), (mpc, no_offset, best.final_cost)
 
 
 @pytest.mark.slow
