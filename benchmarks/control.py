@@ -6,7 +6,12 @@ from the model's: Burgers with plant nu = 0.04 and 0.06 (model 0.05),
 Allen-Cahn with plant gamma -20 % and +20 %, each with process noise 0 and a
 small noise, 16 episodes (the same noise draws in every mode).  The table is
 the plant cost (the model's cost function on the plant's trajectory), mean and
-standard deviation over the episodes.  The timing part runs one episode of
+standard deviation over the episodes.  MPC replans are offset-free (the
+model's last one-step error added to every model step, the default); the
+column "MPC k=1 no offset" replans the model alone (``offset=False``).  The
+"plant optimum" is a full solve of the plant's own problem from x0: the best
+open-loop cost on the plant, what a controller that knew the plant would get
+without noise.  The timing part runs one episode of
 MPC every step, serially and on an embedded Ray pool of 2 workers, and
 reports the mean seconds per replan against a cold solve of the first plan
 on the same backend (timed after a warm-up solve, so that neither pays for
@@ -56,14 +61,18 @@ def cases(name: str, spec: dict[str, Any], episodes: int, work: Path) -> tuple[d
     plan.update(iterations=first.iterations, cost=first.final_cost, certified=first.success)
     out = []
     for value in spec["plants"]:
+        optimum = run(name, set={**spec["set"], spec["field"]: value}, backend="serial", progress=False)
         for noise in (0.0, spec["noise"]):
             common = {"plant_set": {spec["field"]: value}, "noise": noise, "episodes": episodes, "progress": False}
             row: dict[str, Any] = {"plant": {spec["field"]: value}, "noise": noise}
+            row["plant_optimum"] = {"cost": optimum.final_cost, "certified": optimum.success}
             base = control(run_dir, backend="serial", replan_every=1, **common)
             row["open_loop"], row["feedback"], row["mpc_1"] = (
                 _stats(base, m) for m in ("open_loop", "feedback", "mpc")
             )
             row["replan_seconds_1"] = base.summary()["replans"]["mean_seconds"]
+            plain = control(run_dir, backend="serial", replan_every=1, modes=["mpc"], offset=False, **common)
+            row["mpc_1_no_offset"] = _stats(plain, "mpc")
             for k in EVERY[1:]:
                 mpc = control(run_dir, backend="serial", replan_every=k, modes=["mpc"], **common)
                 row[f"mpc_{k}"] = _stats(mpc, "mpc")
@@ -114,15 +123,18 @@ def tables(data: dict[str, Any]) -> str:
     def ms(s: dict[str, float]) -> str:
         return f"{s['mean']:.5g} ± {s['std']:.2g}"
 
+    first = next(iter(data["problems"].values()))["cases"][0]
+    offset = "mpc_1_no_offset" in first  # a result file from before the offset column replanned the model alone
+    modes = ["open_loop", "feedback", "mpc_1", "mpc_2", "mpc_5"] + (["mpc_1_no_offset"] if offset else [])
     rows = []
     for name, problem in data["problems"].items():
         for r in problem["cases"]:
             plant = ", ".join(f"{k} = {v:g}" for k, v in r["plant"].items())
-            cells = [ms(r[m]) for m in ("open_loop", "feedback", "mpc_1", "mpc_2", "mpc_5")]
-            rows.append(
-                [name, plant, f"{r['noise']:g}", *cells, "yes" if r["mpc_below_feedback_below_open_loop"] else "no"]
-            )
-    header = ["model", "plant", "noise", "open loop", "feedback", "MPC k=1", "MPC k=2", "MPC k=5", "MPC<fb<open"]
+            optimum = [f"{r['plant_optimum']['cost']:.5g}"] if offset else []
+            below = "yes" if r["mpc_below_feedback_below_open_loop"] else "no"
+            rows.append([name, plant, f"{r['noise']:g}", *[ms(r[m]) for m in modes], *optimum, below])
+    header = ["model", "plant", "noise", "open loop", "feedback", "MPC k=1", "MPC k=2", "MPC k=5"]
+    header += ["MPC k=1 no offset", "plant optimum", "MPC<fb<open"] if offset else ["MPC<fb<open"]
     times = []
     for name, problem in data["problems"].items():
         for t in problem["timing"]:
@@ -139,7 +151,9 @@ def markdown(data: dict[str, Any]) -> str:
         [
             "# Receding-horizon control on a mismatched plant",
             f"Plant cost, mean ± std over {data['episodes']} episodes, and seconds per replan (one episode, MPC "
-            f"every step) against the cold solve of the first plan (command: `{data['command']}`).",
+            f"every step) against the cold solve of the first plan (command: `{data['command']}`). MPC replans are "
+            'offset-free (the model\'s last one-step error added to every model step) unless marked "no offset"; '
+            "the plant optimum is a full solve of the plant's own problem from x0.",
             tables(data),
             c.machine_line(data["machine"]),
         ]
@@ -151,6 +165,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="small sizes, 2 episodes, serial only")
     parser.add_argument("--smoke", action="store_true", help="the same as --quick (the smoke tests' flag)")
     parser.add_argument("--episodes", type=int, default=16)
+    parser.add_argument("--problems", nargs="+", choices=sorted(FULL), help="only these models (default: both)")
     c.add_out_argument(parser)
     args = parser.parse_args()
     quick = args.quick or args.smoke
@@ -160,6 +175,8 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="roilqr-control-"))
     try:
         for name, spec in specs.items():
+            if args.problems and name not in args.problems:
+                continue
             plan, rows = cases(name, spec, episodes, work)
             backends = ("serial",) if quick else ("serial", "ray")
             data["problems"][name] = {

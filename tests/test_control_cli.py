@@ -85,6 +85,21 @@ def test_resume_after_sigkill_gives_the_same_bits(tmp_path):
     assert a["replans"]["count"] == b["replans"]["count"] == 2 * 2
 
 
+@pytest.mark.slow
+def test_no_offset_replans_the_model_alone(tmp_path):
+    """--no-offset: the settings say so, no offset simulations; the replans differ from the offset-free ones."""
+    runs = {}
+    for name, extra in (("plain", ["--no-offset"]), ("offset", [])):
+        out = tmp_path / name
+        argv = ["control", "burgers", *SMALL, "--plant-set", "nu=0.06", "--modes", "mpc", "--output", str(out)]
+        assert main([*argv, *extra]) == 0
+        runs[name] = json.loads((out / "control.json").read_text())
+    plain, offset = runs["plain"], runs["offset"]
+    assert plain["settings"]["options"]["offset"] is False and offset["settings"]["options"]["offset"] is True
+    assert plain["replans"]["offset_simulations"] == 0 and offset["replans"]["offset_simulations"] == 5
+    assert plain["modes"]["mpc"]["costs"] != offset["modes"]["mpc"]["costs"]
+
+
 def _tree(path: Path) -> dict[str, int]:
     return {str(p.relative_to(path)): p.stat().st_mtime_ns for p in path.rglob("*")} if path.exists() else {}
 
@@ -106,5 +121,11 @@ def test_benchmark_quick_writes_only_its_out(tmp_path):
         assert len(problem["cases"]) == 2  # one plant, noise 0 and small
         for case in problem["cases"]:
             assert all(case[m]["mean"] > 0 for m in ("open_loop", "feedback", "mpc_1", "mpc_2", "mpc_5"))
+            assert case["mpc_1_no_offset"]["mean"] > 0 and case["plant_optimum"]["certified"]
+            # no controller beats the plant's own optimum without noise (within the solver's tol 1e-4)
+            if case["noise"] == 0:
+                assert min(case[m]["mean"] for m in ("open_loop", "feedback", "mpc_1", "mpc_1_no_offset")) >= (
+                    case["plant_optimum"]["cost"] * (1 - 1e-4)
+                )
         assert problem["timing"][0]["backend"] == "serial" and problem["timing"][0]["replan_seconds"] > 0
     assert (tmp_path / "control.md").read_text().startswith("# Receding-horizon control")
