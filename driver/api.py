@@ -38,7 +38,7 @@ from roilqr_dist.solver import IterationRecord, LoopState, SolveResult, projecte
 
 from . import artifacts, checkpoint, storage
 from . import formats as f
-from .backends import check_backend, check_timeout, check_worker_options, open_backend
+from .backends import check_backend, check_timeout, check_worker_options, close_in_background, open_backend
 from .control import ControlResult, control
 from .evaluate import Evaluation, EvaluationOptions, evaluate_dir, evaluate_policy
 from .progress import Progress
@@ -278,17 +278,23 @@ def run(
 
         result = solve(model, run_config.solver, rollouts, on_iteration=step_done, resume=resume_state)
         workers_final = rollouts.workers_alive()
-    finally:
+    except BaseException:
         rollouts.close()
         close()
-    policy, note = artifacts.policy_from_result(run_config, model, result)
-    info = {"backend": backend, "address": where, "workers": workers_final, "resumed": resume is not None}
-    if hasattr(rollouts, "first_worker_seconds"):
-        info["first_worker_seconds"] = rollouts.first_worker_seconds  # how long the pool waited for its first worker
-    if out_dir is not None:
-        artifacts.write_all(out_dir, run_config, model, result, policy, note)  # Parquet, npz, plots
-        info["wall_seconds"] = time.perf_counter() - wall
-        write_results(out_dir, run_config, result, info)  # summary.json last: the run is complete
+        raise
+    rollouts.close()
+    closed = close_in_background(close)  # the cluster stops while the results and plots are written
+    try:
+        policy, note = artifacts.policy_from_result(run_config, model, result)
+        info = {"backend": backend, "address": where, "workers": workers_final, "resumed": resume is not None}
+        if hasattr(rollouts, "first_worker_seconds"):
+            info["first_worker_seconds"] = rollouts.first_worker_seconds  # the pool's wait for its first worker
+        if out_dir is not None:
+            artifacts.write_all(out_dir, run_config, model, result, policy, note)  # Parquet, npz, plots
+            info["wall_seconds"] = time.perf_counter() - wall
+            write_results(out_dir, run_config, result, info)  # summary.json last: the run is complete
+    finally:
+        closed()  # nothing of the cluster is left when run() returns
     reporter.finish(
         result.final_cost,
         result.initial_cost,

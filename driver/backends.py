@@ -6,6 +6,8 @@ and for an evaluation (which runs its episodes on the same pool).
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Callable
 from typing import Any
 
 from roilqr_dist.backend import RolloutBackend
@@ -92,4 +94,30 @@ def open_backend(
     return pool, shutdown, address or "embedded"
 
 
-__all__ = ["BACKENDS", "check_backend", "check_timeout", "check_worker_options", "open_backend"]
+def close_in_background(close: Callable[[], None]) -> Callable[[], None]:
+    """Start ``close`` (an embedded cluster's shutdown: about 1.5 s here) in a thread; return the join.
+
+    A run's results and plots need no Ray, so they are written while the cluster
+    stops; the join re-raises what ``close`` raised.  A serial run's close does
+    nothing and is called in place.
+    """
+    errors: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            close()
+        except BaseException as exc:  # handed to the joining thread
+            errors.append(exc)
+
+    thread = threading.Thread(target=target, name="roilqr-backend-close", daemon=True)
+    thread.start()
+
+    def join() -> None:
+        thread.join()
+        if errors:
+            raise errors[0]
+
+    return join
+
+
+__all__ = ["BACKENDS", "check_backend", "check_timeout", "check_worker_options", "close_in_background", "open_backend"]
