@@ -100,12 +100,13 @@ def measure(rounds: int) -> dict[str, Any]:
     runs: dict[str, list[dict[str, float]]] = {"bare": [], "cli": [], "steps": []}
     for _ in range(rounds):
         with tempfile.TemporaryDirectory(prefix="rqs-", dir="/tmp") as tmp:
-            wall, parts = _timed([sys.executable, "-c", BARE], tmp)
-            runs["bare"].append({"wall": wall, **parts})
-            wall, _ = _timed(
-                [sys.executable, "-m", "driver", "run", "burgers", "--quiet", "--output", os.path.join(tmp, "cli")], tmp
-            )
-            runs["cli"].append({"wall": wall})
+            bare_wall, parts = _timed([sys.executable, "-c", BARE], tmp)
+            runs["bare"].append({"wall": bare_wall, **parts})
+            cli_out = os.path.join(tmp, "cli")
+            wall, _ = _timed([sys.executable, "-m", "driver", "run", "burgers", "--quiet", "--output", cli_out], tmp)
+            with open(os.path.join(cli_out, "summary.json")) as fh:
+                solver = json.load(fh)["seconds"]  # the solve itself (solver wall time)
+            runs["cli"].append({"wall": wall, "solve": solver, "above_bare_and_solve": wall - solver - bare_wall})
             wall, parts = _timed([sys.executable, "-c", STEPS, os.path.join(tmp, "steps")], tmp)
             runs["steps"].append({"wall": wall, **parts})
     return {k: {key: statistics.median(r[key] for r in v) for key in v[0]} for k, v in runs.items()}
@@ -120,7 +121,7 @@ def markdown(data: dict[str, Any]) -> str:
             ", ".join(f"{k} {c.fmt(v)}" for k, v in m["bare"].items() if k != "wall"),
         ]
     ]
-    rows.append(["`roilqr run burgers` (CLI)", c.fmt(m["cli"]["wall"]), "-"])
+    rows.append(["`roilqr run burgers` (CLI)", c.fmt(m["cli"]["wall"]), f"solve {c.fmt(m['cli']['solve'])}"])
     rows.append(
         [
             "CLI steps in one process",
@@ -136,7 +137,9 @@ def markdown(data: dict[str, Any]) -> str:
             "measured "
             "alternately in one run. CLI minus bare = what roilqr adds on top of Ray's own start.",
             c.table(["what", "wall s", "breakdown (s)"], rows),
-            f"CLI - bare = {m['cli']['wall'] - m['bare']['wall']:.2f} s.",
+            f"CLI - bare = {m['cli']['wall'] - m['bare']['wall']:.2f} s; CLI - (bare + its own solve) = "
+            f"{m['cli']['above_bare_and_solve']:.2f} s (median of the rounds' differences; each round's bare run "
+            "and CLI run side by side). The CLI writes its results and plots while the cluster shuts down.",
         ]
     )
 
