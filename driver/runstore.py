@@ -142,13 +142,14 @@ class RunStore:
                 raise ConfigError(f"{self.display} has no {name}") from None
             raise RoilqrError(f"cannot read {self.uri(name)}: {first_line(exc)}") from None
 
-    def _read_whole(self, path: str, attempts: int = 5) -> bytes:
+    def _read_whole(self, path: str, attempts: int = 8) -> bytes:
         """One object, all from one version of it.
 
         A streamed read is several ranged GETs, and an object replaced between
         them reads as the head of one version and the tail of another.  One GET
         of the size just looked up returns bytes of a single version; a size that
-        differs before and after means it was replaced meanwhile, so read again.
+        differs before and after means it was replaced meanwhile, so read again
+        (8 tries over about 1.8 s; a run rewrites its manifest once per iteration).
         """
         for attempt in range(attempts):
             try:
