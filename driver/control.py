@@ -41,7 +41,8 @@ from roilqr_dist.adaptive import BasisState
 from roilqr_dist.backend import SerialBackend
 from roilqr_dist.config import RunConfig, from_dict
 from roilqr_dist.errors import ConfigError, SimulationError
-from roilqr_dist.rollouts import NOISE_STREAM, closed_loop, stream
+from roilqr_dist.policy import noise_draws
+from roilqr_dist.rollouts import closed_loop
 from roilqr_dist.solver import LoopState, solve
 from roilqr_dist.validation import non_negative, one_of, optional_int, positive_int
 
@@ -92,13 +93,6 @@ class ControlOptions:
 
     def to_dict(self) -> dict[str, Any]:
         return {**dataclasses.asdict(self), "modes": list(self.modes)}
-
-
-def noise_draws(sigma: float, seed: int, episode: int, steps: int, n_x: int) -> np.ndarray | None:
-    """Process noise of one episode [S, n_x], as ``roilqr evaluate`` draws it (None for sigma = 0)."""
-    if sigma == 0:
-        return None
-    return stream(seed, NOISE_STREAM, episode).standard_normal((steps, n_x)) * sigma
 
 
 def replan_seed(seed: int, episode: int, replan: int) -> int:

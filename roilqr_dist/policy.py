@@ -219,8 +219,7 @@ class FeedbackPolicy:
         if noise_sigma > 0:
             noise = np.empty((e, horizon, n_x))
             for row, episode in enumerate(indices):
-                noise[row] = stream(seed, NOISE_STREAM, int(episode)).standard_normal((horizon, n_x))
-            noise *= noise_sigma
+                noise[row] = noise_draws(noise_sigma, seed, int(episode), horizon, n_x)
         offsets = np.zeros((e, horizon, self.n_u))
         feedback = self.feedback if loop == "closed" else None
         costs, controls, states = closed_loop(
@@ -236,6 +235,13 @@ class FeedbackPolicy:
                 f"{(self.horizon, self.n_x, self.n_u)}, "
                 f"the problem {problem.name} {dims}"
             )
+
+
+def noise_draws(sigma: float, seed: int, episode: int, steps: int, n_x: int) -> np.ndarray | None:
+    """Process noise of one episode [steps, n_x] (None for sigma = 0): ``evaluate`` and ``control`` draw the same."""
+    if sigma == 0:
+        return None
+    return stream(seed, NOISE_STREAM, episode).standard_normal((steps, n_x)) * sigma
 
 
 def evaluate_episodes(
