@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import signal
 import socket
 from collections.abc import Callable
 
@@ -40,6 +41,70 @@ def _init(where: str, **kwargs) -> None:
         raise RoilqrError(
             f"cannot {'start' if where == 'embedded' else 'connect to'} Ray ({where}): {first_line(exc)}"
         ) from None
+
+
+# Ray waits a fixed 30 s for a new node's raylet to register with its GCS and then raises a bare
+# Exception with this text, leaving the processes it started running.  On a machine loaded far past its
+# cores (a CI runner, a sweep beside other jobs) a raylet can miss that wait once and make it the next time.
+_STARTUP_TIMEOUT = "timed out during startup"
+START_ATTEMPTS = 2
+
+
+def _children() -> dict[int, list[int]]:
+    """Parent pid -> child pids of every process this user can see (Linux /proc; empty elsewhere)."""
+    tree: dict[int, list[int]] = {}
+    try:
+        names = os.listdir("/proc")
+    except OSError:
+        return tree
+    for name in names:
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat", "rb") as f:
+                stat = f.read()
+        except OSError:
+            continue
+        ppid = int(stat[stat.rindex(b")") + 2 :].split()[1])  # the name in (...) may hold spaces
+        tree.setdefault(ppid, []).append(int(name))
+    return tree
+
+
+def _descendants(pid: int) -> set[int]:
+    tree, found, todo = _children(), set(), [pid]
+    while todo:
+        for child in tree.get(todo.pop(), ()):
+            if child not in found:
+                found.add(child)
+                todo.append(child)
+    return found
+
+
+def _kill(pids: set[int]) -> None:
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
+
+
+def _start_embedded(num_cpus: int, temp_dir: str, quiet: dict) -> None:
+    """Start the embedded cluster; after Ray's raylet start-up timeout, kill what it left and try again."""
+    for attempt in range(1, START_ATTEMPTS + 1):
+        before = _descendants(os.getpid())
+        try:
+            _init("embedded", num_cpus=num_cpus, _temp_dir=temp_dir, **quiet)
+            return
+        except Exception as exc:
+            if _STARTUP_TIMEOUT not in str(exc):
+                raise
+            _kill(_descendants(os.getpid()) - before)  # the failed node's GCS, raylet, reaper and agents
+            if attempt == START_ATTEMPTS:
+                raise RoilqrError(
+                    f"cannot start Ray (embedded): its raylet did not register within Ray's 30 s, "
+                    f"{START_ATTEMPTS} times; is the machine overloaded? ({first_line(exc)})"
+                ) from None
+            logger.warning("Ray's raylet did not register within 30 s (machine overloaded?); starting again")
 
 
 # Seconds to wait for a cluster's GCS port before calling it unreachable
@@ -93,7 +158,7 @@ def connect(
         os.makedirs(temp_dir, exist_ok=True)
         os.environ["RAY_TMPDIR"] = temp_dir  # the workers and raylet see the same short path
         try:
-            _init("embedded", num_cpus=num_cpus or os.cpu_count() or 1, _temp_dir=temp_dir, **quiet)
+            _start_embedded(num_cpus or os.cpu_count() or 1, temp_dir, quiet)
         except RoilqrError:
             if created:
                 shutil.rmtree(temp_dir, ignore_errors=True)
