@@ -27,11 +27,31 @@ import pytest
 _ENV = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "disabled"}
 
 
+# Files that start Ray clusters of their own in subprocesses (a local head running jobs, multi-node
+# ``cluster_utils.Cluster`` scenarios, CLI runs killed and resumed on embedded clusters).  Under
+# ``pytest -n`` (``--dist loadgroup``) they are one unit of work, run one after the other on one
+# process, so two of them never load the machine at once; every other file is a unit of its own.
+OWN_CLUSTERS = frozenset(
+    {
+        "test_cluster_start.py",
+        "test_local_cluster.py",
+        "test_pool_cluster.py",
+        "test_resume_windows.py",
+        "test_shared_cluster.py",
+        "test_sweep_cluster.py",
+    }
+)
+
+
 def pytest_collection_modifyitems(config, items):
-    """Every test that uses the shared Ray cluster is a `ray` test, whether or not it says so."""
+    """Every test that uses the shared Ray cluster is a `ray` test; each file is an xdist unit (see above)."""
     for item in items:
         if "ray_cluster" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.ray)
+        name = item.nodeid.split("::", 1)[0].rsplit("/", 1)[-1]
+        item.add_marker(pytest.mark.xdist_group("own-clusters" if name in OWN_CLUSTERS else name))
+    if hasattr(config, "workerinput"):  # an xdist worker: the longest unit (about half the suite) goes first
+        items.sort(key=lambda item: item.nodeid.split("::", 1)[0].rsplit("/", 1)[-1] not in OWN_CLUSTERS)
 
 
 @pytest.fixture(scope="session")

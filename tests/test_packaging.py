@@ -44,11 +44,11 @@ def test_the_test_extra_holds_what_the_tests_import_and_dev_the_tools():
     # pytest-xdist is not imported: `pytest -n 2` runs the suite on 2 processes with it.
     assert {"pytest", "pytest-xdist", "matplotlib", "jsonschema", "pyyaml", "moto"} == test
     readme = (ROOT / "README.md").read_text()
-    assert ".venv/bin/python -m pytest -q\n" in readme
+    assert ".venv/bin/python -m pytest -q -n 2\n" in readme
     assert [r.split(">=")[0] for r in extras["dev"]] == ["ruff"]
     ci = (ROOT / ".ci" / "run").read_text()
     assert "pip install -e '.[test]'" in ci and "pip install -e '.[dev]'" in ci and ".ci/floors" in ci
-    assert "\n.venv/bin/python -m pytest -q || tests=$?\n" in ci  # exactly the README's test command
+    assert "\n.venv/bin/python -m pytest -q -n 2 || tests=$?\n" in ci  # exactly the README's test command
 
 
 def test_the_wheel_installs_the_three_import_packages():
