@@ -251,6 +251,8 @@ def run(
     if resume_state is None:
         _note_projection(model, run_config, reporter)
     out_dir, created = _prepare_output(output) if output is not None else (None, False)
+    if out_dir is not None and backend == "ray":
+        artifacts.preload_plots()  # overlaps the cluster's start
     try:
         rollouts, close, where = open_backend(
             backend,
