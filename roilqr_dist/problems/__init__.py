@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import kernels
 from .base import Problem, QuadraticCost
 from .burgers import Burgers, BurgersConfig
 from .kuramoto_sivashinsky import KuramotoSivashinsky, KuramotoSivashinskyConfig
@@ -33,6 +32,8 @@ def prewarm() -> list[str]:
     (``python -c "from roilqr_dist.problems import prewarm; prewarm()"``)
     so that no run pays the compile cost.  Returns the problems stepped.
     """
+    from . import kernels  # numba (about 0.5 s to import) only where a compiled kernel runs
+
     saved, kernels.PARALLEL_MIN_WORK = kernels.PARALLEL_MIN_WORK, 0  # tiny batches, through the threaded variants
     done = []
     try:
