@@ -279,7 +279,7 @@ def run(
                 callback(record, state)
 
         result = solve(model, run_config.solver, rollouts, on_iteration=step_done, resume=resume_state)
-        workers_final = rollouts.workers_alive()
+        workers_final, simulated = rollouts.workers_alive(), rollouts.simulator_seconds()
     except BaseException:
         rollouts.close()
         close()
@@ -289,6 +289,8 @@ def run(
     try:
         policy, note = artifacts.policy_from_result(run_config, model, result)
         info = {"backend": backend, "address": where, "workers": workers_final, "resumed": resume is not None}
+        if simulated is not None:
+            info["simulator_seconds"] = simulated  # every process's steps (a pool's: its workers')
         if hasattr(rollouts, "first_worker_seconds"):
             info["first_worker_seconds"] = rollouts.first_worker_seconds  # the pool's wait for its first worker
         if out_dir is not None:

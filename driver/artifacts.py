@@ -91,6 +91,7 @@ def iterations_table(run_config, result) -> pa.Table:
             columns[name].append(getattr(r, name))
         for phase in PHASES:
             columns[f"seconds_{phase}"].append(float(r.seconds.get(phase, 0.0)))
+        columns["seconds_in_simulator"].append(float(sum(r.simulator_seconds.values())))
     schema = schema.with_metadata(
         f.metadata(
             f.ITERATIONS_FORMAT,

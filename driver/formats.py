@@ -178,6 +178,8 @@ def iterations_schema(phases: tuple[str, ...]) -> pa.Schema:
         pa.field("refine_step", pa.float64(), nullable=False),
     ]
     fields += [pa.field(f"seconds_{phase}", pa.float64(), nullable=False) for phase in phases]
+    # of those, the driver's own seconds in the model's step (all of them with the serial backend, none on a pool)
+    fields.append(pa.field("seconds_in_simulator", pa.float64(), nullable=False))
     return pa.schema(fields)
 
 

@@ -27,6 +27,7 @@ from . import certificate
 from .certificate import Gradient
 from .problems.base import Problem
 from .rollouts import (
+    SIMULATOR,
     Gains,
     Nominal,
     PerturbSpec,
@@ -78,6 +79,14 @@ class RolloutBackend(ABC):
         """Per phase of the current iteration, what a distributed backend measured (units, utilisation); {} here."""
         return {}
 
+    def simulator_seconds(self) -> float | None:
+        """Seconds this backend's processes have spent inside the model's step so far (None: not measured).
+
+        A profile's denominator for the workers: the solver's own phase clock
+        sees only the steps taken in its process (an in-process backend's).
+        """
+        return None
+
     def close(self) -> None:  # noqa: B027 - optional: most backends hold nothing
         """Release whatever the backend holds."""
 
@@ -95,9 +104,13 @@ class SerialBackend(RolloutBackend):
         self.problem = problem
         self._nominal: Nominal | None = None
         self._last_candidates: tuple[np.ndarray, np.ndarray] | None = None
+        self._simulator_start = SIMULATOR.seconds
 
     def forward(self, controls: np.ndarray) -> np.ndarray:
         return forward(self.problem, controls)
+
+    def simulator_seconds(self) -> float:
+        return SIMULATOR.seconds - self._simulator_start
 
     def accepted_states(self, controls: np.ndarray) -> tuple[np.ndarray, int]:
         cached = reuse_candidate(self._last_candidates, controls)

@@ -11,6 +11,7 @@ of workers.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -27,6 +28,22 @@ from .problems.base import Problem
 INIT_STREAM = 0
 PERTURB_STREAM = 1
 NOISE_STREAM = 2
+
+
+class SimulatorClock:
+    """Seconds this process has spent inside models' ``step``: every rollout steps through :func:`_step`.
+
+    Process-wide, like the model it times: the solver's phase clock reads it to
+    split each phase into the simulator's own time and the rest (in-process
+    backends), and a pool worker reports its reading for the pool's statistics.
+    """
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+        self.calls = 0
+
+
+SIMULATOR = SimulatorClock()
 
 # Rows of one simulator call are capped at this many state entries (~256 MB).
 MAX_BATCH_ENTRIES = 1 << 25
@@ -120,6 +137,7 @@ def _checked(problem: Problem, states: np.ndarray, what: str, expected_rows: int
 
 
 def _step(problem: Problem, states: np.ndarray, controls: np.ndarray, what: str) -> np.ndarray:
+    started = time.perf_counter()
     try:
         with np.errstate(all="ignore"):  # non-finite results are reported by _checked, by name
             out = np.asarray(problem.step(states, controls), dtype=float)
@@ -127,6 +145,9 @@ def _step(problem: Problem, states: np.ndarray, controls: np.ndarray, what: str)
         raise
     except Exception as exc:  # a user's model raised: name it and the step
         raise SimulationError(f"{problem.name}: step raised {type(exc).__name__}: {exc} during {what}") from exc
+    finally:
+        SIMULATOR.seconds += time.perf_counter() - started
+        SIMULATOR.calls += 1
     return out
 
 

@@ -35,7 +35,7 @@ from .initial import initial_controls, projected_initial
 from .limits import Limits
 from .pod import pod_basis
 from .problems.base import Problem
-from .rollouts import Gains, Nominal, PerturbSpec
+from .rollouts import SIMULATOR, Gains, Nominal, PerturbSpec
 from .step import MAX_ATTEMPTS, Attempt, ReducedModel, open_loop_step, regularised_step
 from .stopping import STOP_MESSAGES, no_progress_since_check, resumed_stop
 from .sysid import identify_with_holdout
@@ -81,6 +81,8 @@ class IterationRecord:
     certified: bool = False  # the check passed (certificate <= gtol)
     gradient_norm: float | None = None  # |g| of the projected full-order gradient (None: not checked)
     refine_step: float = 0.0  # accepted step size along the check's dU = -H^-1 g (0: none taken)
+    # Of ``seconds``, per phase: this process's time inside the model's step (see _Clock).
+    simulator_seconds: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -169,16 +171,19 @@ class _Run:
 
 
 class _Clock:
-    """Wall seconds per phase of one iteration."""
+    """Wall seconds per phase of one iteration, and of those the seconds this process spent in the model's step
+    (an in-process backend's every step; a pool's driver steps nothing, its workers report their own)."""
 
     def __init__(self) -> None:
         self.seconds = dict.fromkeys(PHASES, 0.0)
-        self._last = time.perf_counter()
+        self.simulator = dict.fromkeys(PHASES, 0.0)
+        self._last, self._last_sim = time.perf_counter(), SIMULATOR.seconds
 
     def lap(self, phase: str) -> None:
-        now = time.perf_counter()
+        now, sim = time.perf_counter(), SIMULATOR.seconds
         self.seconds[phase] += now - self._last
-        self._last = now
+        self.simulator[phase] += sim - self._last_sim
+        self._last, self._last_sim = now, sim
 
 
 def pod_step(run: _Run, states: np.ndarray, basis: adaptive.BasisState) -> tuple[np.ndarray | None, int, float]:
@@ -323,6 +328,7 @@ def iterate(run: _Run, work: LoopState, states: np.ndarray, cost: float):
         mu=attempt.mu_used if attempt.accepted else attempt.mu,
         workers=backend.workers_alive(),
         seconds=clock.seconds,
+        simulator_seconds=clock.simulator,
         trust_ratio=trust,
         predicted_decrease=predicted,
         trusted=trusted,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
+import time
 
 import numpy as np
 import pyarrow as pa
@@ -14,8 +15,10 @@ import pytest
 from driver import artifacts
 from driver.cli import main
 from driver.formats import read_policy
+from driver.results import phase_seconds
 from roilqr_dist.backend import SerialBackend
 from roilqr_dist.config import resolve
+from roilqr_dist.rollouts import SIMULATOR
 from roilqr_dist.solver import PHASES, solve
 
 
@@ -55,7 +58,7 @@ def test_iterations_parquet_matches_records(burgers_run):
     ]
     fields += ["trust_ratio", "predicted_decrease", "holdout_residual", "trusted", "basis_level", "memory"]
     fields += ["certificate", "certified", "gradient_norm", "refine_step"]
-    expected = fields + [f"seconds_{p}" for p in PHASES]
+    expected = fields + [f"seconds_{p}" for p in PHASES] + ["seconds_in_simulator"]
     assert table.column_names == expected
     assert table.schema.field("iteration").type == pa.int32()
     assert table.schema.field("cost").type == pa.float64()
@@ -66,6 +69,8 @@ def test_iterations_parquet_matches_records(burgers_run):
         )
     for phase in PHASES:
         assert table.column(f"seconds_{phase}").to_pylist() == [r.seconds[phase] for r in result.records]
+    in_simulator = table.column("seconds_in_simulator").to_pylist()
+    assert in_simulator == [sum(r.simulator_seconds.values()) for r in result.records]
 
 
 def test_trajectory_parquet_matches_states(burgers_run):
@@ -228,3 +233,39 @@ def test_plot_of_a_non_results_dir_is_one_line(tmp_path, capsys):
     assert main(["plot", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "iterations.parquet" in err
+
+
+class _TimedBurgers:
+    """Burgers that times its own steps (the independent measure of the simulator's time)."""
+
+    def __init__(self, problem) -> None:
+        self._problem, self.own_seconds = problem, 0.0
+
+    def __getattr__(self, name):
+        return getattr(self._problem, name)
+
+    def step(self, states, controls):
+        started = time.perf_counter()
+        try:
+            return self._problem.step(states, controls)
+        finally:
+            self.own_seconds += time.perf_counter() - started
+
+
+def test_the_simulator_time_is_split_out_of_the_phases_and_matches_the_models_own_clock():
+    run_config = resolve("burgers", {"max_iter": 3})
+    problem = _TimedBurgers(run_config.build_problem())
+    before = SIMULATOR.seconds
+    result = solve(problem, run_config.solver, SerialBackend(problem))
+    total = SIMULATOR.seconds - before
+    # The clock around every step agrees with the model's own, up to the wrapper's few microseconds per call.
+    assert problem.own_seconds <= total <= problem.own_seconds * 1.05 + 1e-3
+    in_records = sum(sum(r.simulator_seconds.values()) for r in result.records)
+    assert 0.5 * total < in_records <= total  # all but the steps before the first iteration (its forward pass)
+    for r in result.records:  # the steps of a phase are part of its wall time
+        assert all(0.0 <= r.simulator_seconds[p] <= r.seconds[p] + 1e-9 for p in PHASES)
+        assert r.simulator_seconds["pod"] == r.simulator_seconds["backward"] == 0.0  # linear algebra only
+    split = phase_seconds(result)
+    assert split["simulator"] == pytest.approx(in_records, rel=1e-12)
+    assert sum(split.values()) == pytest.approx(result.seconds, rel=1e-9)  # a partition of the solver's time
+    assert min(split.values()) >= 0.0

@@ -180,6 +180,9 @@ def test_api_run_writes_per_phase_pool_stats_and_takes_a_worker_timeout(ray_clus
     assert result.final_cost == ref.final_cost
     summary = json.loads((out / "summary.json").read_text())
     assert summary["run"]["first_worker_seconds"] >= 0
+    # The driver steps nothing on a pool; its (at most 2) workers' steps fit in their share of the solve.
+    assert summary["seconds_by_phase"]["simulator"] == 0.0
+    assert 0.0 < summary["run"]["simulator_seconds"] <= 2 * summary["seconds"]
     for record in summary["records"]:
         pool = record["pool"]
         assert set(pool) >= {"perturb", "candidates", "forward"}

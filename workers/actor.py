@@ -31,6 +31,7 @@ import ray
 from roilqr_dist import certificate, horizon, ram
 from roilqr_dist.policy import evaluate_episodes
 from roilqr_dist.rollouts import (
+    SIMULATOR,
     Block,
     Gains,
     Nominal,
@@ -57,6 +58,10 @@ class RolloutWorkerImpl:
         if ray.is_initialized():
             node_id = ray.get_runtime_context().get_node_id()
         return {"pid": os.getpid(), "node_id": node_id}
+
+    def simulator_seconds(self) -> float:
+        """Seconds this worker process has spent inside the model's step (roilqr_dist.rollouts.SIMULATOR)."""
+        return SIMULATOR.seconds
 
     def set_view(self, spec: Mapping[str, Any] | None) -> int:
         """Roll out the sub-problem ``spec`` (a :class:`~roilqr_dist.horizon.HorizonSpec` dict) from now on.

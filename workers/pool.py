@@ -284,6 +284,16 @@ class WorkerPool(RolloutBackend):
             for phase, runs in self._stats.items()
         }
 
+    def simulator_seconds(self) -> float:
+        """The live workers' seconds inside the model's step since they started (a replaced worker's are lost)."""
+        total = 0.0
+        for ref in [slot.actor.simulator_seconds.remote() for slot in list(self.slots.live)]:
+            try:
+                total += float(ray.get(ref, timeout=30))
+            except (ray.exceptions.RayError, TimeoutError):  # a worker lost since the last phase: not counted
+                pass
+        return total
+
     def close(self) -> None:
         self.slots.close()
         self._nominal_ref = None
