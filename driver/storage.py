@@ -22,6 +22,7 @@ argument, exit 2); refused credentials or an unreachable endpoint is a
 from __future__ import annotations
 
 import os
+import re
 from datetime import timedelta
 from pathlib import Path
 from urllib.parse import parse_qsl, urlsplit
@@ -210,30 +211,29 @@ def _s3(parts, shown: str) -> tuple[pafs.S3FileSystem, pafs.S3FileSystem, str]:
         raise RoilqrError(f"cannot open {shown}: {_first_line(exc)}") from None
 
 
+# Words of an unreachable endpoint, checked first: its text names the endpoint, whose port may hold "403".
+_UNREACHABLE = (
+    "NETWORK_CONNECTION",
+    "curlCode",
+    "CURL error",
+    "UNAVAILABLE",
+    "resolve",
+    "connect",
+    "timed out",
+    "Timeout",
+)
+_REFUSED = re.compile(r"ACCESS_DENIED|SIGNATURE_DOES_NOT_MATCH|INVALID_ACCESS_KEY|Forbidden|credentials|\b403\b")
+
+
 def _remote_error(shown: str, exc: OSError) -> RoilqrError:
     text = _first_line(exc)
-    if any(
-        k in text
-        for k in ("ACCESS_DENIED", "SIGNATURE_DOES_NOT_MATCH", "INVALID_ACCESS_KEY", "Forbidden", "credentials", "403")
-    ):
+    if any(k in text for k in _UNREACHABLE):
+        return RoilqrError(f"{shown}: cannot reach the store ({text}); check AWS_ENDPOINT_URL and the network")
+    if _REFUSED.search(text):
         return RoilqrError(
             f"{shown}: the store refused the credentials ({text}); check AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY, "
             "AWS_PROFILE or the instance role"
         )
-    if any(
-        k in text
-        for k in (
-            "NETWORK_CONNECTION",
-            "curlCode",
-            "CURL error",
-            "UNAVAILABLE",
-            "resolve",
-            "connect",
-            "timed out",
-            "Timeout",
-        )
-    ):
-        return RoilqrError(f"{shown}: cannot reach the store ({text}); check AWS_ENDPOINT_URL and the network")
     return RoilqrError(f"{shown}: {text}")
 
 

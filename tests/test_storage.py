@@ -292,3 +292,26 @@ def test_an_endpoint_that_never_answers_fails_in_seconds(s3_env, monkeypatch):
         for conn in held:
             conn.close()
         server.close()
+
+
+def test_an_unreachable_endpoint_whose_port_holds_403_is_not_called_refused_credentials():
+    import socket
+
+    with socket.socket() as s:  # a free port; the text names it
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    fs = pafs.S3FileSystem(
+        endpoint_override=f"http://127.0.0.1:{port}",
+        access_key="a",
+        secret_key="b",
+        connect_timeout=1,
+        request_timeout=1,
+        retry_strategy=pafs.AwsStandardS3RetryStrategy(max_attempts=1),
+    )
+    with pytest.raises(OSError) as caught:
+        fs.get_file_info("bucket")
+    text = str(caught.value)  # pyarrow's own words, with the port put as 40399 wherever it appears
+    exc = OSError(text.replace(str(port), "40399"))
+    assert "40399" in str(exc)
+    assert "cannot reach the store" in str(storage._remote_error("s3://b/p", exc))
+    assert "refused the credentials" in str(storage._remote_error("s3://b/p", OSError("HTTP 403 Forbidden")))
