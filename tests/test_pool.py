@@ -86,6 +86,7 @@ def test_perturb_is_arrow_in_the_snapshot_schema_and_equals_serial():
         info = pool.workers()
         assert len(info) == pool.workers_alive() == 2
         assert all(isinstance(w["pid"], int) and w["node_id"] for w in info)
+        assert all(0.0 < w["start_s"] < pool.slots.spawn_timeout_s for w in info)  # when each answered its ping
         actors = [s.actor for s in pool.slots.live]
     import time
 

@@ -153,6 +153,7 @@ def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cl
             assert pool.hung == 1 and pool.failures == 1, (pool.hung, pool.failures, disturbed, undisturbed)
             assert stopped[0]["pid"] not in {w["pid"] for w in pool.workers()}
             assert pool.workers_alive() == 2, (disturbed, undisturbed)  # replaced
+            (replacement_start,) = [w["start_s"] for w in pool.workers() if w["wid"] == stopped[0]["wid"]]
     finally:
         for s in stopped:  # never leave a stopped process behind
             try:
@@ -162,8 +163,8 @@ def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cl
     _assert_same(result, ref)
     hung_lines = [r.getMessage() for r in caplog.records if "is hung" in r.getMessage()]
     assert len(hung_lines) == 1 and f"worker {stopped[0]['wid']} (pid {stopped[0]['pid']}" in hung_lines[0]
-    # Documented bound: the worker timeout plus a few seconds (the replacement's start).
-    assert disturbed - undisturbed <= timeout + 8.0, (disturbed, undisturbed)
+    # Documented bound: the worker timeout, the replacement's start (as the pool measured it) and a few seconds.
+    assert disturbed - undisturbed <= timeout + replacement_start + 8.0, (disturbed, undisturbed, replacement_start)
 
 
 @pytest.mark.ray

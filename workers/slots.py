@@ -46,6 +46,8 @@ class Slot:
     failures: int = 0
     pid: int | None = None
     node_id: str | None = None
+    spawned_at: float = 0.0  # monotonic time of the current actor's start
+    start_s: float | None = None  # seconds from its start until the manager saw it answer (None: not yet)
 
     def describe(self) -> str:
         where = f"pid {self.pid}" if self.pid is not None else "not started"
@@ -53,7 +55,13 @@ class Slot:
         return f"worker {self.wid} ({where}{node})"
 
     def info(self) -> dict:
-        return {"wid": self.wid, "pid": self.pid, "node_id": self.node_id, "failures": self.failures}
+        return {
+            "wid": self.wid,
+            "pid": self.pid,
+            "node_id": self.node_id,
+            "failures": self.failures,
+            "start_s": self.start_s,
+        }
 
 
 def _on_this_host(node_id: str) -> bool:
@@ -129,6 +137,7 @@ class ActorSlots:
             if slot.wid == self._next_wid:
                 self._next_wid += 1
         slot.actor, slot.pid, slot.node_id = self.factory(self.worker_cpus if cpus is None else cpus), None, None
+        slot.spawned_at, slot.start_s = time.monotonic(), None
         self._pending[slot.actor.ping.remote()] = (slot, time.monotonic() + self.spawn_timeout_s)
 
     def settle(self, ref: ray.ObjectRef) -> Slot | None:
@@ -138,6 +147,7 @@ class ActorSlots:
             self.fault(slot, replace=False)
             return None
         slot.pid, slot.node_id = out.value["pid"], out.value["node_id"]
+        slot.start_s = time.monotonic() - slot.spawned_at
         self.live.append(slot)
         self._first_live_at = self._first_live_at or time.monotonic()
         return slot
