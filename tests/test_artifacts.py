@@ -255,11 +255,13 @@ class _TimedBurgers:
 def test_the_simulator_time_is_split_out_of_the_phases_and_matches_the_models_own_clock():
     run_config = resolve("burgers", {"max_iter": 3})
     problem = _TimedBurgers(run_config.build_problem())
-    before = SIMULATOR.seconds
+    problem.step(problem.x0[None, :], np.zeros((1, problem.n_u)))  # compiled (or loaded) before it is timed
+    problem.own_seconds = 0.0
+    before, calls = SIMULATOR.seconds, SIMULATOR.calls
     result = solve(problem, run_config.solver, SerialBackend(problem))
-    total = SIMULATOR.seconds - before
-    # The clock around every step agrees with the model's own, up to the wrapper's few microseconds per call.
-    assert problem.own_seconds <= total <= problem.own_seconds * 1.05 + 1e-3
+    total, calls = SIMULATOR.seconds - before, SIMULATOR.calls - calls
+    # The clock around every step agrees with the model's own, up to the wrapper's microseconds per call.
+    assert problem.own_seconds <= total <= problem.own_seconds * 1.02 + calls * 20e-6 + 1e-3, (total, calls)
     in_records = sum(sum(r.simulator_seconds.values()) for r in result.records)
     assert 0.5 * total < in_records <= total  # all but the steps before the first iteration (its forward pass)
     for r in result.records:  # the steps of a phase are part of its wall time

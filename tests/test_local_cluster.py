@@ -271,7 +271,8 @@ def test_submit_to_a_store_then_fetch(head, s3_env, tmp_path):
         doc = {k: v for k, v in doc.items() if k not in volatile}
         # per record: wall times, and what only a pool has (its live workers, per-phase units and utilisation)
         doc["records"] = [
-            {k: v for k, v in r.items() if k not in ("seconds", "workers", "pool")} for r in doc["records"]
+            {k: v for k, v in r.items() if k not in ("seconds", "simulator_seconds", "workers", "pool")}
+            for r in doc["records"]
         ]
         return doc
 

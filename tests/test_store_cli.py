@@ -107,7 +107,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["allen_cahn", "--set", "N=16", "--set", "max_iter=4", "--backend", "serial", "--quiet"]
 # Fields that legitimately differ between two runs of the same seed: wall-clock times and the run info.
 VOLATILE_SUMMARY = ("seconds", "seconds_by_phase", "run")
-VOLATILE_RECORD = ("seconds",)
+VOLATILE_RECORD = ("seconds", "simulator_seconds")  # wall times
 
 
 def _raw(server) -> pafs.S3FileSystem:

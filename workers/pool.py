@@ -286,11 +286,13 @@ class WorkerPool(RolloutBackend):
 
     def simulator_seconds(self) -> float:
         """The live workers' seconds inside the model's step since they started (a replaced worker's are lost)."""
+        refs = [slot.actor.simulator_seconds.remote() for slot in list(self.slots.live)]
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=5.0) if refs else ([], [])
         total = 0.0
-        for ref in [slot.actor.simulator_seconds.remote() for slot in list(self.slots.live)]:
+        for ref in ready:  # a worker lost or stopped since the last phase is not counted
             try:
-                total += float(ray.get(ref, timeout=30))
-            except (ray.exceptions.RayError, TimeoutError):  # a worker lost since the last phase: not counted
+                total += float(ray.get(ref))
+            except ray.exceptions.RayError:
                 pass
         return total
 
