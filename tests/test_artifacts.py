@@ -260,8 +260,10 @@ def test_the_simulator_time_is_split_out_of_the_phases_and_matches_the_models_ow
     before, calls = SIMULATOR.seconds, SIMULATOR.calls
     result = solve(problem, run_config.solver, SerialBackend(problem))
     total, calls = SIMULATOR.seconds - before, SIMULATOR.calls - calls
-    # The clock around every step agrees with the model's own, up to the wrapper's microseconds per call.
-    assert problem.own_seconds <= total <= problem.own_seconds * 1.02 + calls * 20e-6 + 1e-3, (total, calls)
+    # The clock around every step holds the model's own and little more: the wrapper's few microseconds per call,
+    # and whatever preemption lands between the two clocks on a loaded machine (the floors' CI step runs beside
+    # the tests: up to ~70 us per call there).
+    assert problem.own_seconds <= total <= problem.own_seconds * 1.1 + calls * 100e-6, (total, calls)
     in_records = sum(sum(r.simulator_seconds.values()) for r in result.records)
     assert 0.5 * total < in_records <= total  # all but the steps before the first iteration (its forward pass)
     for r in result.records:  # the steps of a phase are part of its wall time
