@@ -24,6 +24,18 @@ if str(ROOT) not in sys.path:  # run as `python benchmarks/x.py` from anywhere
 DEFAULT_OUT = ROOT / "benchmarks" / "results"
 
 
+def subprocess_env(ray_tmpdir: str) -> dict[str, str]:
+    """The environment of a benchmark's child run: no inherited RAY_* settings, no usage stats, Ray's temp dir
+    inside the run, and this checkout first on PYTHONPATH."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
+    env.update(
+        RAY_USAGE_STATS_ENABLED="0",
+        RAY_TMPDIR=ray_tmpdir,
+        PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
+    )
+    return env
+
+
 def machine() -> dict[str, Any]:
     """What the numbers were measured on, and how busy it was when the run started."""
     cpu = platform.processor() or platform.machine()

@@ -63,9 +63,7 @@ def run_case(problem: str, overrides: dict[str, Any], flags: list[str], tmp: str
     argv = [sys.executable, "-m", "driver", "run", problem, "--quiet", "--output", out, *flags]
     for key, value in overrides.items():
         argv += ["--set", f"{key}={value}"]
-    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
-    env.update(RAY_USAGE_STATS_ENABLED="0", RAY_TMPDIR=tmp)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(c.ROOT), os.environ.get("PYTHONPATH")]))
+    env = c.subprocess_env(tmp)
     started = time.perf_counter()
     proc = subprocess.run(argv, cwd=str(c.ROOT), env=env, capture_output=True, text=True, timeout=3600)
     wall = time.perf_counter() - started

@@ -76,19 +76,9 @@ print(json.dumps({n: b - a for n, a, b in zip(names, t[:-1], t[1:])}))
 """
 
 
-def _env(tmp: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
-    env.update(
-        RAY_USAGE_STATS_ENABLED="0",
-        RAY_TMPDIR=tmp,
-        PYTHONPATH=os.pathsep.join(filter(None, [str(c.ROOT), os.environ.get("PYTHONPATH")])),
-    )
-    return env
-
-
 def _timed(argv: list[str], tmp: str) -> tuple[float, dict[str, float]]:
     started = time.perf_counter()
-    proc = subprocess.run(argv, env=_env(tmp), cwd=str(c.ROOT), capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(argv, env=c.subprocess_env(tmp), cwd=str(c.ROOT), capture_output=True, text=True, timeout=300)
     wall = time.perf_counter() - started
     if proc.returncode != 0:
         raise SystemExit(f"{argv[:4]} failed (rc {proc.returncode}):\n{proc.stderr[-3000:]}")
