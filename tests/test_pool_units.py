@@ -110,6 +110,42 @@ def test_allen_cahn_bit_identical_for_1_2_3_workers(ray_cluster, num_workers, wo
 
 
 @pytest.mark.ray
+def test_a_slow_first_worker_and_its_anchor_leave_the_pool_at_its_target(ray_cluster):
+    """The first worker starts slower than start() waits: an anchor joins, and the late worker is retired."""
+    import ray
+
+    from workers.slots import ActorSlots
+
+    @ray.remote
+    class Sleepy:
+        def __init__(self, delay: float) -> None:
+            time.sleep(delay)
+
+        def ping(self) -> dict:
+            return {"pid": os.getpid(), "node_id": ray.get_runtime_context().get_node_id()}
+
+    def factory(cpus: float):  # the CPU-reserving worker is slow; the anchor (0 CPU) is not
+        return Sleepy.options(num_cpus=cpus).remote(7.0 if cpus > 0 else 0.0)
+
+    slots = ActorSlots(factory, 1, placement_wait_s=0.0)
+    try:
+        slots.start()  # waits placement_wait_s + 5 s for the first, then starts the anchor
+        assert len(slots.live) == 1 and len(slots.refs()) == 1  # the anchor live, the slow one starting
+        ready, _ = ray.wait(slots.refs(), num_returns=1, timeout=30)
+        assert ready, "the slow worker never answered"
+        assert slots.answered(ready[0]) is None  # surplus: retired, not handed work
+        assert len(slots.live) == 1 and slots.refs() == [] and slots.failures == 0
+        slots.reconcile(grow_wait_s=0.0)
+        assert len(slots.live) == 1
+    finally:
+        slots.close()
+
+
+def _longest_call(pool) -> float:
+    return max(stats["longest_call_s"] for stats in pool.phase_stats().values())
+
+
+@pytest.mark.ray
 @pytest.mark.slow
 def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cluster, caplog):
     """SIGSTOP one worker while it runs a perturbation unit: same result, replaced, bounded extra time."""
@@ -127,14 +163,17 @@ def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cl
     }  # numpy kernels: units long enough to stop one mid-unit
     rc = resolve("allen_cahn", overrides)
     ref = _serial(overrides)
-    timeout = 2.0
 
+    # The timeout sits well above the longest call this machine made undisturbed (on a loaded
+    # CI machine a healthy unit can take over 2 s), so that only the stopped worker is hung.
+    longest: list[float] = []
     started = time.monotonic()
-    with WorkerPool(rc.to_dict(), num_workers=2, worker_timeout_s=timeout) as pool:
+    with WorkerPool(rc.to_dict(), num_workers=2, worker_timeout_s=60.0) as pool:
         t0 = time.monotonic()
-        solve(pool.problem, rc.solver, pool)
+        solve(pool.problem, rc.solver, pool, on_iteration=lambda record, state: longest.append(_longest_call(pool)))
         undisturbed = time.monotonic() - t0
-    assert time.monotonic() - started < 60
+    assert time.monotonic() - started < 90
+    timeout = max(2.0, 4.0 * max(longest))
 
     stopped: list[dict] = []
 
@@ -150,7 +189,7 @@ def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cl
             result = solve(pool.problem, rc.solver, pool)
             disturbed = time.monotonic() - t0
             assert stopped, "no perturbation round reached two workers"
-            assert pool.hung == 1 and pool.failures == 1, (pool.hung, pool.failures, disturbed, undisturbed)
+            assert pool.hung == 1 and pool.failures == 1, (pool.hung, pool.failures, disturbed, undisturbed, timeout)
             assert stopped[0]["pid"] not in {w["pid"] for w in pool.workers()}
             assert pool.workers_alive() == 2, (disturbed, undisturbed)  # replaced
             (replacement_start,) = [w["start_s"] for w in pool.workers() if w["wid"] == stopped[0]["wid"]]

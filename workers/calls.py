@@ -102,6 +102,7 @@ class PhaseStats:
             "utilisation": self.utilisation,
             "duplicates": self.duplicates,
             "hung": self.hung,
+            "longest_call_s": max((d for _, d in self.durations), default=0.0),
         }
 
 

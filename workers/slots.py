@@ -148,6 +148,12 @@ class ActorSlots:
             return None
         slot.pid, slot.node_id = out.value["pid"], out.value["node_id"]
         slot.start_s = time.monotonic() - slot.spawned_at
+        if len(self.live) >= self.target():
+            # A slow start and the anchor started for it both answered: the pool has its
+            # target already, and a surplus worker would take a CPU it was never given.
+            logger.info("%s answered after the pool had its %d worker(s); retiring it", slot.describe(), len(self.live))
+            self._kill(slot)
+            return None
         self.live.append(slot)
         self._first_live_at = self._first_live_at or time.monotonic()
         return slot
