@@ -137,6 +137,8 @@ def tail_sums(
     active = np.empty(0, dtype=int)  # row index of each batch row (two per row: + then -)
     sign = np.empty(0)
     what = "the certificate's gradient rollouts"
+    from .rowwise import squared_norms  # compiled (numba), imported where rollouts run
+
     for s in range(int(starts.min(initial=horizon)), horizon):
         new = np.flatnonzero(starts == s)
         if new.size:
@@ -148,8 +150,7 @@ def tail_sums(
         cols = np.array([rows[i][1] for i in active[joining]], dtype=int)
         u[np.flatnonzero(joining), cols] += sign[joining] * stencil.step
         x = _checked(problem, _step(problem, x, u, f"{what} at t = {s}"), f"{what} at t = {s}", active.size)
-        err = x - problem.goal
-        sq = weights[s + 1] * np.einsum("ij,ij->i", err, err)
+        sq = weights[s + 1] * squared_norms(x - problem.goal)  # a lone row sums as in any batch
         np.add.at(out, (active, (sign < 0).astype(int)), sq)
     return out
 

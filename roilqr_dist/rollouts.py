@@ -4,8 +4,8 @@ Every backend (in-process, Ray pool) calls exactly these functions, on all of
 the work or on a chunk of it.  They are written so that a row's result does
 not depend on which chunk or batch it travels in: the simulators are
 elementwise over the batch, random draws are keyed by (seed, iteration, t),
-and every projection onto the basis is done per time step (perturbations) or
-per row (candidates).  That is what makes a run bit-identical for any number
+and every projection onto the basis, lift and squared norm is computed row by
+row in a fixed order (:mod:`.rowwise`).  That is what makes a run bit-identical for any number
 of workers.
 """
 
@@ -234,21 +234,24 @@ def snapshots_to_arrow(p, n_u, t_col, pair_col, da_col, du_col, dy_col) -> pa.Re
 def project_rows(Phi: np.ndarray | None, dx: np.ndarray) -> np.ndarray:
     """alpha = Phi^T dx for rows dx [B, n_x], the same bits for a row whatever B and wherever it runs.
 
-    Not BLAS: OpenBLAS's result for a row depends on the batch size and on its
-    thread count (the driver runs it multi-threaded, a Ray worker with one
-    thread), which broke "same bits for any number of workers" at large n_x.
-    ``np.einsum`` (no ``optimize``) sums in a fixed order in one thread.
+    Neither BLAS (its order follows its thread count: the driver runs it
+    multi-threaded, a Ray worker with one thread) nor ``np.einsum`` (its order
+    followed the batch's shape): :func:`roilqr_dist.rowwise.project` fixes the order.
     """
     if Phi is None:
         return dx.copy()
-    return np.einsum("ij,jk->ik", dx, Phi)
+    from .rowwise import project  # compiled: numba is imported where rollouts run
+
+    return project(Phi, dx)
 
 
 def lift_rows(Phi: np.ndarray | None, alpha: np.ndarray) -> np.ndarray:
     """x = Phi alpha for rows alpha [B, p], batch- and thread-invariant like :func:`project_rows`."""
     if Phi is None:
         return alpha.copy()
-    return np.einsum("ij,kj->ik", alpha, Phi)
+    from .rowwise import lift
+
+    return lift(Phi, alpha)
 
 
 def feedback_law(

@@ -54,8 +54,9 @@ def test_gradient_matches_whole_rollout_differences_and_counts_its_simulations()
         np.testing.assert_allclose(by_forward.gradient, mine, rtol=0, atol=1e-7 * scale)
 
 
-def test_gradient_rows_have_the_same_bits_in_any_split():
-    problem = resolve("allen_cahn", {"N": 12}).build_problem()
+@pytest.mark.parametrize("n", [12, 96])  # 96: 9216 states, where a lone row's squared norm once summed differently
+def test_gradient_rows_have_the_same_bits_in_any_split(n):
+    problem = resolve("allen_cahn", {"N": n}).build_problem()
     controls = np.random.default_rng(2).standard_normal((problem.horizon, problem.n_u))
     states = forward(problem, controls)
     rows = certificate.gradient_rows(problem.horizon, problem.n_u)

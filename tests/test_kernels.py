@@ -135,7 +135,9 @@ def test_thread_count_follows_omp_num_threads_unless_numba_num_threads_is_set():
 
 
 def test_prewarm_steps_every_problem_and_restores_the_threshold():
-    before = kernels.PARALLEL_MIN_WORK
+    from roilqr_dist import rowwise
+
+    before, rowwise_before = kernels.PARALLEL_MIN_WORK, rowwise.PARALLEL_MIN_WORK
     done = prewarm()
     assert done == [
         "burgers dim=1",
@@ -143,5 +145,6 @@ def test_prewarm_steps_every_problem_and_restores_the_threshold():
         "cahn_hilliard dim=2",
         "allen_cahn dim=3",
         "cahn_hilliard dim=3",
+        "rowwise",
     ]
-    assert kernels.PARALLEL_MIN_WORK == before
+    assert kernels.PARALLEL_MIN_WORK == before and rowwise.PARALLEL_MIN_WORK == rowwise_before

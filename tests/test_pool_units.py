@@ -41,13 +41,16 @@ def test_pair_blocks_cover_the_rows_in_order():
         assert all(0 <= first < end <= n_pairs for _, first, end in blocks)
 
 
-@pytest.mark.parametrize("parts", [2, 3, 16, 70])
-def test_any_split_below_a_time_step_gives_the_same_bits(parts):
+@pytest.mark.parametrize(
+    "overrides,modes,parts",
+    [(AC, 5, 2), (AC, 5, 3), (AC, 5, 16), (AC, 5, 70), ({"dim": 3, "N": 24, "T": 10}, 1, 70)],
+)  # the last: 13 824 states on one mode, where the lift and projection once depended on the block
+def test_any_split_below_a_time_step_gives_the_same_bits(overrides, modes, parts):
     from workers.pool import pair_blocks
 
-    rc = resolve("allen_cahn", AC)
+    rc = resolve("allen_cahn", overrides)
     problem = rc.build_problem()
-    nominal = _nominal(problem, rc)
+    nominal = _nominal(problem, rc, modes)
     spec = PerturbSpec(seed=5, iteration=2, n_pairs=7, sigma=1e-4)
     whole = perturbation_rollouts(problem, nominal, spec, range(problem.horizon))
     pieces = [

@@ -25,8 +25,8 @@ PROBLEM_CONFIGS = {name: cls.Config for name, cls in PROBLEMS.items()}
 
 
 def prewarm() -> list[str]:
-    """Compile (or load from the cache) every numba kernel variant: each built-in problem in 2-D and 3-D, one row
-    and a threaded batch.
+    """Compile (or load from the cache) every numba kernel variant: each built-in problem in 2-D and 3-D, and the
+    rollouts' row-wise kernels (:mod:`roilqr_dist.rowwise`), one row and a threaded batch.
 
     The deploy files run this once at image or node set-up time
     (``python -c "from roilqr_dist.problems import prewarm; prewarm()"``)
@@ -50,6 +50,17 @@ def prewarm() -> list[str]:
             done.append(f"{name} dim={overrides.get('dim', 1 if name == 'burgers' else 2)}")
     finally:
         kernels.PARALLEL_MIN_WORK = saved
+    from .. import rowwise  # the rollouts' projection, lift and norms, one row and a threaded batch
+
+    saved, rowwise.PARALLEL_MIN_WORK = rowwise.PARALLEL_MIN_WORK, 0
+    try:
+        phi = np.eye(3, 2)
+        for rows in (1, 2 * rowwise._ROWS):
+            rowwise.project(phi, np.ones((rows, 3))), rowwise.lift(phi, np.ones((rows, 2)))
+        rowwise.squared_norms(np.ones((2, 3)))
+        done.append("rowwise")
+    finally:
+        rowwise.PARALLEL_MIN_WORK = saved
     return done
 
 

@@ -1,0 +1,84 @@
+"""The rollouts' row-wise kernels (roilqr_dist.rowwise): right, and a row's bits independent of its batch.
+
+Truth: exact sums (``math.fsum``) of the products, with the float64 error
+bound of a sum of n terms; batch invariance is bit equality across every
+split of a batch, the serial and threaded variants, and a lone row.  The
+sizes cross 8192 entries per row, where ``np.einsum`` (the previous
+implementation) summed a lone row in another order than a row in a batch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from roilqr_dist import rowwise
+from roilqr_dist.rollouts import Gains, Nominal, closed_loop_candidates, forward, lift_rows, project_rows
+
+EPS = np.finfo(float).eps
+
+
+def _splits(rows: int):
+    for size in (1, 2, 3, 4, 5, rows):
+        yield [slice(i, min(i + size, rows)) for i in range(0, rows, size)]
+
+
+def _threaded(fn, *args):
+    saved, rowwise.PARALLEL_MIN_WORK = rowwise.PARALLEL_MIN_WORK, 0
+    try:
+        return fn(*args)
+    finally:
+        rowwise.PARALLEL_MIN_WORK = saved
+
+
+@pytest.mark.parametrize("n,p", [(7, 1), (300, 3), (8193, 1), (20000, 2), (20000, 9)])
+def test_project_lift_and_norms_match_exact_sums_and_any_batch(n, p):
+    rng = np.random.default_rng(n + p)
+    phi = rng.standard_normal((n, p))
+    x = rng.standard_normal((11, n))
+    alpha = rng.standard_normal((11, p))
+    proj, up, norms = rowwise.project(phi, x), rowwise.lift(phi, alpha), rowwise.squared_norms(x)
+    # Exact sums and the error bound of a float64 sum of m products (m eps sum |terms|).
+    for i in (0, 5, 10):
+        for k in range(p):
+            terms = x[i] * phi[:, k]
+            assert abs(proj[i, k] - math.fsum(terms)) <= n * EPS * np.sum(np.abs(terms))
+        for j in (0, n // 2, n - 1):
+            terms = alpha[i] * phi[j]
+            assert abs(up[i, j] - math.fsum(terms)) <= p * EPS * np.sum(np.abs(terms))
+        assert abs(norms[i] - math.fsum(x[i] * x[i])) <= n * EPS * np.sum(x[i] * x[i])
+    for parts in _splits(11):
+        assert np.array_equal(np.concatenate([rowwise.project(phi, x[s]) for s in parts]), proj)
+        assert np.array_equal(np.concatenate([rowwise.lift(phi, alpha[s]) for s in parts]), up)
+        assert np.array_equal(np.concatenate([rowwise.squared_norms(x[s]) for s in parts]), norms)
+    assert np.array_equal(_threaded(rowwise.project, phi, x), proj)
+    assert np.array_equal(_threaded(rowwise.lift, phi, alpha), up)
+    # Shapes: leading axes of the norms, strided inputs, empty batches.
+    assert np.array_equal(rowwise.squared_norms(x.reshape(1, 11, n))[0], norms)
+    assert np.array_equal(rowwise.project(phi, x[::2]), proj[::2])
+    assert rowwise.project(phi, x[:0]).shape == (0, p) and rowwise.lift(phi, alpha[:0]).shape == (0, n)
+
+
+def test_a_closed_loop_row_has_the_same_bits_alone_or_in_a_batch():
+    """The line search's candidates on 13 824 states and one mode: one per call equals all in one call."""
+    from roilqr_dist import resolve
+
+    problem = resolve("allen_cahn", {"dim": 3, "N": 24, "T": 6}).build_problem()
+    rng = np.random.default_rng(3)
+    controls = 0.1 * rng.standard_normal((problem.horizon, problem.n_u))
+    states = forward(problem, controls)
+    for p in (1, 3):
+        phi = np.linalg.qr(rng.standard_normal((problem.n_x, p)))[0]
+        nominal = Nominal(states, controls, phi)
+        gains = Gains(
+            rng.standard_normal((problem.horizon, problem.n_u)), rng.standard_normal((problem.horizon, problem.n_u, p))
+        )
+        steps = np.array([1.0, 0.5, 0.25, 0.125, 0.0625])
+        costs, applied, traj = closed_loop_candidates(problem, nominal, gains, steps, return_states=True)
+        for e in range(steps.size):
+            c, a, s = closed_loop_candidates(problem, nominal, gains, steps[e : e + 1], return_states=True)
+            assert c[0] == costs[e] and np.array_equal(a[0], applied[e]) and np.array_equal(s[0], traj[e])
+        assert np.array_equal(project_rows(phi, states[:1]), project_rows(phi, states)[:1])
+        assert np.array_equal(lift_rows(phi, np.ones((1, p))), lift_rows(phi, np.ones((4, p)))[:1])
