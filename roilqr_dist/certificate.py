@@ -137,7 +137,7 @@ def tail_sums(
     active = np.empty(0, dtype=int)  # row index of each batch row (two per row: + then -)
     sign = np.empty(0)
     what = "the certificate's gradient rollouts"
-    from .rowwise import squared_norms  # compiled (numba), imported where rollouts run
+    from .rowwise import squared_distances  # compiled (numba), imported where rollouts run
 
     for s in range(int(starts.min(initial=horizon)), horizon):
         new = np.flatnonzero(starts == s)
@@ -150,7 +150,7 @@ def tail_sums(
         cols = np.array([rows[i][1] for i in active[joining]], dtype=int)
         u[np.flatnonzero(joining), cols] += sign[joining] * stencil.step
         x = _checked(problem, _step(problem, x, u, f"{what} at t = {s}"), f"{what} at t = {s}", active.size)
-        sq = weights[s + 1] * squared_norms(x - problem.goal)  # a lone row sums as in any batch
+        sq = weights[s + 1] * squared_distances(x, problem.goal)  # a lone row sums as in any batch
         np.add.at(out, (active, (sign < 0).astype(int)), sq)
     return out
 

@@ -12,11 +12,10 @@ def trajectory_cost(cost: QuadraticCost, goal: np.ndarray, states: np.ndarray, c
 
     Non-finite trajectories cost +inf, so a blown-up candidate can never be chosen.
     """
-    from .rowwise import squared_norms  # compiled: numba only where a rollout is costed
+    from .rowwise import squared_distances  # compiled: numba only where a rollout is costed
 
     with np.errstate(over="ignore", invalid="ignore"):
-        err = states - goal
-        sq = squared_norms(err)  # [..., T+1], each row's bits the same in any batch
+        sq = squared_distances(states, goal)  # [..., T+1], each row's bits the same in any batch
         running = cost.q * cost.cell_volume * sq[..., :-1].sum(-1)
         terminal = cost.q_terminal * cost.cell_volume * sq[..., -1]
         effort = cost.r * np.einsum("...ti,...ti->...", controls, controls)

@@ -199,10 +199,10 @@ def perturbation_rollouts(
         row = 0
         for t, first, end in group:
             d_alpha, d_u = draw_perturbations(spec, t, p, n_u, range(first, end))
-            dx = lift_rows(nominal.Phi, d_alpha)
             sl = slice(row, row + end - first)
-            np.add(nominal.states[t], dx, out=x_in[0, sl])
-            np.subtract(nominal.states[t], dx, out=x_in[1, sl])
+            if nominal.Phi is None:
+                np.add(nominal.states[t], d_alpha, out=x_in[0, sl])
+                np.subtract(nominal.states[t], d_alpha, out=x_in[1, sl])
             np.add(nominal.controls[t], d_u, out=u_in[0, sl])
             np.subtract(nominal.controls[t], d_u, out=u_in[1, sl])
             t_col.append(np.full(end - first, t, dtype=np.int32))
@@ -210,11 +210,17 @@ def perturbation_rollouts(
             da_col.append(d_alpha)
             du_col.append(d_u)
             row += end - first
+        if nominal.Phi is not None:  # xbar_t +/- Phi d_alpha, the group in one pass (the bits of lift, then add)
+            rows_t = np.concatenate(t_col[-len(group) :])
+            d_alpha = np.concatenate(da_col[-len(group) :])
+            _rowwise().antithetic_states(nominal.Phi, nominal.states, rows_t, d_alpha, x_in[0], x_in[1])
         what = f"perturbation rollouts at t = {group[0][0]}..{group[-1][0]}"
         out = _step(problem, x_in.reshape(2 * rows, -1), u_in.reshape(2 * rows, n_u), what)
         out = _checked(problem, out, what, 2 * rows).reshape(2, rows, problem.n_x)
-        diff = (out[0] - out[1]) * 0.5
-        dy_col.append(project_rows(nominal.Phi, diff))
+        if nominal.Phi is None:
+            dy_col.append((out[0] - out[1]) * 0.5)
+        else:  # Phi^T (x+ - x-) / 2 in one pass (the bits of project_rows of the half difference)
+            dy_col.append(_rowwise().project_half_difference(nominal.Phi, out[0], out[1]))
     return snapshots_to_arrow(p, n_u, t_col, pair_col, da_col, du_col, dy_col)
 
 
@@ -231,6 +237,12 @@ def snapshots_to_arrow(p, n_u, t_col, pair_col, da_col, du_col, dy_col) -> pa.Re
     return pa.RecordBatch.from_arrays(arrays, schema=schema)
 
 
+def _rowwise():
+    from . import rowwise  # compiled (numba): imported where rollouts run, not by a driver on a pool
+
+    return rowwise
+
+
 def project_rows(Phi: np.ndarray | None, dx: np.ndarray) -> np.ndarray:
     """alpha = Phi^T dx for rows dx [B, n_x], the same bits for a row whatever B and wherever it runs.
 
@@ -240,18 +252,14 @@ def project_rows(Phi: np.ndarray | None, dx: np.ndarray) -> np.ndarray:
     """
     if Phi is None:
         return dx.copy()
-    from .rowwise import project  # compiled: numba is imported where rollouts run
-
-    return project(Phi, dx)
+    return _rowwise().project(Phi, dx)
 
 
 def lift_rows(Phi: np.ndarray | None, alpha: np.ndarray) -> np.ndarray:
     """x = Phi alpha for rows alpha [B, p], batch- and thread-invariant like :func:`project_rows`."""
     if Phi is None:
         return alpha.copy()
-    from .rowwise import lift
-
-    return lift(Phi, alpha)
+    return _rowwise().lift(Phi, alpha)
 
 
 def feedback_law(

@@ -12,14 +12,21 @@ blocking, and the driver and a Ray worker run different thread counts.
 Here the order is the definition: alpha[i, k] accumulates x[i, j] Phi[j, k]
 over j = 0, 1, ..., n-1, and x[i, j] accumulates alpha[i, k] Phi[j, k] over
 k = 0, ..., p-1, each from 0.0, with ``fastmath`` off (no reassociation, no
-contraction into FMA).  Rows go through in blocks of ``_ROWS`` that share each
-load of Phi (one pass over the basis per block, not per row), the last block
-shorter; a block's rows never mix, so a row's result is the same in any batch,
-any block position and on any thread.  Threads split the blocks (``prange``)
-once a batch holds PARALLEL_MIN_WORK multiply-adds, as the simulator kernels
-do (:mod:`roilqr_dist.problems.kernels`, whose thread count this shares).
+contraction into FMA).  Rows go through in blocks of at most ``_ROWS`` that share
+each load of Phi (one pass over the basis per block, not per row); a block's rows
+never mix, so a row's result is the same in any batch, any block size or
+position and on any thread.  Threads split the blocks (``prange``, blocks made
+small enough that every thread gets one) once a batch holds PARALLEL_MIN_WORK
+multiply-adds, as the simulator kernels do (:mod:`roilqr_dist.problems.kernels`,
+whose thread count this shares).
 
-Squared norms (the cost's |x_t - g|^2, the certificate's tail sums): the
+The perturbation rollouts' passes are fused (:func:`antithetic_states`,
+:func:`project_half_difference`), and the costs' norms take the goal off on
+the fly (:func:`squared_distances`): the same operations in the same order as
+the unfused functions, so the same bits, in one pass over each row instead of
+two or three.
+
+Squared distances (the cost's |x_t - g|^2, the certificate's tail sums): the
 2-D ``einsum("ij,ij->i")`` also summed a lone row of more than 8192 entries in
 another order than the same row in a batch.  Here each row is summed on its
 own into 8 lanes (entry j into lane j mod 8, each lane in order of j), then
@@ -34,112 +41,168 @@ from numba import njit, prange
 
 from .problems.kernels import get_num_threads
 
-__all__ = ["lift", "project", "squared_norms"]
+__all__ = ["antithetic_states", "lift", "project", "project_half_difference", "squared_distances"]
 
-PARALLEL_MIN_WORK = 1 << 22  # multiply-adds below which a batch stays on the calling thread
+PARALLEL_MIN_WORK = 1 << 20  # multiply-adds below which a batch stays on the calling thread
 _ROWS = 4  # rows that share one pass over the basis
 
 
+# ---------------------------------------------------------------- one block of rows [first, last)
+
+
 @njit(cache=True)
-def _project_block(x, phi, out, first, last):
+def _project_block(x, y, half, phi, out, first, last):
+    """out[r] = Phi^T x[r], or Phi^T ((x[r] - y[r]) * 0.5) when ``half`` (y unused otherwise)."""
     n, p = phi.shape
     rows = last - first
     acc = np.zeros((rows, p))
     for j in range(n):
         for r in range(rows):
-            v = x[first + r, j]
+            v = (x[first + r, j] - y[first + r, j]) * 0.5 if half else x[first + r, j]
             for k in range(p):
                 acc[r, k] = acc[r, k] + v * phi[j, k]
     out[first:last, :] = acc
 
 
 @njit(cache=True)
-def _lift_block(alpha, phi, out, first, last):
+def _lift_block(rows_t, base, alpha, phi, plus, minus, antithetic, first, last):
+    """plus[r] = Phi alpha[r], or base[t_r] + Phi alpha[r] and minus[r] = base[t_r] - Phi alpha[r]."""
     n, p = phi.shape
     for j in range(n):
         for r in range(first, last):
             s = 0.0
             for k in range(p):
                 s = s + alpha[r, k] * phi[j, k]
-            out[r, j] = s
+            if antithetic:
+                b = base[rows_t[r], j]
+                plus[r, j] = b + s
+                minus[r, j] = b - s
+            else:
+                plus[r, j] = s
+
+
+# ---------------------------------------------------------------- batch drivers: serial, threaded
 
 
 @njit(cache=True)
-def _project_ser(x, phi, out):
-    for first in range(0, x.shape[0], _ROWS):
-        _project_block(x, phi, out, first, min(first + _ROWS, x.shape[0]))
+def _project_ser(x, y, half, phi, out, size):
+    for first in range(0, x.shape[0], size):
+        _project_block(x, y, half, phi, out, first, min(first + size, x.shape[0]))
 
 
 @njit(cache=True, parallel=True)
-def _project_par(x, phi, out):
-    blocks = (x.shape[0] + _ROWS - 1) // _ROWS
-    for b in prange(blocks):
-        first = b * _ROWS
-        _project_block(x, phi, out, first, min(first + _ROWS, x.shape[0]))
+def _project_par(x, y, half, phi, out, size):
+    for b in prange((x.shape[0] + size - 1) // size):
+        _project_block(x, y, half, phi, out, b * size, min(b * size + size, x.shape[0]))
 
 
 @njit(cache=True)
-def _lift_ser(alpha, phi, out):
-    for first in range(0, alpha.shape[0], _ROWS):
-        _lift_block(alpha, phi, out, first, min(first + _ROWS, alpha.shape[0]))
+def _lift_ser(rows_t, base, alpha, phi, plus, minus, antithetic, size):
+    for first in range(0, alpha.shape[0], size):
+        _lift_block(rows_t, base, alpha, phi, plus, minus, antithetic, first, min(first + size, alpha.shape[0]))
 
 
 @njit(cache=True, parallel=True)
-def _lift_par(alpha, phi, out):
-    blocks = (alpha.shape[0] + _ROWS - 1) // _ROWS
-    for b in prange(blocks):
-        first = b * _ROWS
-        _lift_block(alpha, phi, out, first, min(first + _ROWS, alpha.shape[0]))
+def _lift_par(rows_t, base, alpha, phi, plus, minus, antithetic, size):
+    for b in prange((alpha.shape[0] + size - 1) // size):
+        _lift_block(rows_t, base, alpha, phi, plus, minus, antithetic, b * size, min(b * size + size, alpha.shape[0]))
 
 
-def _threaded(rows: int, n: int, p: int) -> bool:
-    return rows > _ROWS and rows * n * p >= PARALLEL_MIN_WORK and get_num_threads() > 1
+def _plan(rows: int, n: int, p: int) -> tuple[bool, int]:
+    """(threaded, rows per block): every thread gets a block once the batch is worth waking them."""
+    threads = get_num_threads()
+    if rows < 2 or rows * n * max(p, 1) < PARALLEL_MIN_WORK or threads < 2:
+        return False, _ROWS
+    return True, max(1, min(_ROWS, -(-rows // threads)))
+
+
+def _c(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _projected(x: np.ndarray, y: np.ndarray | None, phi: np.ndarray) -> np.ndarray:
+    x, phi = _c(x), _c(phi)
+    out = np.empty((x.shape[0], phi.shape[1]))
+    if x.shape[0]:
+        threaded, size = _plan(x.shape[0], *phi.shape)
+        (_project_par if threaded else _project_ser)(x, x if y is None else _c(y), y is not None, phi, out, size)
+    return out
 
 
 def project(phi: np.ndarray, x: np.ndarray) -> np.ndarray:
     """alpha = Phi^T x for rows x [B, n] and a basis Phi [n, p]: [B, p]."""
-    x, phi = np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(phi, dtype=np.float64)
-    out = np.empty((x.shape[0], phi.shape[1]))
-    if x.shape[0]:
-        (_project_par if _threaded(x.shape[0], *phi.shape) else _project_ser)(x, phi, out)
-    return out
+    return _projected(x, None, phi)
+
+
+def project_half_difference(phi: np.ndarray, plus: np.ndarray, minus: np.ndarray) -> np.ndarray:
+    """Phi^T ((plus - minus) * 0.5) for rows [B, n]: the central difference's reduced response, [B, p]."""
+    return _projected(plus, minus, phi)
+
+
+_NO_ROWS = np.zeros(0, dtype=np.int64)
 
 
 def lift(phi: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     """x = Phi alpha for rows alpha [B, p] and a basis Phi [n, p]: [B, n]."""
-    alpha, phi = np.ascontiguousarray(alpha, dtype=np.float64), np.ascontiguousarray(phi, dtype=np.float64)
+    alpha, phi = _c(alpha), _c(phi)
     out = np.empty((alpha.shape[0], phi.shape[0]))
     if alpha.shape[0]:
-        (_lift_par if _threaded(alpha.shape[0], *phi.shape) else _lift_ser)(alpha, phi, out)
+        threaded, size = _plan(alpha.shape[0], *phi.shape)
+        (_lift_par if threaded else _lift_ser)(_NO_ROWS, out, alpha, phi, out, out, False, size)
     return out
 
 
+def antithetic_states(
+    phi: np.ndarray, states: np.ndarray, rows_t: np.ndarray, alpha: np.ndarray, plus: np.ndarray, minus: np.ndarray
+) -> None:
+    """plus[r] = states[t_r] + Phi alpha[r] and minus[r] = states[t_r] - Phi alpha[r], into C-ordered [B, n]."""
+    alpha, phi = _c(alpha), _c(phi)
+    if alpha.shape[0]:
+        threaded, size = _plan(alpha.shape[0], *phi.shape)
+        kernel = _lift_par if threaded else _lift_ser
+        kernel(np.ascontiguousarray(rows_t, dtype=np.int64), _c(states), alpha, phi, plus, minus, True, size)
+
+
 @njit(cache=True)
-def _squared_norms(x, out):
+def _squared_distances(x, goal, out):
     n = x.shape[1]
     whole = n - n % 8
     for i in range(x.shape[0]):
         row = x[i]
         a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = 0.0
         for j in range(0, whole, 8):
-            a0 = a0 + row[j] * row[j]
-            a1 = a1 + row[j + 1] * row[j + 1]
-            a2 = a2 + row[j + 2] * row[j + 2]
-            a3 = a3 + row[j + 3] * row[j + 3]
-            a4 = a4 + row[j + 4] * row[j + 4]
-            a5 = a5 + row[j + 5] * row[j + 5]
-            a6 = a6 + row[j + 6] * row[j + 6]
-            a7 = a7 + row[j + 7] * row[j + 7]
+            e0, e1, e2, e3 = (
+                row[j] - goal[j],
+                row[j + 1] - goal[j + 1],
+                row[j + 2] - goal[j + 2],
+                row[j + 3] - goal[j + 3],
+            )
+            e4, e5, e6, e7 = (
+                row[j + 4] - goal[j + 4],
+                row[j + 5] - goal[j + 5],
+                row[j + 6] - goal[j + 6],
+                row[j + 7] - goal[j + 7],
+            )
+            a0 = a0 + e0 * e0
+            a1 = a1 + e1 * e1
+            a2 = a2 + e2 * e2
+            a3 = a3 + e3 * e3
+            a4 = a4 + e4 * e4
+            a5 = a5 + e5 * e5
+            a6 = a6 + e6 * e6
+            a7 = a7 + e7 * e7
         for j in range(whole, n):
-            a0 = a0 + row[j] * row[j]
+            e = row[j] - goal[j]
+            a0 = a0 + e * e
         out[i] = ((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7))
 
 
-def squared_norms(x: np.ndarray) -> np.ndarray:
-    """|x_i|^2 over the last axis of ``x`` [..., n]: shape [...]; each row's bits the same in any batch."""
+def squared_distances(x: np.ndarray, goal: np.ndarray | float = 0.0) -> np.ndarray:
+    """|x_i - goal|^2 over the last axis of ``x`` [..., n] (``goal`` [n] or a scalar): shape [...]."""
     x = np.asarray(x, dtype=np.float64)
     flat = np.ascontiguousarray(x.reshape(-1, x.shape[-1]))
+    g = _c(np.broadcast_to(np.asarray(goal, dtype=np.float64), (x.shape[-1],)))
     out = np.empty(flat.shape[0])
     if flat.shape[0]:
-        _squared_norms(flat, out)
+        _squared_distances(flat, g, out)
     return out.reshape(x.shape[:-1])

@@ -39,7 +39,8 @@ def test_project_lift_and_norms_match_exact_sums_and_any_batch(n, p):
     phi = rng.standard_normal((n, p))
     x = rng.standard_normal((11, n))
     alpha = rng.standard_normal((11, p))
-    proj, up, norms = rowwise.project(phi, x), rowwise.lift(phi, alpha), rowwise.squared_norms(x)
+    goal = rng.standard_normal(n)
+    proj, up, norms = rowwise.project(phi, x), rowwise.lift(phi, alpha), rowwise.squared_distances(x, goal)
     # Exact sums and the error bound of a float64 sum of m products (m eps sum |terms|).
     for i in (0, 5, 10):
         for k in range(p):
@@ -48,15 +49,17 @@ def test_project_lift_and_norms_match_exact_sums_and_any_batch(n, p):
         for j in (0, n // 2, n - 1):
             terms = alpha[i] * phi[j]
             assert abs(up[i, j] - math.fsum(terms)) <= p * EPS * np.sum(np.abs(terms))
-        assert abs(norms[i] - math.fsum(x[i] * x[i])) <= n * EPS * np.sum(x[i] * x[i])
+        e = x[i] - goal
+        assert abs(norms[i] - math.fsum(e * e)) <= n * EPS * np.sum(e * e)
     for parts in _splits(11):
         assert np.array_equal(np.concatenate([rowwise.project(phi, x[s]) for s in parts]), proj)
         assert np.array_equal(np.concatenate([rowwise.lift(phi, alpha[s]) for s in parts]), up)
-        assert np.array_equal(np.concatenate([rowwise.squared_norms(x[s]) for s in parts]), norms)
+        assert np.array_equal(np.concatenate([rowwise.squared_distances(x[s], goal) for s in parts]), norms)
     assert np.array_equal(_threaded(rowwise.project, phi, x), proj)
     assert np.array_equal(_threaded(rowwise.lift, phi, alpha), up)
     # Shapes: leading axes of the norms, strided inputs, empty batches.
-    assert np.array_equal(rowwise.squared_norms(x.reshape(1, 11, n))[0], norms)
+    assert np.array_equal(rowwise.squared_distances(x.reshape(1, 11, n), goal)[0], norms)
+    assert np.array_equal(rowwise.squared_distances(x - goal), norms)  # the goal taken off on the fly: same bits
     assert np.array_equal(rowwise.project(phi, x[::2]), proj[::2])
     assert rowwise.project(phi, x[:0]).shape == (0, p) and rowwise.lift(phi, alpha[:0]).shape == (0, n)
 
@@ -82,3 +85,24 @@ def test_a_closed_loop_row_has_the_same_bits_alone_or_in_a_batch():
             assert c[0] == costs[e] and np.array_equal(a[0], applied[e]) and np.array_equal(s[0], traj[e])
         assert np.array_equal(project_rows(phi, states[:1]), project_rows(phi, states)[:1])
         assert np.array_equal(lift_rows(phi, np.ones((1, p))), lift_rows(phi, np.ones((4, p)))[:1])
+
+
+@pytest.mark.parametrize("n,p", [(9, 2), (8193, 1), (20000, 5)])
+def test_the_fused_perturbation_passes_equal_the_unfused_ones_bit_for_bit(n, p):
+    """xbar +/- Phi alpha and Phi^T (x+ - x-) / 2 in one pass: the bits of lift-then-add and of project."""
+    rng = np.random.default_rng(p)
+    phi, states, alpha = rng.standard_normal((n, p)), rng.standard_normal((4, n)), rng.standard_normal((9, p))
+    rows_t = np.array([0, 0, 1, 3, 3, 3, 2, 0, 1])
+    plus, minus = np.empty((9, n)), np.empty((9, n))
+    rowwise.antithetic_states(phi, states, rows_t, alpha, plus, minus)
+    dx = rowwise.lift(phi, alpha)
+    assert np.array_equal(plus, states[rows_t] + dx) and np.array_equal(minus, states[rows_t] - dx)
+    a, b = plus + rng.standard_normal((9, n)), minus + rng.standard_normal((9, n))
+    got = rowwise.project_half_difference(phi, a, b)
+    assert np.array_equal(got, rowwise.project(phi, (a - b) * 0.5))
+    assert np.array_equal(_threaded(rowwise.project_half_difference, phi, a, b), got)
+    threaded_plus, threaded_minus = np.empty_like(plus), np.empty_like(minus)
+    _threaded(rowwise.antithetic_states, phi, states, rows_t, alpha, threaded_plus, threaded_minus)
+    assert np.array_equal(threaded_plus, plus) and np.array_equal(threaded_minus, minus)
+    for parts in _splits(9):
+        assert np.array_equal(np.concatenate([rowwise.project_half_difference(phi, a[s], b[s]) for s in parts]), got)
