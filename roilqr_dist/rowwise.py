@@ -117,7 +117,16 @@ def _plan(rows: int, n: int, p: int) -> tuple[bool, int]:
 
 
 def _c(a: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float64)
+    """A C-ordered float64 read-only view of an input.
+
+    numba compiles a read-only array (a worker's basis and nominal, views into
+    Ray's object store) as another type than a writable one: passing every input
+    read-only keeps one machine code per kernel, which halves the compile time
+    of an empty cache (about 25 s of CPU for both kinds here).
+    """
+    view = np.ascontiguousarray(a, dtype=np.float64).view()
+    view.flags.writeable = False
+    return view
 
 
 def _projected(x: np.ndarray, y: np.ndarray | None, phi: np.ndarray) -> np.ndarray:
@@ -139,7 +148,14 @@ def project_half_difference(phi: np.ndarray, plus: np.ndarray, minus: np.ndarray
     return _projected(plus, minus, phi)
 
 
-_NO_ROWS = np.zeros(0, dtype=np.int64)
+def _unused() -> tuple[np.ndarray, np.ndarray]:
+    """The unused arguments of a plain lift, typed as an antithetic call's (one machine code for both)."""
+    rows = np.zeros(0, dtype=np.int64)
+    rows.flags.writeable = False
+    return rows, _c(np.zeros((1, 1)))
+
+
+_NO_ROWS, _NO_BASE = _unused()
 
 
 def lift(phi: np.ndarray, alpha: np.ndarray) -> np.ndarray:
@@ -148,7 +164,7 @@ def lift(phi: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     out = np.empty((alpha.shape[0], phi.shape[0]))
     if alpha.shape[0]:
         threaded, size = _plan(alpha.shape[0], *phi.shape)
-        (_lift_par if threaded else _lift_ser)(_NO_ROWS, out, alpha, phi, out, out, False, size)
+        (_lift_par if threaded else _lift_ser)(_NO_ROWS, _NO_BASE, alpha, phi, out, out, False, size)
     return out
 
 
@@ -160,7 +176,9 @@ def antithetic_states(
     if alpha.shape[0]:
         threaded, size = _plan(alpha.shape[0], *phi.shape)
         kernel = _lift_par if threaded else _lift_ser
-        kernel(np.ascontiguousarray(rows_t, dtype=np.int64), _c(states), alpha, phi, plus, minus, True, size)
+        rows = np.ascontiguousarray(rows_t, dtype=np.int64).view()
+        rows.flags.writeable = False
+        kernel(rows, _c(states), alpha, phi, plus, minus, True, size)
 
 
 @njit(cache=True)
@@ -200,7 +218,7 @@ def _squared_distances(x, goal, out):
 def squared_distances(x: np.ndarray, goal: np.ndarray | float = 0.0) -> np.ndarray:
     """|x_i - goal|^2 over the last axis of ``x`` [..., n] (``goal`` [n] or a scalar): shape [...]."""
     x = np.asarray(x, dtype=np.float64)
-    flat = np.ascontiguousarray(x.reshape(-1, x.shape[-1]))
+    flat = _c(x.reshape(-1, x.shape[-1]))
     g = _c(np.broadcast_to(np.asarray(goal, dtype=np.float64), (x.shape[-1],)))
     out = np.empty(flat.shape[0])
     if flat.shape[0]:

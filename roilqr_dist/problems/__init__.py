@@ -54,24 +54,17 @@ def prewarm() -> list[str]:
 
     saved, rowwise.PARALLEL_MIN_WORK = rowwise.PARALLEL_MIN_WORK, 0
     try:
-        # A worker's basis is a read-only view into Ray's object store: numba compiles that type apart.
-        for phi in (np.eye(3, 2), _read_only(np.eye(3, 2))):
-            xbar = np.ones((2, 3)) if phi.flags.writeable else _read_only(np.ones((2, 3)))
-            for rows in (1, 2 * rowwise._ROWS):
-                rowwise.project(phi, np.ones((rows, 3))), rowwise.lift(phi, np.ones((rows, 2)))
-                plus, minus = np.empty((rows, 3)), np.empty((rows, 3))
-                rowwise.antithetic_states(phi, xbar, np.zeros(rows, np.int64), np.ones((rows, 2)), plus, minus)
-                rowwise.project_half_difference(phi, plus, minus)
+        phi, states = np.eye(3, 2), np.ones((2, 3))
+        for rows in (1, 2 * rowwise._ROWS):
+            rowwise.project(phi, np.ones((rows, 3))), rowwise.lift(phi, np.ones((rows, 2)))
+            plus, minus = np.empty((rows, 3)), np.empty((rows, 3))
+            rowwise.antithetic_states(phi, states, np.zeros(rows, np.int64), np.ones((rows, 2)), plus, minus)
+            rowwise.project_half_difference(phi, plus, minus)
         rowwise.squared_distances(np.ones((2, 3)), np.zeros(3))
         done.append("rowwise")
     finally:
         rowwise.PARALLEL_MIN_WORK = saved
     return done
-
-
-def _read_only(a: np.ndarray) -> np.ndarray:
-    a.setflags(write=False)
-    return a
 
 
 __all__ = [
