@@ -203,3 +203,21 @@ def test_ensemble_smoke(tmp_path):
     assert [p["workers_per_solve"] for p in rows][0] == 1 and all(0 < p["utilisation"] <= 1 for p in rows)
     assert (tmp_path / "ensemble_convergence.png").stat().st_size > 0
     assert listing() == before  # nothing into benchmarks/results/ or docs/images/
+
+
+@pytest.mark.slow
+def test_rowwise_smoke(tmp_path):
+    data = run_script("rowwise.py", tmp_path)
+    assert {r["op"] for r in data["rows"]} == {"project", "lift", "squared distance"}
+    for r in data["rows"]:
+        assert r["lone_row_equals_batch_row"]["rowwise"]  # the property the solver needs
+        assert all(s > 0 for s in r["seconds"].values()) and r["einsum_over_rowwise"] > 0
+
+
+@pytest.mark.slow
+def test_speedup_smoke(tmp_path):
+    """This tree against itself: both sides run, and the same code gives the same final cost."""
+    data = run_script("speedup.py", tmp_path, "--baseline", str(ROOT), timeout=300)
+    (row,) = data["rows"]
+    assert row["baseline"]["best"]["final_cost"] == row["current"]["best"]["final_cost"]
+    assert row["speedup"] > 0 and row["current"]["best"]["simulations"] > 0
