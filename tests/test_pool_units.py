@@ -7,6 +7,7 @@ its stated bounds.  The rest run the pool on the session's 2-CPU cluster.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import time
@@ -167,8 +168,12 @@ def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cl
     rc = resolve("allen_cahn", overrides)
     ref = _serial(overrides)
 
-    # The timeout sits well above the longest call this machine made undisturbed (on a loaded
-    # CI machine a healthy unit can take over 2 s), so that only the stopped worker is hung.
+    # The timeout sits well above the longest call this machine makes undisturbed, fresh workers'
+    # first calls included (on a loaded CI machine a healthy unit can take over 2 s), so that only
+    # the stopped worker is hung.  A warm-up solve first compiles the kernels into the disk cache
+    # (on a fresh clone a first call compiled for 16 s), which later workers load.
+    with WorkerPool(rc.to_dict(), num_workers=2, worker_timeout_s=120.0) as pool:
+        solve(pool.problem, dataclasses.replace(rc.solver, max_iter=2), pool)
     longest: list[float] = []
     started = time.monotonic()
     with WorkerPool(rc.to_dict(), num_workers=2, worker_timeout_s=60.0) as pool:
