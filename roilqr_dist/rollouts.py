@@ -255,13 +255,6 @@ def project_rows(Phi: np.ndarray | None, dx: np.ndarray) -> np.ndarray:
     return _rowwise().project(Phi, dx)
 
 
-def lift_rows(Phi: np.ndarray | None, alpha: np.ndarray) -> np.ndarray:
-    """x = Phi alpha for rows alpha [B, p], batch- and thread-invariant like :func:`project_rows`."""
-    if Phi is None:
-        return alpha.copy()
-    return _rowwise().lift(Phi, alpha)
-
-
 def feedback_law(
     u_open: np.ndarray,
     gain: np.ndarray | None,

@@ -116,15 +116,15 @@ def _plan(rows: int, n: int, p: int) -> tuple[bool, int]:
     return True, max(1, min(_ROWS, -(-rows // threads)))
 
 
-def _c(a: np.ndarray) -> np.ndarray:
-    """A C-ordered float64 read-only view of an input.
+def _c(a: np.ndarray, dtype: type = np.float64) -> np.ndarray:
+    """A C-ordered read-only view of an input (float64 unless said).
 
     numba compiles a read-only array (a worker's basis and nominal, views into
     Ray's object store) as another type than a writable one: passing every input
     read-only keeps one machine code per kernel, which halves the compile time
     of an empty cache (about 25 s of CPU for both kinds here).
     """
-    view = np.ascontiguousarray(a, dtype=np.float64).view()
+    view = np.ascontiguousarray(a, dtype=dtype).view()
     view.flags.writeable = False
     return view
 
@@ -150,9 +150,7 @@ def project_half_difference(phi: np.ndarray, plus: np.ndarray, minus: np.ndarray
 
 def _unused() -> tuple[np.ndarray, np.ndarray]:
     """The unused arguments of a plain lift, typed as an antithetic call's (one machine code for both)."""
-    rows = np.zeros(0, dtype=np.int64)
-    rows.flags.writeable = False
-    return rows, _c(np.zeros((1, 1)))
+    return _c(np.zeros(0), np.int64), _c(np.zeros((1, 1)))
 
 
 _NO_ROWS, _NO_BASE = _unused()
@@ -176,9 +174,7 @@ def antithetic_states(
     if alpha.shape[0]:
         threaded, size = _plan(alpha.shape[0], *phi.shape)
         kernel = _lift_par if threaded else _lift_ser
-        rows = np.ascontiguousarray(rows_t, dtype=np.int64).view()
-        rows.flags.writeable = False
-        kernel(rows, _c(states), alpha, phi, plus, minus, True, size)
+        kernel(_c(rows_t, np.int64), _c(states), alpha, phi, plus, minus, True, size)
 
 
 @njit(cache=True)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from roilqr_dist import rowwise
-from roilqr_dist.rollouts import Gains, Nominal, closed_loop_candidates, forward, lift_rows, project_rows
+from roilqr_dist.rollouts import Gains, Nominal, closed_loop_candidates, forward, project_rows
 
 EPS = np.finfo(float).eps
 
@@ -84,7 +84,7 @@ def test_a_closed_loop_row_has_the_same_bits_alone_or_in_a_batch():
             c, a, s = closed_loop_candidates(problem, nominal, gains, steps[e : e + 1], return_states=True)
             assert c[0] == costs[e] and np.array_equal(a[0], applied[e]) and np.array_equal(s[0], traj[e])
         assert np.array_equal(project_rows(phi, states[:1]), project_rows(phi, states)[:1])
-        assert np.array_equal(lift_rows(phi, np.ones((1, p))), lift_rows(phi, np.ones((4, p)))[:1])
+        assert np.array_equal(rowwise.lift(phi, np.ones((1, p))), rowwise.lift(phi, np.ones((4, p)))[:1])
 
 
 @pytest.mark.parametrize("n,p", [(9, 2), (8193, 1), (20000, 5)])
