@@ -131,6 +131,11 @@ def test_a_slow_first_worker_and_its_anchor_leave_the_pool_at_its_target(ray_clu
     def factory(cpus: float):  # the CPU-reserving worker is slow; the anchor (0 CPU) is not
         return Sleepy.options(num_cpus=cpus).remote(7.0 if cpus > 0 else 0.0)
 
+    # The slow worker must be placed at once (with no CPU free, start() spawns only the anchor):
+    # wait for a CPU that an earlier test's actors may still hold while Ray releases them.
+    deadline = time.monotonic() + 30
+    while ray.available_resources().get("CPU", 0.0) < 1 and time.monotonic() < deadline:
+        time.sleep(0.2)
     slots = ActorSlots(factory, 1, placement_wait_s=0.0)
     try:
         slots.start()  # waits placement_wait_s + 5 s for the first, then starts the anchor
