@@ -166,9 +166,10 @@ our_processes() {
 
 # --------------------------------------------------------------------- http --
 
-# http_code PATH -> HTTP status of GET http://127.0.0.1:DASHBOARD_PORT/PATH with the token ("000": no answer).
+# http_code PATH [PORT] -> HTTP status of GET http://127.0.0.1:PORT/PATH with the token ("000": no answer);
+# PORT defaults to the dashboard's.
 http_code() {
-    local url="http://127.0.0.1:$DASHBOARD_PORT$1"
+    local url="http://127.0.0.1:${2:-$DASHBOARD_PORT}$1"
     if command -v curl >/dev/null 2>&1; then
         curl -s -o /dev/null -w '%{http_code}' --max-time 3 -H "@$HEADER_FILE" "$url" 2>/dev/null || true
     else
@@ -358,7 +359,9 @@ cmd_start() {
         fi
         if grep -q "Ray runtime started" "$LOG_FILE" 2>/dev/null; then
             code=$(http_code /api/jobs/)
-            [ "$code" = 200 ] && break
+            # The Jobs API answers before the head's job agent is up, and a submission in between fails
+            # ("No available agent to submit job"): wait for the agent's HTTP server too (any answer).
+            [ "$code" = 200 ] && [ "$(http_code /api/job_agent/jobs/roilqr-probe/logs "$AGENT_PORT")" != 000 ] && break
         fi
         if [ $SECONDS -ge $deadline ]; then
             echo "$PROG: the head did not come up within ${START_TIMEOUT}s (Jobs API: HTTP $code); stopping it. The end of $LOG_FILE:" >&2

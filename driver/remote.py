@@ -31,6 +31,9 @@ from . import storage
 
 # Seconds to wait for the dashboard's TCP port before declaring it unreachable.
 CONNECT_TIMEOUT = 10.0
+# Seconds to keep resubmitting while the head answers that its job agent is not up yet (a cluster just started).
+AGENT_WAIT = 60.0
+NO_AGENT = "No available agent"
 TERMINAL = {"SUCCEEDED", "FAILED", "STOPPED"}
 
 
@@ -185,6 +188,37 @@ def _guarded(call, *a, **kw):
         raise RoilqrError(f"Ray Jobs API request failed: {first_line(exc)}") from None
 
 
+def submit(jobs, wait_s: float = AGENT_WAIT, **kw) -> str:
+    """``jobs.submit_job(**kw)``, again while the head says its job agent is not up, for at most ``wait_s``.
+
+    A head that was just started answers the Jobs API before its job agent has
+    registered (Ray itself waits only 10 s for it).  The submission id is fixed
+    before the first try, so a try that did reach the agent is never run twice:
+    a later try that finds the id taken means the job was submitted.
+    """
+    import uuid
+
+    kw.setdefault("submission_id", f"roilqr_{uuid.uuid4().hex[:16]}")
+    deadline, tries = time.monotonic() + wait_s, 0
+
+    def attempt() -> str | None:
+        try:
+            return jobs.submit_job(**kw)
+        except RuntimeError as exc:  # the head's HTTP error, its text in full (first_line would cut it)
+            if tries and "already exists" in str(exc):
+                return kw["submission_id"]
+            if NO_AGENT in str(exc) and time.monotonic() < deadline:
+                return None
+            raise
+
+    while (job_id := _guarded(attempt)) is None:
+        if not tries:
+            print("roilqr: the cluster's job agent is not up yet; submitting again ...", file=sys.stderr, flush=True)
+        tries += 1
+        time.sleep(1.0)
+    return job_id
+
+
 def follow(jobs, job_id: str, poll: float = 1.0) -> str:
     """Print the job's logs as they grow, until it ends; return its final status."""
     shown = 0
@@ -205,7 +239,7 @@ def main(args: argparse.Namespace) -> int:
         command = entrypoint(args)
         env = runtime_env(args)
         jobs = client(args)
-        job_id = _guarded(jobs.submit_job, entrypoint=command, runtime_env=env, metadata=job_metadata(args))
+        job_id = submit(jobs, entrypoint=command, runtime_env=env, metadata=job_metadata(args))
         print(job_id, flush=True)
         if args.output:
             print(f"roilqr: results go to {storage.display_uri(args.output)}", file=sys.stderr)

@@ -41,7 +41,7 @@ from numba import njit, prange
 
 from .problems.kernels import get_num_threads
 
-__all__ = ["antithetic_states", "lift", "project", "project_half_difference", "squared_distances"]
+__all__ = ["antithetic_states", "lift", "project", "project_half_difference", "squared_distances", "warm"]
 
 PARALLEL_MIN_WORK = 1 << 20  # multiply-adds below which a batch stays on the calling thread
 _ROWS = 4  # rows that share one pass over the basis
@@ -220,3 +220,23 @@ def squared_distances(x: np.ndarray, goal: np.ndarray | float = 0.0) -> np.ndarr
     if flat.shape[0]:
         _squared_distances(flat, g, out)
     return out.reshape(x.shape[:-1])
+
+
+def warm() -> None:
+    """Compile (or load from numba's disk cache) every kernel here, serial and threaded.
+
+    :func:`roilqr_dist.problems.prewarm` calls this (about 18 s of one core on
+    an empty cache here, 0.4 s to load a full one).
+    """
+    global PARALLEL_MIN_WORK
+    saved, PARALLEL_MIN_WORK = PARALLEL_MIN_WORK, 0
+    try:
+        phi, states = np.eye(3, 2), np.ones((2, 3))
+        for rows in (1, 2 * _ROWS):
+            project(phi, np.ones((rows, 3))), lift(phi, np.ones((rows, 2)))
+            plus, minus = np.empty((rows, 3)), np.empty((rows, 3))
+            antithetic_states(phi, states, np.zeros(rows, np.int64), np.ones((rows, 2)), plus, minus)
+            project_half_difference(phi, plus, minus)
+        squared_distances(np.ones((2, 3)), np.zeros(3))
+    finally:
+        PARALLEL_MIN_WORK = saved

@@ -136,7 +136,7 @@ def test_worker_killed_during_perturb_reruns_its_chunk():
         result = solve(pool.problem, rc.solver, pool)
         assert len(killed) == 1
         assert pool.failures == 1 and pool.reruns >= 1 and pool.dropped == 0
-        assert pool.workers_alive() == 2  # replaced
+        assert pool.wait_for_workers(60) == 2  # replaced (on a loaded machine it may join after the last phase)
         assert killed[0]["pid"] not in {w["pid"] for w in pool.workers()}
     assert_same_run(result, serial(SLOW))
 
@@ -146,7 +146,14 @@ def test_worker_that_keeps_failing_is_dropped(caplog):
     rc, pool = pooled(SLOW, num_workers=2, max_failures_per_worker=1, on_dispatch=hook)
     with pool, caplog.at_level(logging.WARNING, logger="workers.slots"):
         killed = hook.killed
-        result = solve(pool.problem, rc.solver, pool)
+
+        def replacement_joined(record, state):
+            # The replacement must take part in the second iteration's perturbation to be killed there; on a
+            # loaded machine it could still be starting, and the other worker would run every unit.
+            if len(killed) == 1:
+                assert pool.wait_for_workers(60) == 2
+
+        result = solve(pool.problem, rc.solver, pool, on_iteration=replacement_joined)
         assert len(killed) == 2 and killed[0]["pid"] != killed[1]["pid"]
         assert pool.failures == 2 and pool.dropped == 1
         assert pool.workers_alive() == 1 and [w["wid"] for w in pool.workers()] == [1]

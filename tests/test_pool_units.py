@@ -189,20 +189,30 @@ def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cl
     timeout = max(2.0, 4.0 * max(longest))
 
     stopped: list[dict] = []
+    waited: list[float] = []
 
     def stop_one(phase, dispatched):
         if phase == "perturb" and not stopped and len(dispatched) >= 2:
             os.kill(dispatched[0]["pid"], signal.SIGSTOP)
-            stopped.append(dispatched[0])
+            stopped.append({**dispatched[0], "at": time.monotonic()})
+
+    def outlast_the_timeout(record, state):
+        # A straggler copy finishes the stopped unit, so the solve need not wait for the hang; on a slow
+        # machine (a long timeout) it could end before the stopped call passes its deadline and is found
+        # hung.  After the stop, one iteration's end waits until the deadline has passed: the next phase
+        # must declare it hung.
+        if stopped and not waited:
+            waited.append(max(0.0, stopped[0]["at"] + timeout + 0.5 - time.monotonic()))
+            time.sleep(waited[0])
 
     try:
         pool = WorkerPool(rc.to_dict(), num_workers=2, worker_timeout_s=timeout, on_dispatch=stop_one)
         with pool, caplog.at_level(logging.WARNING, logger="workers.slots"):
             t0 = time.monotonic()
-            result = solve(pool.problem, rc.solver, pool)
+            result = solve(pool.problem, rc.solver, pool, on_iteration=outlast_the_timeout)
             disturbed = time.monotonic() - t0
             assert stopped, "no perturbation round reached two workers"
-            assert pool.hung == 1 and pool.failures == 1, (pool.hung, pool.failures, disturbed, undisturbed, timeout)
+            assert pool.hung == 1 and pool.failures == 1, (pool.hung, pool.failures, disturbed, waited, timeout)
             assert stopped[0]["pid"] not in {w["pid"] for w in pool.workers()}
             assert pool.workers_alive() == 2, (disturbed, undisturbed)  # replaced
             (replacement_start,) = [w["start_s"] for w in pool.workers() if w["wid"] == stopped[0]["wid"]]
@@ -216,7 +226,8 @@ def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cl
     hung_lines = [r.getMessage() for r in caplog.records if "is hung" in r.getMessage()]
     assert len(hung_lines) == 1 and f"worker {stopped[0]['wid']} (pid {stopped[0]['pid']}" in hung_lines[0]
     # Documented bound: the worker timeout, the replacement's start (as the pool measured it) and a few seconds.
-    assert disturbed - undisturbed <= timeout + replacement_start + 8.0, (disturbed, undisturbed, replacement_start)
+    # (The test's own wait, at most the timeout, is part of that bound: it stands for a solve that outlasts it.)
+    assert disturbed - undisturbed <= timeout + replacement_start + 8.0, (disturbed, undisturbed, waited)
 
 
 @pytest.mark.ray

@@ -50,20 +50,10 @@ def prewarm() -> list[str]:
             done.append(f"{name} dim={overrides.get('dim', 1 if name == 'burgers' else 2)}")
     finally:
         kernels.PARALLEL_MIN_WORK = saved
-    from .. import rowwise  # the rollouts' projection, lift and norms, one row and a threaded batch
+    from .. import rowwise
 
-    saved, rowwise.PARALLEL_MIN_WORK = rowwise.PARALLEL_MIN_WORK, 0
-    try:
-        phi, states = np.eye(3, 2), np.ones((2, 3))
-        for rows in (1, 2 * rowwise._ROWS):
-            rowwise.project(phi, np.ones((rows, 3))), rowwise.lift(phi, np.ones((rows, 2)))
-            plus, minus = np.empty((rows, 3)), np.empty((rows, 3))
-            rowwise.antithetic_states(phi, states, np.zeros(rows, np.int64), np.ones((rows, 2)), plus, minus)
-            rowwise.project_half_difference(phi, plus, minus)
-        rowwise.squared_distances(np.ones((2, 3)), np.zeros(3))
-        done.append("rowwise")
-    finally:
-        rowwise.PARALLEL_MIN_WORK = saved
+    rowwise.warm()  # the rollouts' projection, lift and norms, one row and a threaded batch
+    done.append("rowwise")
     return done
 
 
