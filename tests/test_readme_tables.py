@@ -13,6 +13,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))  # readme_tables is a script there, not a package
 
+import _table_format as fmt  # noqa: E402
 import readme_tables  # noqa: E402
 
 #: Every table docs/performance.md must carry generated.
@@ -83,13 +84,13 @@ def test_each_table_follows_its_result_file(tmp_path, name):
 
 
 def test_number_formats_round_as_the_tables_show():
-    assert readme_tables._sig(129.7035) == "130"
-    assert readme_tables._sig(42.887) == "42.9"
-    assert readme_tables._sig(0.170731) == "0.171"
-    assert readme_tables._sig(0.2802, 2) == "0.28"
-    assert readme_tables._int(3119267.45) == "3 119 267"
-    assert readme_tables._mcell(1681.2e6) == "1 680"
-    assert readme_tables._mcell(2031.4e6) == "2 030"
-    assert readme_tables._mcell(26.9e6) == "27"
-    assert readme_tables._span([0.0305, 0.0345], lambda x: f"{x:.2f}") == "0.03"
-    assert readme_tables._span([0.5148, 0.783], lambda x: f"{x:.2f}") == "0.51–0.78"
+    assert fmt.sig(129.7035) == "130"
+    assert fmt.sig(42.887) == "42.9"
+    assert fmt.sig(0.170731) == "0.171"
+    assert fmt.sig(0.2802, 2) == "0.28"
+    assert fmt.integer(3119267.45) == "3 119 267"
+    assert fmt.mcell(1681.2e6) == "1 680"
+    assert fmt.mcell(2031.4e6) == "2 030"
+    assert fmt.mcell(26.9e6) == "27"
+    assert fmt.span([0.0305, 0.0345], lambda x: f"{x:.2f}") == "0.03"
+    assert fmt.span([0.5148, 0.783], lambda x: f"{x:.2f}") == "0.51–0.78"

@@ -14,7 +14,7 @@ import subprocess
 import time
 
 import pytest
-from test_local_cluster import BIN, running_head
+from local_head import BIN, running_head
 
 from roilqr_dist import SerialBackend, resolve, solve
 from workers.pool import WorkerPool
