@@ -166,3 +166,17 @@ def test_the_graph_sees_type_checking_and_lazy_imports_and_drops_only_ancestor_p
     assert {"pkg", "pkg.b", "pkg.c"} <= imports["a"]  # pkg itself is an ancestor: _graph drops that edge
     assert "pkg.c" in imports["b"]
     assert _ancestors("pkg.sub.mod") == {"pkg", "pkg.sub"}
+
+
+MAX_LINES = 400  # one job per module (DEVELOPERS.md); a module past it wants splitting, not a higher limit
+
+
+def test_every_python_module_of_the_repository_is_at_most_400_lines():
+    tracked = subprocess.run(["git", "ls-files", "*.py"], cwd=ROOT, capture_output=True, text=True, check=False)
+    files = tracked.stdout.split() if tracked.returncode == 0 else []  # outside a git checkout: the tree
+    paths = [ROOT / f for f in files] or [p for p in ROOT.rglob("*.py") if ".venv" not in p.parts]
+    assert len(paths) > 100, "too few modules found: the walk is wrong"
+    long = {
+        str(p.relative_to(ROOT)): n for p in paths if p.exists() and (n := len(p.read_text().splitlines())) > MAX_LINES
+    }
+    assert not long, f"modules over {MAX_LINES} lines: {long}"
