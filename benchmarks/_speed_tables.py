@@ -224,3 +224,10 @@ def scaling(data: dict[str, Any]) -> str:
             fmt.load_line(data["machine"]),
         ]
     )
+
+
+def roofline(data: dict[str, Any]) -> str:
+    """benchmarks/roofline.py renders its own table and key."""
+    import roofline as roofline_benchmark  # benchmarks/roofline.py, on the path beside this script
+
+    return roofline_benchmark.tables(data)

@@ -26,6 +26,7 @@ from _speed_tables import (
     compile_cost,
     default_problems,
     large_problem,
+    roofline,
     scaling,
     simulator,
     store_overhead,
@@ -168,6 +169,7 @@ RENDERERS: dict[str, tuple[str, Renderer]] = {
     "store_overhead": ("store_overhead", store_overhead),
     "checkpoint_cost": ("checkpoint_cost", checkpoint_cost),
     "scaling": ("scaling", scaling),
+    "roofline": ("roofline", roofline),
     "control": ("control", _control_tables),
 }
 

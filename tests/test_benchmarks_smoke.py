@@ -221,3 +221,15 @@ def test_speedup_smoke(tmp_path):
     (row,) = data["rows"]
     assert row["baseline"]["best"]["final_cost"] == row["current"]["best"]["final_cost"]
     assert row["speedup"] > 0 and row["current"]["best"]["simulations"] > 0
+
+
+def test_roofline_smoke(tmp_path):
+    """Both probes measure something, and each row's ratios follow from its rate and the two bounds."""
+    data = run_script("roofline.py", tmp_path)
+    assert {r["problem"] for r in data["results"]} == {"allen_cahn", "cahn_hilliard"}
+    for r in data["results"]:
+        assert r["stream_bytes_per_s"] > 0 and r["peak_flops_per_s"] > 0
+        assert r["bandwidth_bound"] == pytest.approx(r["stream_bytes_per_s"] / r["bytes_per_cell"])
+        assert r["peak_bound"] == pytest.approx(r["peak_flops_per_s"] / r["flops_per_cell"])
+        assert r["roofline"] == min(r["bandwidth_bound"], r["peak_bound"])
+        assert r["ratio_to_roofline"] == pytest.approx(r["cell_updates_per_s"] / r["roofline"])
