@@ -38,7 +38,14 @@ from roilqr_dist.solver import IterationRecord, LoopState, SolveResult, projecte
 
 from . import artifacts, checkpoint, storage
 from . import formats as f
-from .backends import check_backend, check_timeout, check_worker_options, close_in_background, open_backend
+from .backends import (
+    check_backend,
+    check_timeout,
+    check_worker_options,
+    close_in_background,
+    open_backend,
+    preload_in_background,
+)
 from .control import ControlResult, control
 from .evaluate import Evaluation, EvaluationOptions, evaluate_dir, evaluate_policy
 from .progress import Progress
@@ -251,8 +258,8 @@ def run(
     if resume_state is None:
         _note_projection(model, run_config, reporter)
     out_dir, created = _prepare_output(output) if output is not None else (None, False)
-    if out_dir is not None and backend == "ray":
-        artifacts.preload_plots()  # overlaps the cluster's start
+    if backend == "ray":  # overlaps the cluster's start
+        preload_in_background(["scipy.linalg", *([f"{__package__}.plots"] if out_dir is not None else [])])
     try:
         rollouts, close, where = open_backend(
             backend,

@@ -13,10 +13,8 @@ File names, schemas and the atomic writer live in :mod:`driver.formats`.
 
 from __future__ import annotations
 
-import importlib
 import json
 import logging
-import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -181,23 +179,6 @@ def policy_from_result(run_config, problem, result) -> tuple[FeedbackPolicy, str
 
 
 # ---- writing -----------------------------------------------------------------
-
-
-def preload_plots() -> None:
-    """Import the plotting module (matplotlib: about 1 s cold) in a daemon thread.
-
-    Called while an embedded cluster starts, which mostly waits for Ray's own
-    processes, so the import is done by the time the plots are drawn; a
-    missing matplotlib is reported by :func:`write_all` as before.
-    """
-
-    def target() -> None:
-        try:
-            importlib.import_module(f"{__package__}.plots")
-        except ImportError:
-            pass
-
-    threading.Thread(target=target, name="roilqr-preload-plots", daemon=True).start()
 
 
 def write_all(

@@ -6,8 +6,9 @@ and for an evaluation (which runs its episodes on the same pool).
 
 from __future__ import annotations
 
+import importlib
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from roilqr_dist.backend import RolloutBackend
@@ -94,6 +95,28 @@ def open_backend(
     return pool, shutdown, address or "embedded"
 
 
+def preload_in_background(modules: Sequence[str]) -> threading.Thread:
+    """Import ``modules`` in a daemon thread (a missing one is skipped); the thread, started.
+
+    An embedded cluster's start mostly waits for Ray's own processes, so what
+    the run needs later (scipy.linalg for the identification, about 0.5 s;
+    matplotlib for the plots, about 1 s) is imported meanwhile.  Whoever needs
+    a module imports it as usual: the import system waits for this thread if
+    it is mid-way, and a module missing here is reported there as before.
+    """
+
+    def target() -> None:
+        for name in modules:
+            try:
+                importlib.import_module(name)
+            except ImportError:
+                pass
+
+    thread = threading.Thread(target=target, name="roilqr-preload", daemon=True)
+    thread.start()
+    return thread
+
+
 def close_in_background(close: Callable[[], None]) -> Callable[[], None]:
     """Start ``close`` (an embedded cluster's shutdown: about 1.5 s here) in a thread; return the join.
 
@@ -120,4 +143,12 @@ def close_in_background(close: Callable[[], None]) -> Callable[[], None]:
     return join
 
 
-__all__ = ["BACKENDS", "check_backend", "check_timeout", "check_worker_options", "close_in_background", "open_backend"]
+__all__ = [
+    "BACKENDS",
+    "check_backend",
+    "check_timeout",
+    "check_worker_options",
+    "close_in_background",
+    "open_backend",
+    "preload_in_background",
+]

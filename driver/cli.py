@@ -8,6 +8,7 @@ blows up, no workers left) ends as one line on stderr and a non-zero exit:
 from __future__ import annotations
 
 import argparse
+import atexit
 import datetime as _dt
 import logging
 import os
@@ -301,5 +302,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The ``roilqr`` command (and ``python -m driver``): :func:`main`, then an exit without the teardown.
+
+    Python's finalisation frees every module and object one by one, about 0.4 s
+    more after a run that loaded Ray, numba, pyarrow and matplotlib than after a
+    bare ``ray.init`` (measured here).  By the time main returns, everything
+    the command writes is closed and the cluster is down, so after the exit
+    handlers (Ray's, logging's) and a flush the process leaves at once.  An
+    exception main does not turn into an exit status still ends the usual way.
+    """
+    try:
+        code = main()
+    except SystemExit as exc:  # argparse: --help, a bad argument (it printed its message)
+        if not isinstance(exc.code, int | None):
+            raise
+        code = exc.code or 0
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing left to say
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

@@ -42,7 +42,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
 from .cost import state_weights
 from .limits import Limits
@@ -227,6 +226,8 @@ def model_hessian(a: np.ndarray, b: np.ndarray, weights: np.ndarray, r: float) -
 
 def newton_step(g_free: np.ndarray, free: np.ndarray, hessian: np.ndarray) -> tuple[np.ndarray, float]:
     """(dU = -H_FF^{-1} g_F [T, n_u], 1/2 g_F^T H_FF^{-1} g_F): the model's step and the decrease it predicts."""
+    from scipy.linalg import LinAlgError, cho_factor, cho_solve  # here: scipy.linalg costs 0.5 s to import
+
     idx = np.flatnonzero(free.ravel())
     step = np.zeros(g_free.size)
     if idx.size:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 import pyarrow as pa
-from scipy.linalg import lstsq
 
 from .errors import RoilqrError
 
@@ -60,6 +59,8 @@ def identify_with_holdout(
             f"identification needs at least p + n_u = {p + n_u} perturbation pairs at every t in 0..{horizon - 1}"
             f"{f' besides the {holdout} held back' if holdout else ''}; got counts {counts.tolist()}"
         )
+    from scipy.linalg import lstsq  # here: scipy.linalg costs 0.5 s to import (see driver.api's preload)
+
     starts = np.concatenate([[0], np.cumsum(counts)])
     a, b = np.empty((horizon, p, p)), np.empty((horizon, p, n_u))
     err = norm = 0.0

@@ -23,3 +23,18 @@ def test_forward_after_candidates_equals_a_fresh_forward_pass():
     other = applied[0] + 1e-3  # not a candidate: simulated afresh
     assert reuse_candidate(backend._last_candidates, other) is None
     np.testing.assert_array_equal(backend.forward(other), forward(problem, other))
+
+
+def test_preload_imports_in_a_thread_and_skips_a_missing_module():
+    import subprocess
+    import sys
+
+    # A fresh interpreter, so that the module is not imported already.
+    code = (
+        "import sys; from driver.backends import preload_in_background; "
+        "assert 'scipy.linalg' not in sys.modules; "
+        "t = preload_in_background(['no_such_module_here', 'scipy.linalg']); t.join(60); "
+        "assert not t.is_alive() and 'scipy.linalg' in sys.modules; print('ok')"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

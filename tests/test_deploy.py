@@ -256,7 +256,7 @@ def test_console_script_is_roilqr():
     import tomllib
 
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    assert project["scripts"]["roilqr"] == "driver.cli:main"
+    assert project["scripts"]["roilqr"] == "driver.cli:entry"
 
 
 # --------------------------------------------------------------- Dockerfile --
