@@ -76,9 +76,9 @@ print(json.dumps({n: b - a for n, a, b in zip(names, t[:-1], t[1:])}))
 """
 
 
-def _timed(argv: list[str], tmp: str) -> tuple[float, dict[str, float]]:
+def _timed(argv: list[str], tmp: str, cwd: str = str(c.ROOT)) -> tuple[float, dict[str, float]]:
     started = time.perf_counter()
-    proc = subprocess.run(argv, env=c.subprocess_env(tmp), cwd=str(c.ROOT), capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(argv, env=c.subprocess_env(tmp), cwd=cwd, capture_output=True, text=True, timeout=300)
     wall = time.perf_counter() - started
     if proc.returncode != 0:
         raise SystemExit(f"{argv[:4]} failed (rc {proc.returncode}):\n{proc.stderr[-3000:]}")
@@ -86,17 +86,28 @@ def _timed(argv: list[str], tmp: str) -> tuple[float, dict[str, float]]:
     return wall, (json.loads(lines[-1]) if lines else {})
 
 
-def measure(rounds: int) -> dict[str, Any]:
+def _cli(tmp: str, name: str, bare_wall: float, cwd: str = str(c.ROOT)) -> dict[str, float]:
+    """``python -m driver run burgers`` of the tree at ``cwd``: process wall, its solve, and the rest above bare."""
+    out = os.path.join(tmp, name)
+    wall, _ = _timed([sys.executable, "-m", "driver", "run", "burgers", "--quiet", "--output", out], tmp, cwd)
+    with open(os.path.join(out, "summary.json")) as fh:
+        solver = json.load(fh)["seconds"]  # the solve itself (solver wall time)
+    return {"wall": wall, "solve": solver, "above_bare_and_solve": wall - solver - bare_wall}
+
+
+def measure(rounds: int, baseline: str | None = None) -> dict[str, Any]:
     runs: dict[str, list[dict[str, float]]] = {"bare": [], "cli": [], "steps": []}
+    if baseline:
+        runs["baseline_cli"] = []
+        with tempfile.TemporaryDirectory(prefix="rqs-", dir="/tmp") as tmp:
+            _cli(tmp, "warm", 0.0, baseline)  # its own numba cache, filled before the timed rounds
     for _ in range(rounds):
         with tempfile.TemporaryDirectory(prefix="rqs-", dir="/tmp") as tmp:
             bare_wall, parts = _timed([sys.executable, "-c", BARE], tmp)
             runs["bare"].append({"wall": bare_wall, **parts})
-            cli_out = os.path.join(tmp, "cli")
-            wall, _ = _timed([sys.executable, "-m", "driver", "run", "burgers", "--quiet", "--output", cli_out], tmp)
-            with open(os.path.join(cli_out, "summary.json")) as fh:
-                solver = json.load(fh)["seconds"]  # the solve itself (solver wall time)
-            runs["cli"].append({"wall": wall, "solve": solver, "above_bare_and_solve": wall - solver - bare_wall})
+            runs["cli"].append(_cli(tmp, "cli", bare_wall))
+            if baseline:
+                runs["baseline_cli"].append(_cli(tmp, "baseline", bare_wall, baseline))
             wall, parts = _timed([sys.executable, "-c", STEPS, os.path.join(tmp, "steps")], tmp)
             runs["steps"].append({"wall": wall, **parts})
     return {k: {key: statistics.median(r[key] for r in v) for key in v[0]} for k, v in runs.items()}
@@ -112,6 +123,15 @@ def markdown(data: dict[str, Any]) -> str:
         ]
     ]
     rows.append(["`roilqr run burgers` (CLI)", c.fmt(m["cli"]["wall"]), f"solve {c.fmt(m['cli']['solve'])}"])
+    if "baseline_cli" in m:
+        b = m["baseline_cli"]
+        rows.append(
+            [
+                f"the same CLI at {data['baseline']['commit'] or data['baseline']['tree']} (baseline)",
+                c.fmt(b["wall"]),
+                f"solve {c.fmt(b['solve'])}",
+            ]
+        )
     rows.append(
         [
             "CLI steps in one process",
@@ -129,18 +149,37 @@ def markdown(data: dict[str, Any]) -> str:
             c.table(["what", "wall s", "breakdown (s)"], rows),
             f"CLI - bare = {m['cli']['wall'] - m['bare']['wall']:.2f} s; CLI - (bare + its own solve) = "
             f"{m['cli']['above_bare_and_solve']:.2f} s (median of the rounds' differences; each round's bare run "
-            "and CLI run side by side). The CLI writes its results and plots while the cluster shuts down.",
+            "and CLI run side by side). The CLI writes its results and plots while the cluster shuts down."
+            + (
+                f" Baseline: CLI - (bare + its own solve) = {m['baseline_cli']['above_bare_and_solve']:.2f} s; "
+                f"wall {m['baseline_cli']['wall'] - m['cli']['wall']:+.2f} s against this tree (medians)."
+                if "baseline_cli" in m
+                else ""
+            ),
+            "The steps line times the CLI's parts one by one in one process for attribution; it has neither the "
+            "CLI's preloading thread nor its exit without teardown, so its sum exceeds the CLI's wall.",
         ]
     )
+
+
+def _commit(tree: str) -> str | None:
+    git = ["git", "rev-parse", "--short", "HEAD"]
+    proc = subprocess.run(git, cwd=tree, capture_output=True, text=True, check=False)
+    return proc.stdout.strip() or None
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument(
+        "--baseline", metavar="DIR", help="also time the CLI of another tree (a git worktree of another commit)"
+    )
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
     data = {"benchmark": "startup", "machine": c.machine(), "rounds": args.rounds}
-    data["median"] = measure(args.rounds)
+    if args.baseline:
+        data["baseline"] = {"tree": args.baseline, "commit": _commit(args.baseline)}
+    data["median"] = measure(args.rounds, args.baseline)
     data["machine"]["load_average_at_end"] = c.load_average()
     paths = c.write_results(args.out, "startup", data, markdown(data))
     print(markdown(data))
