@@ -227,7 +227,48 @@ def scaling(data: dict[str, Any]) -> str:
 
 
 def roofline(data: dict[str, Any]) -> str:
-    """benchmarks/roofline.py renders its own table and key."""
-    import roofline as roofline_benchmark  # benchmarks/roofline.py, on the path beside this script
-
-    return roofline_benchmark.tables(data)
+    """benchmarks/roofline.py: each phase-field kernel against both measured limits, and the table's key."""
+    rows = [
+        [
+            fmt.size(r["problem"], r["overrides"]),
+            r["batch"],
+            r["K"],
+            f"{r['working_set_bytes'] / 2**20:.0f} MiB",
+            r["flops_per_cell"],
+            f"{r['cell_updates_per_s'] / 1e6:.0f}",
+            f"{r['gflops_per_s']:.1f}",
+            f"{r['stream_bytes_per_s'] / 1e9:.1f} GB/s: {r['bandwidth_bound'] / 1e6:.0f}",
+            f"{r['peak_flops_per_s'] / 1e9:.1f} GFlop/s: {r['peak_bound'] / 1e6:.0f}",
+            f"{r['ratio_to_bandwidth_bound']:.2f}",
+            f"{r['ratio_to_peak_bound']:.2f}",
+            f"**{r['ratio_to_roofline']:.2f}** ({r['bound_by']})",
+        ]
+        for r in data["results"]
+    ]
+    header = [
+        "problem",
+        "B",
+        "K",
+        "batch in + out",
+        "flops / cell",
+        "Mcell/s",
+        "GFlop/s",
+        "bandwidth: bound Mcell/s",
+        "peak: bound Mcell/s",
+        "/ bandwidth bound",
+        "/ peak bound",
+        "/ roofline",
+    ]
+    llc = data.get("llc_bytes")
+    scratch = max(r["scratch_bytes_per_thread"] for r in data["results"])
+    key = (
+        f"Both limits probed in the same run, interleaved with each kernel, with the kernels' {data['threads']} "
+        f"threads: streaming bandwidth = a threaded copy of 2 × {data['stream_bytes'] / 2**21:.0f} MiB; peak = "
+        "unfused multiply-adds on register-resident vectors, as the kernels compile. Bandwidth bound = bandwidth / "
+        "(16 B / K) per cell and substep: the batch's state in and out, a row's K substeps running in two scratch "
+        f"grids ({scratch / 2**20:.0f} MiB a thread"
+        + (f", against a {llc / 2**20:.1f} MiB last-level cache" if llc else "")
+        + "); peak bound = peak / flops per cell and substep; roofline = the smaller. Best of "
+        f"{data['settings']['repeats']} samples; the counts are in benchmarks/roofline.py."
+    )
+    return c.table(header, rows) + "\n\n" + key

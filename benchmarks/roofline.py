@@ -14,22 +14,24 @@ probed beside the kernels, with the kernels' own thread count:
   multiply and an add, never fused), so it is the peak of the operations the
   kernels may use.  Two operations per element per pass.
 
-Each kernel's cost per cell and substep is counted from its formulas
-(:mod:`roilqr_dist.problems.kernels`):
+Each kernel's floating-point cost per cell and substep is counted from its formulas
+(:mod:`roilqr_dist.problems.kernels`; the region's -2T and -h are selected, not computed):
 
-* Allen-Cahn, one pass: Laplacian 1 multiply + 4 adds; -mu 4 multiplies + 3 adds
-  (the region's -2T and -h are selected, not computed); phi + (-mu) rate 1 + 1:
-  **14 flops**; reads phi (8 B) and the region mask (1 B), writes phi' (8 B): **17 B**.
-* Cahn-Hilliard, two passes: -mu as above without the update (12 flops; 17 B),
-  then phi += lap(-mu) rate (1 multiply + 4 adds, 1 + 1: 7 flops; reads -mu and
-  phi, writes phi: 24 B): **19 flops, 41 B**.
+* Allen-Cahn, one pass: the Laplacian 1 multiply + 4 adds (3-D: + 6); -mu 4 multiplies
+  + 3 adds; phi + (-mu) rate 1 + 1: **14 flops** (3-D 16);
+* Cahn-Hilliard, two passes: -mu with its Laplacian (12; 3-D 14), then
+  phi += lap(-mu) rate (7; 3-D 9): **19 flops** (3-D 23).
 
-The bandwidth bound is ``bandwidth / bytes per cell`` (as if every pass went to
-memory), the peak bound ``peak / flops per cell``; the roofline is the smaller,
-and each kernel is reported against both.  A kernel that keeps a row's scratch
-grids in cache (a 512^2 row is 2 MiB) can pass the bandwidth bound; the peak
-bound it cannot.  Rates in cell updates per second = B * n_x * K / t_step, best
-of ``--repeats`` interleaved samples.
+Memory traffic is what the batch moves: each row is copied into two scratch grids,
+stepped K substeps there, and copied out, so a cell costs 16 B from memory per
+control step (8 in, 8 out), 16 / K per substep.  That holds while a thread's two
+scratch grids (2 * 8 * n_x bytes: 4 MiB at 512^2 and 64^3) and the shared region
+mask stay in the last-level cache, which the results record beside its size.
+
+The bandwidth bound is ``bandwidth / (16 / K)`` cell updates per second, the peak
+bound ``peak / flops per cell``; the roofline is the smaller (here always the peak),
+and each kernel is reported against both.  Rates in cell updates per second =
+B * n_x * K / t_step, best of ``--repeats`` samples interleaved with the probes.
 
     python benchmarks/roofline.py                 # N = 512 (2-D) and 64 (3-D), batch 16; writes results/roofline.*
     python benchmarks/roofline.py --smoke --out /tmp/x
@@ -38,11 +40,11 @@ of ``--repeats`` interleaved samples.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from functools import partial
 from typing import Any
 
-import _table_format as fmt
 import numpy as np
 from numba import njit, prange
 
@@ -50,8 +52,9 @@ import _common as c  # noqa: E402  (puts the project root on sys.path)
 from roilqr_dist.config import resolve
 from roilqr_dist.problems import kernels
 
-#: (flops, bytes) per cell and substep, counted from the kernels' formulas (see the module docstring).
-COSTS = {"allen_cahn": (14, 17), "cahn_hilliard": (19, 41)}
+#: Flops per cell and substep by (problem, dimension), counted from the kernels' formulas (module docstring).
+FLOPS = {("allen_cahn", 2): 14, ("allen_cahn", 3): 16, ("cahn_hilliard", 2): 19, ("cahn_hilliard", 3): 23}
+STATE_BYTES = 16  # per cell and control step from memory: the state in and out of the scratch grids
 PROBLEMS = [
     ("allen_cahn", {"N": 512}),
     ("allen_cahn", {"dim": 3, "N": 64}),
@@ -89,6 +92,15 @@ def _peak(a, b, passes, threads):
     return out
 
 
+def _llc_bytes() -> int | None:
+    """The last-level cache's size (Linux: the L3's, from sysconf), None where it is not known."""
+    try:
+        size = os.sysconf("SC_LEVEL3_CACHE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+    return size if size > 0 else None
+
+
 class Probes:
     """The two limit probes, compiled once; their calls are timed beside each kernel's."""
 
@@ -124,7 +136,8 @@ def kernel_row(
     times = c.best_times({"step": partial(problem.step, states, controls), **probes.calls()}, min_seconds, repeats)
     best = {key: t["best"] for key, t in times.items()}
     limits = probes.rates(best)
-    flops, nbytes = COSTS[name]
+    flops = FLOPS[(name, int(getattr(problem.config, "dim", 2)))]
+    nbytes = STATE_BYTES / problem.config.K
     rate = batch * problem.n_x * problem.config.K / best["step"]
     bandwidth_bound = limits["stream_bytes_per_s"] / nbytes
     peak_bound = limits["peak_flops_per_s"] / flops
@@ -136,10 +149,11 @@ def kernel_row(
         "K": problem.config.K,
         "batch": batch,
         "working_set_bytes": 2 * 8 * batch * problem.n_x,  # the batch in and out
+        "scratch_bytes_per_thread": 2 * 8 * problem.n_x,
         "seconds_per_step": best["step"],
         "cell_updates_per_s": rate,
         "flops_per_cell": flops,
-        "bytes_per_cell": nbytes,
+        "bytes_per_cell": nbytes,  # per substep
         "gflops_per_s": rate * flops / 1e9,
         **limits,
         "bandwidth_bound": bandwidth_bound,
@@ -159,50 +173,10 @@ def kernel_row(
     return row
 
 
-def tables(data: dict[str, Any]) -> str:
-    """The table and its key (docs/performance.md renders this from the committed result)."""
-    rows = [
-        [
-            fmt.size(r["problem"], r["overrides"]),
-            r["batch"],
-            r["K"],
-            f"{r['working_set_bytes'] / 2**20:.0f} MiB",
-            f"{r['cell_updates_per_s'] / 1e6:.0f}",
-            f"{r['gflops_per_s']:.1f}",
-            f"{r['stream_bytes_per_s'] / 1e9:.1f} GB/s: {r['bandwidth_bound'] / 1e6:.0f}",
-            f"{r['peak_flops_per_s'] / 1e9:.1f} GFlop/s: {r['peak_bound'] / 1e6:.0f}",
-            f"{r['ratio_to_bandwidth_bound']:.2f}",
-            f"{r['ratio_to_peak_bound']:.2f}",
-            f"**{r['ratio_to_roofline']:.2f}** ({r['bound_by']})",
-        ]
-        for r in data["results"]
-    ]
-    header = [
-        "problem",
-        "B",
-        "K",
-        "batch in + out",
-        "Mcell/s",
-        "GFlop/s",
-        "bandwidth: bound Mcell/s",
-        "peak: bound Mcell/s",
-        "/ bandwidth bound",
-        "/ peak bound",
-        "/ roofline",
-    ]
-    key = (
-        f"Both limits probed in the same run, interleaved with each kernel, with the kernels' {data['threads']} "
-        f"threads: streaming bandwidth = a threaded copy of 2 x {data['stream_bytes'] / 2**21:.0f} MiB; peak = "
-        "unfused multiply-adds on register-resident vectors, as the kernels compile. Bandwidth bound = bandwidth / "
-        "bytes per cell and substep (Allen-Cahn 17 B, Cahn-Hilliard 41 B: every pass to memory); peak bound = "
-        "peak / flops per cell and substep (14 and 19); roofline = the smaller. Best of "
-        f"{data['settings']['repeats']} samples; the counts are in benchmarks/roofline.py."
-    )
-    return c.table(header, rows) + "\n\n" + key
-
-
 def markdown(data: dict[str, Any]) -> str:
-    return "\n\n".join(["# Phase-field kernels against the roofline", c.machine_line(data["machine"]), tables(data)])
+    from _speed_tables import roofline  # the docs' renderer of the table, so that both read the same
+
+    return "\n\n".join(["# Phase-field kernels against the roofline", c.machine_line(data["machine"]), roofline(data)])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -224,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         "settings": {"batch": batch, "stream_mib": mib, "repeats": args.repeats, "smoke": args.smoke},
     }
     probes = Probes(mib)
-    data["threads"], data["stream_bytes"] = probes.threads, probes.stream_bytes
+    data["threads"], data["stream_bytes"], data["llc_bytes"] = probes.threads, probes.stream_bytes, _llc_bytes()
     data["results"] = [kernel_row(name, ov, batch, probes, min_seconds, args.repeats) for name, ov in problems]
     paths = c.write_results(args.out, "roofline", data, markdown(data))
     print(f"wrote {paths[0]} and {paths[1]}")

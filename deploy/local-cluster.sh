@@ -349,7 +349,7 @@ cmd_start() {
     echo "$pid $start" >"$PID_FILE"
 
     echo "$PROG: starting a Ray head (pid $pid, GCS 127.0.0.1:$RAY_PORT, dashboard 127.0.0.1:$DASHBOARD_PORT, $NUM_CPUS CPUs) ..." >&2
-    local deadline=$((SECONDS + START_TIMEOUT)) code=000
+    local deadline=$((SECONDS + START_TIMEOUT)) code=000 agent=000
     while :; do
         if ! alive "$pid" "$start"; then
             echo "$PROG: ray start exited before the head was up; the end of $LOG_FILE:" >&2
@@ -360,11 +360,13 @@ cmd_start() {
         if grep -q "Ray runtime started" "$LOG_FILE" 2>/dev/null; then
             code=$(http_code /api/jobs/)
             # The Jobs API answers before the head's job agent is up, and a submission in between fails
-            # ("No available agent to submit job"): wait for the agent's HTTP server too (any answer).
-            [ "$code" = 200 ] && [ "$(http_code /api/job_agent/jobs/roilqr-probe/logs "$AGENT_PORT")" != 000 ] && break
+            # ("No available agent to submit job"): wait for the agent's HTTP server too (any answer).  The
+            # agent registers its address just after its server starts; roilqr submit retries over that gap.
+            agent=$(http_code /api/job_agent/jobs/roilqr-probe/logs "$AGENT_PORT")
+            [ "$code" = 200 ] && [ "$agent" != 000 ] && break
         fi
         if [ $SECONDS -ge $deadline ]; then
-            echo "$PROG: the head did not come up within ${START_TIMEOUT}s (Jobs API: HTTP $code); stopping it. The end of $LOG_FILE:" >&2
+            echo "$PROG: the head did not come up within ${START_TIMEOUT}s (Jobs API: HTTP $code, job agent: HTTP $agent); stopping it. The end of $LOG_FILE:" >&2
             tail -n 30 "$LOG_FILE" >&2 || true
             cmd_stop >/dev/null 2>&1 || true
             return 1

@@ -109,7 +109,7 @@ def preload_in_background(modules: Sequence[str]) -> threading.Thread:
         for name in modules:
             try:
                 importlib.import_module(name)
-            except ImportError:
+            except Exception:  # noqa: BLE001 - missing or broken: the importer that needs it says so
                 pass
 
     thread = threading.Thread(target=target, name="roilqr-preload", daemon=True)

@@ -309,8 +309,9 @@ def entry() -> None:
     more after a run that loaded Ray, numba, pyarrow and matplotlib than after a
     bare ``ray.init`` (measured here).  By the time main returns, everything
     the command writes is closed and the cluster is down, so after the exit
-    handlers (Ray's, logging's) and a flush the process leaves at once.  An
-    exception main does not turn into an exit status still ends the usual way.
+    handlers (Ray's, logging's) and a flush the process leaves at once; no
+    thread of the command is left to join (the pools it starts are shut down).
+    An exception main does not turn into an exit status ends the usual way.
     """
     try:
         code = main()
@@ -322,8 +323,8 @@ def entry() -> None:
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
-        except (OSError, ValueError):  # a closed pipe or stream: nothing left to say
-            pass
+        except (OSError, ValueError):  # a closed pipe, a full disk: the output is lost, so not a success
+            code = code or 120  # what CPython's own exit returns when its final flush fails
     os._exit(code)
 
 

@@ -189,10 +189,11 @@ def _guarded(call, *a, **kw):
 
 
 def submit(jobs, wait_s: float = AGENT_WAIT, **kw) -> str:
-    """``jobs.submit_job(**kw)``, again while the head says its job agent is not up, for at most ``wait_s``.
+    """``jobs.submit_job(**kw)``, again while the head says its job agent is not up, for about ``wait_s``.
 
     A head that was just started answers the Jobs API before its job agent has
-    registered (Ray itself waits only 10 s for it).  The submission id is fixed
+    registered (Ray itself waits only 10 s for it, within each try, so the last
+    try may end up to 10 s after ``wait_s``).  The submission id is fixed
     before the first try, so a try that did reach the agent is never run twice:
     a later try that finds the id taken means the job was submitted.
     """
@@ -205,7 +206,7 @@ def submit(jobs, wait_s: float = AGENT_WAIT, **kw) -> str:
         try:
             return jobs.submit_job(**kw)
         except RuntimeError as exc:  # the head's HTTP error, its text in full (first_line would cut it)
-            if tries and "already exists" in str(exc):
+            if tries and f"submission_id {kw['submission_id']} already exists" in str(exc):
                 return kw["submission_id"]
             if NO_AGENT in str(exc) and time.monotonic() < deadline:
                 return None

@@ -14,6 +14,8 @@ import socket
 import subprocess
 import sys
 import tempfile
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -100,6 +102,17 @@ class Head:
         return [(int(r.split()[0]), r.split()[1]) for r in rows if r.strip()]
 
 
+def agent_code(port: int) -> int | None:
+    """The HTTP status the head's job agent answers on ``port`` (401 without the token), None if nothing answers."""
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/job_agent/jobs/probe/logs", timeout=5) as r:
+            return r.status
+    except urllib.error.HTTPError as answer:
+        return answer.code
+    except OSError:
+        return None
+
+
 @contextlib.contextmanager
 def running_head(prefix: str, num_cpus: int, store_mb: int, start_timeout: float):
     """A head started by the script on free ports in a private state dir, stopped (and checked) at the end."""
@@ -116,6 +129,7 @@ def running_head(prefix: str, num_cpus: int, store_mb: int, start_timeout: float
         )
         assert started.returncode == 0, f"start failed:\n{started.stdout}\n{started.stderr}"
         h.start_output = started.stdout + started.stderr
+        h.agent_code_at_start = agent_code(h.agent_port)  # at once, before any test has waited
         h.pids = h.recorded_pids()
         yield h
     finally:

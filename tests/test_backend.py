@@ -29,10 +29,10 @@ def test_preload_imports_in_a_thread_and_skips_a_missing_module():
     import subprocess
     import sys
 
-    # A fresh interpreter, so that the module is not imported already.
+    # A fresh interpreter: the command's own imports leave scipy.linalg (0.5 s) to the thread.
     code = (
-        "import sys; from driver.backends import preload_in_background; "
-        "assert 'scipy.linalg' not in sys.modules; "
+        "import sys; import driver.cli; from driver.backends import preload_in_background; "
+        "assert 'scipy.linalg' not in sys.modules, 'the command imports scipy.linalg itself'; "
         "t = preload_in_background(['no_such_module_here', 'scipy.linalg']); t.join(60); "
         "assert not t.is_alive() and 'scipy.linalg' in sys.modules; print('ok')"
     )

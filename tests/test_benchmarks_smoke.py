@@ -224,7 +224,7 @@ def test_speedup_smoke(tmp_path):
 
 
 def test_roofline_smoke(tmp_path):
-    """Both probes measure something, and each row's ratios follow from its rate and the two bounds."""
+    """Both probes measure something; each row's ratios follow from its rate and bounds; none passes the peak."""
     data = run_script("roofline.py", tmp_path)
     assert {r["problem"] for r in data["results"]} == {"allen_cahn", "cahn_hilliard"}
     for r in data["results"]:
@@ -233,3 +233,6 @@ def test_roofline_smoke(tmp_path):
         assert r["peak_bound"] == pytest.approx(r["peak_flops_per_s"] / r["flops_per_cell"])
         assert r["roofline"] == min(r["bandwidth_bound"], r["peak_bound"])
         assert r["ratio_to_roofline"] == pytest.approx(r["cell_updates_per_s"] / r["roofline"])
+        assert r["bytes_per_cell"] == 16 / r["K"]  # the state in and out once per control step
+        # No kernel runs above the unfused peak: a ratio past noise would mean a wrong count or a bad probe.
+        assert r["ratio_to_peak_bound"] <= 1.2, r

@@ -42,11 +42,9 @@ def test_status_says_up(head):
     token_file = head.state / "auth_token"
     assert str(token_file) in text
     assert "HTTP 200" in text  # the Jobs API answered with the token
-    # start returns only once the head's job agent answers too: before that the head refuses submissions.
-    try:
-        urllib.request.urlopen(f"http://127.0.0.1:{head.agent_port}/api/job_agent/jobs/probe/logs", timeout=5)
-    except urllib.error.HTTPError as answer:  # any HTTP answer (401 without the token) means it is up
-        assert answer.code in (401, 403, 404), answer
+    # start returns only once the head's job agent answers too (probed the moment start returned): before
+    # that the head refuses submissions.
+    assert head.agent_code_at_start in (200, 401, 403, 404), head.agent_code_at_start
     # The token is private to its owner and never printed.
     assert token_file.stat().st_mode & 0o077 == 0
     token = token_file.read_text().strip()
