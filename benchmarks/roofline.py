@@ -187,8 +187,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--smoke", action="store_true", help="tiny grids and probes, for the smoke test")
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
-    if args.smoke and args.out == c.DEFAULT_OUT:
-        args.out = c.DEFAULT_OUT / "quick"  # a smoke run never overwrites the committed full results
     problems, batch, mib, min_seconds = (
         (SMOKE_PROBLEMS, 2, 4, 0.01) if args.smoke else (PROBLEMS, args.batch, args.stream_mib, 3.0)
     )
@@ -200,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     probes = Probes(mib)
     data["threads"], data["stream_bytes"], data["llc_bytes"] = probes.threads, probes.stream_bytes, _llc_bytes()
     data["results"] = [kernel_row(name, ov, batch, probes, min_seconds, args.repeats) for name, ov in problems]
-    paths = c.write_results(args.out, "roofline", data, markdown(data))
+    paths = c.write_results(args.out, "roofline", data, markdown(data), quick=args.smoke)
     print(f"wrote {paths[0]} and {paths[1]}")
     return 0
 

@@ -102,10 +102,10 @@ class Head:
         return [(int(r.split()[0]), r.split()[1]) for r in rows if r.strip()]
 
 
-def agent_code(port: int) -> int | None:
-    """The HTTP status the head's job agent answers on ``port`` (401 without the token), None if nothing answers."""
+def http_status(url: str, headers: dict[str, str] | None = None, timeout: float = 5) -> int | None:
+    """The HTTP status a GET of ``url`` answers (an error status too), None if nothing answers."""
     try:
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/job_agent/jobs/probe/logs", timeout=5) as r:
+        with urllib.request.urlopen(urllib.request.Request(url, headers=headers or {}), timeout=timeout) as r:
             return r.status
     except urllib.error.HTTPError as answer:
         return answer.code
@@ -129,7 +129,8 @@ def running_head(prefix: str, num_cpus: int, store_mb: int, start_timeout: float
         )
         assert started.returncode == 0, f"start failed:\n{started.stdout}\n{started.stderr}"
         h.start_output = started.stdout + started.stderr
-        h.agent_code_at_start = agent_code(h.agent_port)  # at once, before any test has waited
+        # The head's job agent, at once, before any test has waited (401 without the token).
+        h.agent_code_at_start = http_status(f"http://127.0.0.1:{h.agent_port}/api/job_agent/jobs/probe/logs")
         h.pids = h.recorded_pids()
         yield h
     finally:

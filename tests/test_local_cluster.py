@@ -16,12 +16,10 @@ import subprocess
 import sys
 import textwrap
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import pytest
-from local_head import BIN, free_ports, proc_start, running_head
+from local_head import BIN, free_ports, http_status, proc_start, running_head
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
@@ -310,12 +308,8 @@ def test_wrong_or_missing_token_is_refused_quickly(head):
     assert time.monotonic() - t0 < 20
 
     # The raw HTTP API: 401 without a token, 403 with a wrong one, 200 with the right one.
-    def get(headers: dict[str, str]) -> int:
-        request = urllib.request.Request(f"{head.dashboard}/api/jobs/", headers=headers)
-        try:
-            return urllib.request.urlopen(request, timeout=10).status
-        except urllib.error.HTTPError as exc:
-            return exc.code
+    def get(headers: dict[str, str]) -> int | None:
+        return http_status(f"{head.dashboard}/api/jobs/", headers, timeout=10)
 
     token = (head.state / "auth_token").read_text().strip()
     assert get({}) == 401
