@@ -16,6 +16,7 @@ Every message names the location with known secret values masked (:func:`redact`
 from __future__ import annotations
 
 import fnmatch
+import hashlib
 import os
 import re
 import signal
@@ -50,6 +51,13 @@ def first_line(exc: BaseException) -> str:
     """The exception's first line, secrets masked."""
     text = str(exc).strip()
     return redact(text.splitlines()[0] if text else type(exc).__name__)
+
+
+def _md5_etag(metadata) -> str | None:
+    """The object's ETag when it is the MD5 of its bytes (32 hex digits), else None."""
+    raw = dict(metadata or {}).get("ETag") or dict(metadata or {}).get(b"ETag")
+    etag = (raw.decode() if isinstance(raw, bytes) else str(raw or "")).strip('"').lower()
+    return etag if re.fullmatch(r"[0-9a-f]{32}", etag) else None
 
 
 @dataclass(frozen=True)
@@ -146,18 +154,28 @@ class RunStore:
         """One object, all from one version of it.
 
         A streamed read is several ranged GETs, and an object replaced between
-        them reads as the head of one version and the tail of another.  One GET
-        of the size just looked up returns bytes of a single version; a size that
-        differs before and after means it was replaced meanwhile, so read again
-        (8 tries over about 1.8 s; a run rewrites its manifest once per iteration).
+        them reads as the head of one version and the tail of another; even one
+        GET sized by the open's HEAD returns the head of a longer version that
+        replaced it, and the size may agree again afterwards (A, B, A).  So the
+        bytes are checked against the version the HEAD saw: a single-request
+        upload's ETag is the MD5 of its content (pyarrow uploads a small object
+        in one request).  A store whose ETags are not MD5s (multipart uploads,
+        SSE-KMS) gets the weaker test, the size before and after.  A mismatch
+        means the object was replaced meanwhile: read again (8 tries over about
+        1.8 s; a run rewrites its manifest once per iteration).
         """
         for attempt in range(attempts):
             try:
                 with self.fs.open_input_file(path) as src:
                     size = src.size()
+                    etag = _md5_etag(src.metadata())
                     data = src.read()
-                if len(data) == size and self.fs.get_file_info(path).size == size:
-                    return data
+                if len(data) == size:
+                    if etag is not None:
+                        if hashlib.md5(data, usedforsecurity=False).hexdigest() == etag:
+                            return data
+                    elif self.fs.get_file_info(path).size == size:
+                        return data
             except OSError:
                 if attempt == attempts - 1 or self.fs.get_file_info(path).type != pafs.FileType.File:
                     raise

@@ -6,6 +6,7 @@ objects with a fresh ``pyarrow.fs.S3FileSystem`` built here.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 import time
@@ -14,7 +15,7 @@ from pathlib import Path
 import pyarrow.fs as pafs
 import pytest
 
-from driver import storage
+from driver import runstore, storage
 from roilqr_dist.errors import ConfigError, RoilqrError
 
 FAST_S = 10.0  # "within a few seconds": generous for a loaded 2-core machine, far below SDK retry minutes
@@ -152,6 +153,52 @@ def test_s3_objects_are_whole_for_a_concurrent_reader(s3_env):
     versions = [b"A" * 600_000, b"B" * 900_000]
     seen = _reader_sees_only_whole_versions(store, "checkpoint.json", versions, writes=20, pause=0.02)
     assert seen and seen <= set(versions)
+
+
+class _ReplacedBetweenRequests:
+    """The store's filesystem, replacing the object at the race's exact moments (real writes, real server).
+
+    The order that tore a read: the reader learns the size of version A, the
+    object becomes B (longer) before the reader's GET, and A again before any
+    later size check, so sizes agree while the bytes are B's head.
+    """
+
+    def __init__(self, fs, write) -> None:
+        self._fs, self._write, self.opened, self.restored = fs, write, 0, False
+
+    def open_input_file(self, source):
+        src = self._fs.open_input_file(source)
+        self.opened += 1
+        if self.opened == 1:
+            self._write(b"B" * 900_000)  # replaced after the open, before the GET
+        return src
+
+    def get_file_info(self, path):
+        if self.opened == 1 and not self.restored:
+            self.restored = True
+            self._write(b"A" * 600_000)  # and back, before a size check after the read
+        return self._fs.get_file_info(path)
+
+    def __getattr__(self, name):
+        return getattr(self._fs, name)
+
+
+def test_s3_read_is_one_version_whole_when_the_object_is_replaced_mid_read(s3_env):
+    store = storage.open_dir(s3_env.uri, create=True)
+    store.write_bytes("manifest.json", b"A" * 600_000)
+    raced = dataclasses.replace(
+        store, fs=_ReplacedBetweenRequests(store.fs, lambda data: store.write_bytes("manifest.json", data))
+    )
+    data = raced.read_bytes("manifest.json")
+    assert data in (b"A" * 600_000, b"B" * 900_000), (len(data), data[:1], data[-1:])
+    assert raced.fs.opened >= 2  # the torn first read was refused and read again
+
+
+def test_only_an_md5_shaped_etag_vouches_for_the_bytes():
+    md5 = "5d41402abc4b2a76b9719d911017c592"  # of b"hello"
+    assert runstore._md5_etag({"ETag": f'"{md5}"'.encode()}) == md5
+    assert runstore._md5_etag({"ETag": f'"{md5}-3"'.encode()}) is None  # multipart: not the content's MD5
+    assert runstore._md5_etag({}) is None
 
 
 # ---- bad inputs: one line, the right error type, fast, no secret -------------
