@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .blas import single_threaded
+
 # Why a run of the method stopped (the codes of Tassa's boxQP, by name).
 NOT_POSITIVE_DEFINITE = "H restricted to the free controls is not positive definite"
 ALL_CLAMPED = "all controls clamped"
@@ -77,6 +79,7 @@ def chol_solve(chol: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     return np.linalg.solve(chol.T, np.linalg.solve(chol, rhs))
 
 
+@single_threaded
 def box_qp(
     h: np.ndarray,
     g: np.ndarray,

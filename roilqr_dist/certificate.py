@@ -43,6 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .blas import single_threaded
 from .cost import state_weights
 from .limits import Limits
 from .problems.base import Problem
@@ -212,6 +213,7 @@ def projected(g: np.ndarray, controls: np.ndarray, limits: Limits | None) -> tup
     return np.where(free, g, 0.0), free
 
 
+@single_threaded
 def model_hessian(a: np.ndarray, b: np.ndarray, weights: np.ndarray, r: float) -> np.ndarray:
     """H [T n_u, T n_u] = 2 r I + 2 sum_s w_s G_s^T G_s of the reduced LTV model d_alpha' = A d_alpha + B d_u."""
     horizon, p, n_u = b.shape
@@ -224,6 +226,7 @@ def model_hessian(a: np.ndarray, b: np.ndarray, weights: np.ndarray, r: float) -
     return h
 
 
+@single_threaded
 def newton_step(g_free: np.ndarray, free: np.ndarray, hessian: np.ndarray) -> tuple[np.ndarray, float]:
     """(dU = -H_FF^{-1} g_F [T, n_u], 1/2 g_F^T H_FF^{-1} g_F): the model's step and the decrease it predicts."""
     from scipy.linalg import LinAlgError, cho_factor, cho_solve  # here: scipy.linalg costs 0.5 s to import

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .blas import single_threaded
 from .errors import EmptyBasisError
 
 # Eigenvalues below this fraction of the largest are round-off, not energy.
@@ -33,7 +34,12 @@ def pod_basis(snapshots: np.ndarray, energy: float, max_modes: int | None = None
     Raises EmptyBasisError when the snapshots carry no energy (e.g. phi == 0),
     since an empty basis would silently freeze the iteration.
     """
-    gram = snapshots.T @ snapshots
+    gram = snapshots.T @ snapshots  # the long product: thread-invariant (blas.py), so on every thread
+    return _basis_of_gram(snapshots, gram, energy, max_modes)
+
+
+@single_threaded  # eigh's eigenvectors and QR's columns depend on the BLAS thread count
+def _basis_of_gram(snapshots: np.ndarray, gram: np.ndarray, energy: float, max_modes: int | None) -> PodBasis:
     lam, vec = np.linalg.eigh(gram)
     order = np.argsort(lam)[::-1]
     lam, vec = np.clip(lam[order], 0.0, None), vec[:, order]

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .blas import single_threaded
 from .boxqp import box_qp, chol_solve
 from .rollouts import Gains
 
@@ -47,6 +48,7 @@ class BackwardResult:
         return step * self.expected_linear + step * step * self.expected_quadratic
 
 
+@single_threaded
 def backward_pass(
     a: np.ndarray,
     b: np.ndarray,

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
+from .blas import single_threaded
 from .cost import trajectory_cost
 from .errors import SimulationError
 from .limits import Limits
@@ -62,6 +63,7 @@ class Nominal:
     def p(self) -> int:
         return self.states.shape[1] if self.Phi is None else self.Phi.shape[1]
 
+    @single_threaded  # a product over n_x: its rounding depends on the BLAS thread count
     def project(self, x: np.ndarray) -> np.ndarray:
         """alpha = Phi^T x for rows x [B, n_x]."""
         return x.copy() if self.Phi is None else x @ self.Phi

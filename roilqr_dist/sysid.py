@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
+from .blas import single_threaded
 from .errors import RoilqrError
 
 
@@ -34,12 +35,14 @@ def snapshot_arrays(batch: pa.RecordBatch | pa.Table) -> dict[str, np.ndarray]:
     }
 
 
+@single_threaded
 def identify(batch: pa.RecordBatch | pa.Table, horizon: int) -> tuple[np.ndarray, np.ndarray]:
     """A [T, p, p] and B [T, p, n_u] of the reduced LTV model from snapshots (every pair fitted)."""
     a, b, _ = identify_with_holdout(batch, horizon, 0)
     return a, b
 
 
+@single_threaded
 def identify_with_holdout(
     batch: pa.RecordBatch | pa.Table, horizon: int, holdout: int
 ) -> tuple[np.ndarray, np.ndarray, float]:
