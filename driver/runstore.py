@@ -32,9 +32,11 @@ from roilqr_dist.errors import ConfigError, RoilqrError
 SUMMARY_FILE = "summary.json"  # written last: its presence means the run is complete (re-exported by formats)
 _SECRET_ENV = ("AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_ACCESS_KEY_ID", "GOOGLE_APPLICATION_CREDENTIALS")
 _TMP = re.compile(r"^\..+\.tmp-\d+")
-# A test hook for the resume windows: "PATTERN[@N]" SIGKILLs this process just before its N-th (default first) write
-# of a file whose name matches PATTERN (fnmatch), so a test kills a run at an exact point, not after a sleep.
+# Test hooks for the resume windows: "PATTERN[@N]" SIGKILLs (or SIGSTOPs) this process just before its N-th (default
+# first) write of a file whose name or location matches PATTERN (fnmatch), so a test stops a run at an exact point,
+# not after a sleep.  A stopped process holds a solve unfinished in a worker while the test kills its driver.
 KILL_BEFORE_ENV = "ROILQR_TEST_KILL_BEFORE"
+STOP_BEFORE_ENV = "ROILQR_TEST_STOP_BEFORE"
 _writes: dict[str, int] = {}
 
 
@@ -92,7 +94,7 @@ class RunStore:
     # ---- writing ----
     def write_bytes(self, name: str, data: bytes) -> str:
         """Write ``name`` whole so that no reader ever sees part of it; returns its URI."""
-        _kill_hook(name)
+        _kill_hook(name, self.uri(name))
         try:
             if self.local_path is not None:
                 self._write_local(self.local_path / name, data)
@@ -228,15 +230,16 @@ class RunStore:
         return out
 
 
-def _kill_hook(name: str) -> None:
-    spec = os.environ.get(KILL_BEFORE_ENV)
-    if not spec:
-        return
-    pattern, _, count = spec.partition("@")
-    if fnmatch.fnmatchcase(name, pattern):
-        _writes[pattern] = _writes.get(pattern, 0) + 1
-        if _writes[pattern] == int(count or 1):
-            os.kill(os.getpid(), signal.SIGKILL)
+def _kill_hook(name: str, location: str) -> None:
+    for env, sig in ((KILL_BEFORE_ENV, signal.SIGKILL), (STOP_BEFORE_ENV, signal.SIGSTOP)):
+        spec = os.environ.get(env)
+        if not spec:
+            continue
+        pattern, _, count = spec.partition("@")
+        if fnmatch.fnmatchcase(name, pattern) or fnmatch.fnmatchcase(location, pattern):
+            _writes[env] = _writes.get(env, 0) + 1
+            if _writes[env] == int(count or 1):
+                os.kill(os.getpid(), sig)
 
 
 @dataclass(frozen=True)

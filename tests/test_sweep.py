@@ -149,12 +149,20 @@ def _processes_with(marker: bytes) -> list[int]:
     return pids
 
 
+def _stopped(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "T"
+    except (OSError, IndexError):
+        return False
+
+
 @pytest.mark.ray
 @pytest.mark.slow
 def test_a_killed_sweep_resumes_skipping_finished_solves_and_continuing_partial_ones(tmp_path):
     """`roilqr sweep` (embedded Ray, 2 solves at once) gets SIGKILL once a short solve has finished and a long one
-    has a checkpoint; when Ray has cleaned up after it, `roilqr sweep --resume DIR` finishes the sweep."""
+    has a checkpoint and is held stopped in its worker; when Ray has cleaned up after it, `roilqr sweep --resume DIR` finishes the sweep."""
     from driver.formats import CHECKPOINT_FILE, SUMMARY_FILE
+    from driver.runstore import STOP_BEFORE_ENV
 
     out = tmp_path / "sweep"
     exe = str(Path(sys.executable).with_name("roilqr"))
@@ -164,18 +172,27 @@ def test_a_killed_sweep_resumes_skipping_finished_solves_and_continuing_partial_
     args = ["sweep", "burgers", *sets, "--grid", "max_iter=2,30", "--seeds", "0-1"]
     with tempfile.TemporaryDirectory(prefix="rqk-", dir="/tmp") as ray_tmp:
         env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_TMPDIR": ray_tmp}
+        # The long seed-0 solve's worker stops itself (SIGSTOP) before its third checkpoint: it is partial when the
+        # sweep is killed however fast the machine (the resumed sweep runs without the hook).
+        stop = {STOP_BEFORE_ENV: f"*max_iter=30-seed=0/{CHECKPOINT_FILE}@3"}
         cmd = [exe, *args, "--workers-per-run", "0", "--num-cpus", "2", "--output", str(out)]
-        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+        proc = subprocess.Popen(
+            cmd, env={**env, **stop}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True
+        )
+        long_solve = out / "002-max_iter=30-seed=0" / CHECKPOINT_FILE
+        marker = f"RAY_TMPDIR={ray_tmp}".encode()
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline and proc.poll() is None:
             rows = list((out / "rows").glob("*.json")) if (out / "rows").exists() else []
-            if rows and any((d / CHECKPOINT_FILE).exists() for d in out.glob("*-max_iter=30-*")):
+            if rows and long_solve.exists() and any(_stopped(pid) for pid in _processes_with(marker)):
                 os.killpg(proc.pid, signal.SIGKILL)
                 break
             time.sleep(0.02)
         proc.wait(timeout=60)
         assert proc.returncode == -signal.SIGKILL, (proc.returncode, proc.stderr.read().decode()[-3000:])
-        marker = f"RAY_TMPDIR={ray_tmp}".encode()
+        for pid in _processes_with(marker):  # the worker the hook stopped: a stopped process sees no SIGTERM
+            if _stopped(pid):
+                os.kill(pid, signal.SIGKILL)
         deadline = time.monotonic() + 60  # Ray stops the dead driver's cluster and tasks (fate sharing)
         while _processes_with(marker) and time.monotonic() < deadline:
             time.sleep(0.2)
