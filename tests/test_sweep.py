@@ -160,7 +160,8 @@ def _stopped(pid: int) -> bool:
 @pytest.mark.slow
 def test_a_killed_sweep_resumes_skipping_finished_solves_and_continuing_partial_ones(tmp_path):
     """`roilqr sweep` (embedded Ray, 2 solves at once) gets SIGKILL once a short solve has finished and a long one
-    has a checkpoint and is held stopped in its worker; when Ray has cleaned up after it, `roilqr sweep --resume DIR` finishes the sweep."""
+    has a checkpoint and is held stopped in its worker; when Ray has cleaned up after it, `roilqr sweep --resume DIR`
+    finishes the sweep."""
     from driver.formats import CHECKPOINT_FILE, SUMMARY_FILE
     from driver.runstore import STOP_BEFORE_ENV
 
