@@ -3,6 +3,7 @@
     python benchmarks/family.py --fixtures [--case NAME ...]   # L-BFGS-B optima -> results/family_optima.json
     python benchmarks/family.py [--case NAME ...]              # RO-ILQR runs -> results/family.json / .md
     python benchmarks/family.py --quick                        # the fast cases, into results/quick/
+    python benchmarks/family.py --basins                       # + L-BFGS-B from each run's end (its basin)
 
 Each case varies what a reduced model finds hard: Kuramoto-Sivashinsky set up
 as public PDE-control suites set it up (``examples.pde_suite:KSSuite``: box
@@ -13,7 +14,10 @@ trajectory, and bounded controls.  The optimum is L-BFGS-B over the whole
 control sequence from zeros and from the run's random guess (the lower of the
 two; both are recorded), run to gtol = 1e-9.  A run passes when it ends within
 0.1 % of it with ``success`` true, or with ``success`` false; ``success`` true
-above 0.1 % is a failure of the certificate.  The ``slow`` cases (an L-BFGS-B
+above 0.1 % is a failure of the certificate.  The certificate is local (a
+gradient cannot see another basin), so ``--basins`` also runs L-BFGS-B from
+each run's end: the optimum of the basin the run is in, what a local
+certificate claims to be within gtol of.  The ``slow`` cases (an L-BFGS-B
 solve of the 99-substep KS takes 10-30 minutes on 2 cores) run here only;
 tests/test_family.py runs the others.
 """
@@ -74,12 +78,17 @@ def optimum(name: str) -> dict:
     return out
 
 
-def roilqr(name: str, init: str, fields: dict | None = None) -> dict:
+def roilqr(name: str, init: str, fields: dict | None = None, with_basin: bool = False) -> dict:
     problem, case_fields, _ = CASES[name]
     rc = resolve(problem, {**case_fields, "init": init, **(fields or {})})
     model = rc.build_problem()
     started = time.perf_counter()
     res = solve(model, rc.solver, SerialBackend(model))
+    seconds = time.perf_counter() - started
+    basin = None
+    if with_basin:  # L-BFGS-B from the run's end: the optimum of the basin the run stopped in
+        ref = lbfgs_reference(model, res.controls, gtol=1e-9, max_iter=5000, limits=rc.solver.limits(model))
+        basin = min(ref.cost, res.final_cost)
     return {
         "cost": res.final_cost,
         "success": res.success,
@@ -90,7 +99,8 @@ def roilqr(name: str, init: str, fields: dict | None = None) -> dict:
         "measure": None if res.certificate is None else res.certificate.measure,
         "checks": sum(1 for r in res.records if r.certificate is not None),
         "refine_steps": sum(1 for r in res.records if r.refine_step > 0),
-        "seconds": time.perf_counter() - started,
+        "seconds": seconds,
+        "basin_optimum": basin,
     }
 
 
@@ -107,6 +117,7 @@ def main() -> None:
     ap.add_argument("--case", action="append", choices=sorted(CASES), help="only these cases (repeatable)")
     ap.add_argument("--quick", action="store_true", help="the fast cases; results into results/quick/")
     ap.add_argument("--set", action="append", default=[], help="solver field for every RO-ILQR run, KEY=VALUE")
+    ap.add_argument("--basins", action="store_true", help="also L-BFGS-B from each run's end (its basin's optimum)")
     args = ap.parse_args()
     names = args.case or [n for n, (_, _, slow) in CASES.items() if not (args.quick and slow)]
     if args.fixtures:
@@ -122,9 +133,12 @@ def main() -> None:
     for name in (n for n in names if n in optima):
         best = optima[name]["optimum"]
         for init in INITS:
-            run = roilqr(name, init, extra)
+            run = roilqr(name, init, extra, with_basin=args.basins)
             run.update(case=name, init=init, optimum=best, above=run["cost"] / best - 1.0)
             run["verdict"] = verdict(run, best)
+            if run["basin_optimum"] is not None:
+                run["above_basin"] = run["cost"] / run["basin_optimum"] - 1.0
+                run["verdict_in_basin"] = verdict(run, run["basin_optimum"])
             rows.append(run)
             print(
                 f"{name:24s} {init:6s} {run['cost']:.9g} above {run['above']:+.2e} {run['stop_reason']:18s} "
@@ -134,10 +148,14 @@ def main() -> None:
             )
     header = ["case", "guess", "RO-ILQR cost", "L-BFGS-B optimum", "above", "stop", "verdict", "iterations"]
     header += ["checks", "refine steps", "predicted gap", "simulations (certificate)", "seconds"]
+    basins = any("above_basin" in r for r in rows)
+    if basins:
+        header += ["its basin's L-BFGS-B optimum", "above it", "verdict in its basin"]
     body = [
         [r["case"], r["init"], f"{r['cost']:.9g}", f"{r['optimum']:.9g}", f"{r['above']:.1e}", r["stop_reason"]]
         + [r["verdict"], r["iterations"], r["checks"], r["refine_steps"], f"{r['measure']:.1e}"]
         + [f"{r['simulations']} ({r['certificate_simulations']})", f"{r['seconds']:.1f}"]
+        + ([f"{r['basin_optimum']:.9g}", f"{r['above_basin']:.1e}", r["verdict_in_basin"]] if basins else [])
         for r in rows
     ]
     markdown = c.table(header, body)

@@ -86,6 +86,7 @@ def certificate_summary(result: SolveResult) -> dict[str, Any] | None:
         "at_final_controls": cert.cost == result.final_cost,
         "cost": cert.cost,
         "gradient_norm": cert.gradient_norm,
+        "curvature_scale": cert.curvature_scale,
         "simulations": cert.simulations,
         "gradient": np.asarray(cert.gradient).tolist(),
     }
@@ -103,6 +104,7 @@ def certificate_from_summary(data: dict[str, Any] | None) -> Certificate | None:
         gradient_norm=float(data["gradient_norm"]),
         simulations=int(data["simulations"]),
         gradient=np.asarray(data["gradient"], dtype=float),
+        curvature_scale=float(data.get("curvature_scale", 1.0)),  # absent in runs from before the secant scaling
     )
 
 

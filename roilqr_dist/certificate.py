@@ -89,6 +89,8 @@ class Certificate:
     gradient_norm: float  # |g_F|, the projected gradient's norm
     simulations: int  # one-step simulations of the gradient
     gradient: np.ndarray  # g_F [T, n_u]
+    controls: np.ndarray | None = None  # the controls checked [T, n_u] (the next check's secant starts here)
+    curvature_scale: float = 1.0  # rho: the measured curvature along the last secant / the model's (<= 1)
 
     @property
     def certified(self) -> bool:
@@ -96,7 +98,8 @@ class Certificate:
 
     def describe(self) -> str:
         op = "<=" if self.certified else ">"
-        return f"predicted gap {self.measure:.2e} {op} gtol {self.gtol:.0e}, |g| = {self.gradient_norm:.3g}"
+        scaled = f", curvature x {self.curvature_scale:.2g}" if self.curvature_scale < 1.0 else ""
+        return f"predicted gap {self.measure:.2e} {op} gtol {self.gtol:.0e}, |g| = {self.gradient_norm:.3g}{scaled}"
 
 
 def gradient_rows(horizon: int, n_u: int) -> list[Row]:
@@ -244,6 +247,33 @@ def newton_step(g_free: np.ndarray, free: np.ndarray, hessian: np.ndarray) -> tu
     return step.reshape(g_free.shape), 0.0
 
 
+SCALE_FLOOR = 1e-3  # rho below this (or a negative secant curvature) counts as 1e-3: the gap x 1000, still finite
+SECANT_SIGNAL = 1e-2  # |y| below this share of |g| is finite-difference noise (~5e-4 |g|), not curvature
+
+
+def secant_scale(previous: Certificate | None, controls: np.ndarray, g_free: np.ndarray, hessian: np.ndarray) -> float:
+    """rho = min(1, s^T y / s^T H s) from the last check to this one (Oren-Luenberger self-scaling).
+
+    s = U - U_prev, y = g - g_prev: the curvature the full-order gradients
+    measured along the way the loop went, against the Gauss-Newton model's.
+    The model leaves out the second-order term of the dynamics, which in a
+    nonconvex valley is negative: there it overstates the curvature, and a
+    predicted gap 1/2 g^T H^-1 g is too small by as much (measured on KS with
+    8 box actuators: rho = 0.036-0.13 where the model's gap was 8-50x too small).
+    rho only ever enlarges the gap; 1 where no secant is informative.
+    """
+    if previous is None or previous.controls is None or previous.gradient.shape != g_free.shape:
+        return 1.0
+    s = (np.asarray(controls, dtype=float) - previous.controls).ravel()
+    y = (g_free - previous.gradient).ravel()
+    if not np.any(s) or np.linalg.norm(y) < SECANT_SIGNAL * max(np.linalg.norm(g_free), previous.gradient_norm):
+        return 1.0
+    model = float(s @ hessian @ s)
+    if model <= 0.0:
+        return 1.0
+    return float(np.clip((s @ y) / model, SCALE_FLOOR, 1.0))
+
+
 def check(
     iteration: int,
     cost: float,
@@ -252,10 +282,17 @@ def check(
     limits: Limits | None,
     hessian: np.ndarray,
     gtol: float,
+    previous: Certificate | None = None,
 ) -> tuple[Certificate, np.ndarray]:
-    """The certificate at (controls, cost) and the model's full-order step dU [T, n_u]."""
+    """The certificate at (controls, cost) and the model's full-order step dU [T, n_u].
+
+    The model is H rho (:func:`secant_scale` against the ``previous`` check):
+    its gap 1/2 g^T H^-1 g / rho and its step -H^-1 g / rho.
+    """
     g_free, free = projected(grad.gradient, controls, limits)
+    rho = secant_scale(previous, controls, g_free, hessian)
     step, decrease = newton_step(g_free, free, hessian)
+    step, decrease = step / rho, decrease / rho
     measure = decrease / cost if cost > 0 else (0.0 if decrease == 0 else float("inf"))
     cert = Certificate(
         iteration=iteration,
@@ -265,5 +302,7 @@ def check(
         gradient_norm=float(np.linalg.norm(g_free)),
         simulations=grad.simulations,
         gradient=g_free,
+        controls=np.array(controls, dtype=float),
+        curvature_scale=rho,
     )
     return cert, step

@@ -43,9 +43,9 @@ class SolverConfig:
     max_iter: int = 100
     tol: float = 1e-4  # Gamma: stop when cost_m / cost_{m-1} >= 1 - tol
     # The full-order certificate (roilqr_dist.certificate): "converged" only when the relative gap the
-    # full gradient predicts, 1/2 g^T H^-1 g / J, is at most gtol; checked when the decrease test would stop.
-    # The prediction was 0.4-8.5x below the true gap on the family of benchmarks/family.py: 2e-5 kept every
-    # certified answer there within 1.1e-4 of its basin's L-BFGS-B optimum (docs/certificate.md).
+    # full gradient predicts, 1/2 g^T H^-1 g / (rho J) with rho the secant's self-scaling, is at most gtol;
+    # checked when the decrease test would stop. On the family of benchmarks/family.py, 2e-5 keeps every
+    # certified answer within 2.7e-5 of its basin's L-BFGS-B optimum (docs/certificate.md).
     gtol: float = 2e-5
     refine: bool = True  # when the check fails, take its full-order step dU = -H^-1 g and go on
     steps: tuple[float, ...] = EXPANDING_STEPS

@@ -233,7 +233,9 @@ def certify(run: _Run, work: LoopState, nominal: Nominal, cost: float, model: Re
     work.simulations["certificate"] += grad.simulations
     weights = state_weights(problem.cost, problem.horizon)
     hessian = certificate.model_hessian(model.a, model.b, weights, problem.cost.r)
-    cert, step = certificate.check(work.iteration, cost, grad, nominal.controls, run.box, hessian, run.cfg.gtol)
+    cert, step = certificate.check(
+        work.iteration, cost, grad, nominal.controls, run.box, hessian, run.cfg.gtol, previous=work.certificate
+    )
     clock.lap("certificate")
     return cert, step
 

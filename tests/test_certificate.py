@@ -117,6 +117,46 @@ class ForwardOnly(RolloutBackend):
         return self.inner.candidates(gains, step_sizes)
 
 
+def _quadratic_check(a, b, u, model_hessian, previous=None):
+    """certificate.check on J(U) = 1/2 U^T A U - b^T U + c (exact gradient A U - b), with the given model Hessian."""
+    flat = u.ravel()
+    cost = 0.5 * flat @ a @ flat - b @ flat + 100.0
+    grad = certificate.Gradient((a @ flat - b).reshape(u.shape), simulations=0)
+    return certificate.check(0, cost, grad, u, None, model_hessian, 1e-5, previous=previous)[0], cost
+
+
+def test_secant_scaling_recovers_the_true_gap_when_the_model_overstates_the_curvature():
+    # A Gauss-Newton model that is 25x too stiff predicts 1/25 of the gap; the secant between two checks measures
+    # the true curvature along the way, and the scaled gap is the exact one, 1/2 g^T A^-1 g / J (closed form).
+    rng = np.random.default_rng(3)
+    m = rng.standard_normal((8, 8))
+    a = m @ m.T + 8 * np.eye(8)
+    b = rng.standard_normal(8)
+    u1, u2 = rng.standard_normal((4, 2)), rng.standard_normal((4, 2))
+    first, _ = _quadratic_check(a, b, u1, 25.0 * a)
+    assert first.curvature_scale == 1.0  # no secant yet: the model as it is
+    second, cost = _quadratic_check(a, b, u2, 25.0 * a, previous=first)
+    g = a @ u2.ravel() - b
+    exact = 0.5 * g @ np.linalg.solve(a, g) / cost  # (J - J*) / J
+    assert second.curvature_scale == pytest.approx(1 / 25, rel=1e-12)
+    assert second.measure == pytest.approx(exact, rel=1e-10)
+    # a model that understates the curvature is left alone (rho <= 1: the gap is only ever enlarged)
+    third, _ = _quadratic_check(a, b, u2, 0.5 * a, previous=first)
+    assert third.curvature_scale == 1.0
+
+
+def test_secant_scaling_ignores_noise_and_floors_negative_curvature():
+    a, b = np.eye(8), np.zeros(8)
+    u = np.ones((4, 2))
+    first, _ = _quadratic_check(a, b, u, a)
+    tiny = u + 1e-9  # |y| = 1e-9 |s|-scale: below the finite-difference noise of a gradient
+    assert _quadratic_check(a, b, tiny, a, previous=first)[0].curvature_scale == 1.0
+    bent = dataclasses.replace(first, gradient=first.gradient - 2.5)  # as if measured where J bends down
+    far = u - 0.5  # s = -0.5, y = g(far) - bent.gradient: a secant curvature below zero
+    cert, _ = _quadratic_check(a, b, far, a, previous=bent)
+    assert cert.curvature_scale == certificate.SCALE_FLOOR and not cert.certified
+
+
 def test_a_third_party_backend_gets_the_certificate_and_honest_counts():
     rc = resolve("burgers", SMALL)
     problem = rc.build_problem()

@@ -2,9 +2,10 @@
 
 The optima are committed in benchmarks/results/family_optima.json, each with
 the command that reproduces it.  The certificate is a local one (a gradient
-cannot see another basin): ``ks_suite_coarse_8``, where L-BFGS-B from the
-random guess found a basin 0.8-3 % lower than the local optima RO-ILQR
-certifies, is in the benchmark's table, not here (docs/certificate.md).  Every fast case runs from both guesses; the
+cannot see another basin): on ``ks_suite_coarse_8`` L-BFGS-B from either guess
+finds a basin 0.8-3 % lower than the ones RO-ILQR's runs stop in, so that case
+is held to the optimum of the basin each run is in (L-BFGS-B from the run's
+end, committed beside the optimum) (docs/certificate.md).  Every fast case runs from both guesses; the
 slow ones (the 99-substep KS of the benchmark-suite setup) are in the
 benchmark's table.  A run passes if it ends within 0.1 % with ``success``
 true, or with ``success`` false: ``success`` true above 0.1 % fails.
@@ -46,3 +47,17 @@ def test_success_means_within_a_tenth_of_a_percent(case, init):
         assert res.certificate.certified and res.certificate.cost == res.final_cost
     # the goal for this family: every run within 0.1 %, certified
     assert res.success and above <= 1e-3, f"{res.stop_reason}, {above:.2e} above: {res.message}"
+
+
+@pytest.mark.parametrize("init", ["random", "zeros"])
+def test_a_local_certificate_means_within_a_tenth_of_a_percent_of_its_basin(init):
+    fixture = OPTIMA["ks_suite_coarse_8"]
+    assert fixture["basins_command"].startswith("python benchmarks/family.py --basins")
+    basin = fixture["basins"][init]
+    rc = resolve(fixture["problem"], {**fixture["set"], "init": init})
+    problem = rc.build_problem()
+    res = solve(problem, rc.solver, SerialBackend(problem))
+    above = res.final_cost / basin - 1.0
+    assert above > -1e-6, f"{-above:.1e} below the fixture's basin: the run went elsewhere, recompute the fixture"
+    if res.success:
+        assert above <= 1e-3, f"success reported {above:.2%} above the optimum of its basin"
