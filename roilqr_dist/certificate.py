@@ -260,18 +260,21 @@ def secant_scale(previous: Certificate | None, controls: np.ndarray, g_free: np.
     nonconvex valley is negative: there it overstates the curvature, and a
     predicted gap 1/2 g^T H^-1 g is too small by as much (measured on KS with
     8 box actuators: rho = 0.036-0.13 where the model's gap was 8-50x too small).
-    rho only ever enlarges the gap; 1 where no secant is informative.
+    rho only ever enlarges the gap; it keeps the previous check's where this
+    secant is not informative, and is 1 at a run's first check.
     """
     if previous is None or previous.controls is None or previous.gradient.shape != g_free.shape:
         return 1.0
     s = (np.asarray(controls, dtype=float) - previous.controls).ravel()
     y = (g_free - previous.gradient).ravel()
     if not np.any(s) or np.linalg.norm(y) < SECANT_SIGNAL * max(np.linalg.norm(g_free), previous.gradient_norm):
-        return 1.0
+        return previous.curvature_scale
     model = float(s @ hessian @ s)
     if model <= 0.0:
-        return 1.0
-    return float(np.clip((s @ y) / model, SCALE_FLOOR, 1.0))
+        return previous.curvature_scale
+    # The least scale seen along the run: one secant measures one direction, and the valley's flattest one is
+    # not the last step's (the 30-step KS certified 2.3e-3 above its basin on the last secant's rho alone).
+    return float(min(np.clip((s @ y) / model, SCALE_FLOOR, 1.0), previous.curvature_scale))
 
 
 def check(

@@ -143,6 +143,10 @@ def test_secant_scaling_recovers_the_true_gap_when_the_model_overstates_the_curv
     # a model that understates the curvature is left alone (rho <= 1: the gap is only ever enlarged)
     third, _ = _quadratic_check(a, b, u2, 0.5 * a, previous=first)
     assert third.curvature_scale == 1.0
+    # and the least scale seen along the run stands: a later secant along a stiffer way does not undo it
+    u3 = rng.standard_normal((4, 2))
+    fourth, _ = _quadratic_check(a, b, u3, 5.0 * a, previous=second)
+    assert fourth.curvature_scale == pytest.approx(1 / 25, rel=1e-12)
 
 
 def test_secant_scaling_ignores_noise_and_floors_negative_curvature():
