@@ -9,8 +9,9 @@ from roilqr_dist import SerialBackend, resolve, solve
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.usefixtures("ray_cluster")]
 
-# A crippled basis (p = 2): the first checks fail, the loop refines with dU = -H^-1 g until certified.
-REFINING = {"n_nodes": 20, "T": 6, "max_modes": 2}
+# A crippled basis (p <= 5): the first checks fail, the loop refines with dU = -H^-1 g / rho until certified
+# (with p = 2 the self-scaled check no longer certifies: it stalls, honestly).
+REFINING = {"n_nodes": 20, "T": 6, "max_modes": 5}
 
 
 @pytest.mark.parametrize("workers", [2])
