@@ -57,7 +57,8 @@ def first_line(exc: BaseException) -> str:
 
 def _md5_etag(metadata) -> str | None:
     """The object's ETag when it is the MD5 of its bytes (32 hex digits), else None."""
-    raw = dict(metadata or {}).get("ETag") or dict(metadata or {}).get(b"ETag")
+    fields = dict(metadata or {})
+    raw = fields.get("ETag") or fields.get(b"ETag")
     etag = (raw.decode() if isinstance(raw, bytes) else str(raw or "")).strip('"').lower()
     return etag if re.fullmatch(r"[0-9a-f]{32}", etag) else None
 

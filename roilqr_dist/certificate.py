@@ -90,7 +90,7 @@ class Certificate:
     simulations: int  # one-step simulations of the gradient
     gradient: np.ndarray  # g_F [T, n_u]
     controls: np.ndarray | None = None  # the controls checked [T, n_u] (the next check's secant starts here)
-    curvature_scale: float = 1.0  # rho: the measured curvature along the last secant / the model's (<= 1)
+    curvature_scale: float = 1.0  # rho: the least measured / model curvature along the run's secants (<= 1)
 
     @property
     def certified(self) -> bool:
@@ -252,7 +252,7 @@ SECANT_SIGNAL = 1e-2  # |y| below this share of |g| is finite-difference noise (
 
 
 def secant_scale(previous: Certificate | None, controls: np.ndarray, g_free: np.ndarray, hessian: np.ndarray) -> float:
-    """rho = min(1, s^T y / s^T H s) from the last check to this one (Oren-Luenberger self-scaling).
+    """rho = min(1, s^T y / s^T H s, the previous check's rho) (Oren-Luenberger self-scaling).
 
     s = U - U_prev, y = g - g_prev: the curvature the full-order gradients
     measured along the way the loop went, against the Gauss-Newton model's.
