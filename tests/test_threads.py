@@ -13,10 +13,18 @@ import os
 import subprocess
 import sys
 
-EIGH = """
+# The LAPACK calls of the POD (eigh of the Gram matrix, QR of the tall basis) at sizes the solver meets.
+# Which of them round by thread count depends on the BLAS kernel the CPU gets: on one VM here only eigh at
+# n = 73 differed, on another (AMD EPYC) eigh at n = 150 and 300 and the QR did, and n = 73 did not.
+LAPACK = """
 import hashlib, numpy as np
-s = np.random.default_rng(0).standard_normal((20, 73))
-print(hashlib.md5(np.linalg.eigh(s.T @ s)[1].tobytes()).hexdigest())
+rng = np.random.default_rng(0)
+out = []
+for n in (73, 150, 300):
+    s = rng.standard_normal((n // 3 + 1, n))
+    out.append(hashlib.md5(np.linalg.eigh(s.T @ s)[1].tobytes()).hexdigest())
+out.append(hashlib.md5(np.linalg.qr(rng.standard_normal((65536, 24)))[0].tobytes()).hexdigest())
+print(" ".join(out))
 """
 
 SOLVE = """
@@ -36,10 +44,11 @@ def _run(code: str, threads: int) -> str:
 
 
 def test_the_premise_lapack_rounds_by_thread_count():
-    # Without the limit numpy's eigh returns other eigenvectors on 2 threads than on 1 (this is what the
-    # solver must not see); if this ever holds equal, the test below shows nothing on this machine.
+    # Without the limit numpy's eigh or QR returns other bits on 2 threads than on 1 (this is what the
+    # solver must not see); if all of them ever hold equal, the test below shows nothing on this machine.
     assert os.cpu_count() and os.cpu_count() >= 2, "needs 2 cores to run BLAS on 2 threads"
-    assert _run(EIGH, 1) != _run(EIGH, 2)
+    one, two = _run(LAPACK, 1).split(), _run(LAPACK, 2).split()
+    assert len(one) == len(two) == 4 and one != two, (one, two)
 
 
 def test_a_solve_has_the_same_bits_on_one_and_on_two_blas_threads():
