@@ -11,10 +11,14 @@ Three modes are compared under the same process-noise draws (keyed by
   warm-started from the previous plan shifted by k steps (the controls its
   law applies to the model from the observed state), its trajectory
   remembered in the snapshot set, for at most ``replan_iterations``
-  iterations; the new plan's law runs until the next replan.  By default
-  (``offset = True``) the replan is offset-free: it adds the estimate d of
-  the model's one-step error on the plant to every model step (see
-  :func:`offset_estimate`).
+  iterations; the new plan's law runs until the next replan.  With
+  ``estimate`` (field names) the controller is adaptive: before each replan
+  it re-fits those fields of the model to every plant transition observed so
+  far (:mod:`roilqr_dist.estimate`) and replans the model so corrected.
+  Without it the replan is offset-free by default (``offset``): it adds the
+  estimate d of the model's one-step error on the plant to every model step
+  (see :func:`roilqr_dist.estimate.offset_estimate`); with estimated fields the offset is off
+  unless asked for, since what the fields leave is mostly the last noise draw.
 
 Every mode's plant steps go through :func:`roilqr_dist.rollouts.closed_loop`
 (the line search's and ``evaluate``'s rollout).  A replan is an ordinary
@@ -22,7 +26,9 @@ Every mode's plant steps go through :func:`roilqr_dist.rollouts.closed_loop`
 keyed by (seed, episode, replan, iteration, t) through the replan's seed, so
 the numbers are the same serially and on any number of workers.  Replans run
 with ``refine = False``: the decrease test may still stop one early, with the
-full-order check of its (short) sub-problem, but no refining step is taken.
+full-order check of its (short) sub-problem, but no refining step is taken; and
+with ``adapt = False``: the basis is the POD of the warm start and the previous
+plan's path, and does not climb the adaptation ladder (see docs/control.md).
 Files and the checkpoint are :mod:`driver.control_io`'s.
 """
 
@@ -30,12 +36,13 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from roilqr_dist import estimate as est
 from roilqr_dist import horizon as hz
 from roilqr_dist.adaptive import BasisState
 from roilqr_dist.backend import SerialBackend
@@ -48,12 +55,11 @@ from roilqr_dist.validation import non_negative, one_of, optional_int, positive_
 
 from . import artifacts, control_io
 from .backends import check_backend, check_worker_options, open_backend
-from .control_io import Episodes, Plan, check_plant, plant_config, plant_cost
+from .control_io import INFO, Episodes, Plan, check_plant, info_columns, plant_config, plant_cost
 from .progress import Progress
 
 MODES = ("open_loop", "feedback", "mpc")
 REPLAN_STREAM = 3  # seed-tree tag of the replans (rollouts.py uses 0..2)
-INFO = ("replanned", "replan_iterations", "replan_seconds", "pod_modes")  # per-step columns of an mpc episode
 
 
 @dataclass(frozen=True)
@@ -64,7 +70,8 @@ class ControlOptions:
     episodes: int = 1
     replan_every: int = 1
     replan_iterations: int = 3
-    offset: bool = True  # mpc replans add the estimated model error d to every model step
+    estimate: tuple[str, ...] = ()  # model fields re-fitted to the plant's transitions before each replan
+    offset: bool | None = None  # add the estimated model error d to every model step (None: on without estimate)
     horizon: int | None = None  # window length H (None: shrinking horizon to the model's T)
     steps: int | None = None  # episode length S (None: T)
     modes: tuple[str, ...] = MODES
@@ -74,6 +81,10 @@ class ControlOptions:
     num_cpus: int | None = None
 
     def __post_init__(self) -> None:
+        estimate = (self.estimate,) if isinstance(self.estimate, str) else tuple(self.estimate)
+        object.__setattr__(self, "estimate", tuple(str(name) for name in estimate))
+        if self.offset is None:
+            object.__setattr__(self, "offset", not self.estimate)
         non_negative("noise", self.noise)
         positive_int("episodes", self.episodes)
         positive_int("replan_every", self.replan_every)
@@ -92,7 +103,7 @@ class ControlOptions:
             raise ConfigError(f"replan_every = {self.replan_every} exceeds the window horizon = {self.horizon}")
 
     def to_dict(self) -> dict[str, Any]:
-        return {**dataclasses.asdict(self), "modes": list(self.modes)}
+        return {**dataclasses.asdict(self), "modes": list(self.modes), "estimate": list(self.estimate)}
 
 
 def replan_seed(seed: int, episode: int, replan: int) -> int:
@@ -123,13 +134,22 @@ class Planner:
     def __init__(self, run_config: RunConfig, model, options: ControlOptions) -> None:
         self.run_config, self.model, self.options = run_config, model, options
         self.pool, self.close_pool, self.where = None, (lambda: None), None
+        self._estimated: tuple[est.Fields, Any] | None = None  # the last model built with estimated fields
         if options.backend == "ray":
             self.pool, self.close_pool, self.where = open_backend(
                 "ray", run_config, model, address=options.address, num_cpus=options.num_cpus, workers=options.workers
             )
 
+    def base(self, fields: est.Fields | None):
+        """The model, or the model with estimated ``fields`` (the last one built is kept)."""
+        if not fields:
+            return self.model
+        if self._estimated is None or self._estimated[0] != fields:
+            self._estimated = (fields, est.with_fields(self.run_config, fields).build_problem())
+        return self._estimated[1]
+
     def solve(self, spec: hz.HorizonSpec | None, cfg, resume: LoopState | None):
-        problem = hz.view(self.model, spec)
+        problem = hz.view(self.base(None if spec is None else spec.fields), spec)
         if self.pool is None:
             return problem, solve(problem, cfg, SerialBackend(problem), resume=resume)
         self.pool.set_view(spec)
@@ -180,26 +200,20 @@ def warm_start(model, previous: Plan, x: np.ndarray, t: int, steps: int, offset:
     return controls
 
 
-def offset_estimate(model, states: np.ndarray, controls: np.ndarray, t: int) -> np.ndarray:
-    """The model's last one-step error on the plant, d = x_t - f(x_{t-1}, u_{t-1}) (one model simulation).
+def replan(
+    planner: Planner, previous: Plan, x, t: int, seed: int, episode: int, index: int, offset=None, fields=None
+) -> Plan:
+    """The model's problem (with estimated ``fields``, its steps plus ``offset``) from the observed ``x`` at ``t``.
 
-    A replan adds d to every model step, held constant over its horizon: the standard constant-disturbance
-    model of offset-free MPC, right for an error that persists (a reaction-rate mismatch); one the
-    dynamics damp (a viscosity mismatch) it overpredicts (docs/control.md).  d holds the last noise draw
-    too: an exponential average of the estimates (weights 0.5, 0.2) was measured and did no better.
-    Exactly 0 when plant = model without noise (f is deterministic).
+    Warm-started from t (:func:`warm_start`).
     """
-    return states[t] - model.step(states[t - 1][None, :], controls[t - 1][None, :])[0]
-
-
-def replan(planner: Planner, previous: Plan, x, t: int, seed: int, episode: int, index: int, offset=None) -> Plan:
-    """The model's problem from the observed ``x`` at ``t`` (its steps plus ``offset``), warm-started from t."""
-    o, model = planner.options, planner.model
+    o, model = planner.options, planner.base(fields)
     steps = hz.steps_left(model.horizon, t, o.horizon)
-    spec = hz.HorizonSpec.of(x, t, steps, window=o.horizon is not None, offset=offset)
+    spec = hz.HorizonSpec.of(x, t, steps, window=o.horizon is not None, offset=offset, fields=fields)
     cfg = dataclasses.replace(
-        planner.run_config.solver, max_iter=o.replan_iterations, refine=False, seed=replan_seed(seed, episode, index)
-    )
+        planner.run_config.solver, max_iter=o.replan_iterations, refine=False, adapt=False,
+        seed=replan_seed(seed, episode, index),
+    )  # fmt: skip
     memory = (previous.policy.x_bar[t - previous.t0 :],)  # the previous plan's path: its basis directions
     warm = LoopState(0, warm_start(model, previous, x, t, steps, offset), cfg.mu_init, float("nan"))
     warm.basis_state = BasisState(memory)
@@ -221,7 +235,7 @@ def fixed_modes(plant, model, plan: Plan, options: ControlOptions, seed: int, st
             what = f"the {mode} mode of episode {e}"
             controls[e], states[e] = apply_plan(plant, plan, plant.x0, 0, steps, noise, loop, what)
         costs = np.array([plant_cost(model, states[e], controls[e])[0] for e in range(options.episodes)])
-        out[mode] = Episodes(states, controls, np.zeros((options.episodes, steps, len(INFO))), costs)
+        out[mode] = Episodes(states, controls, np.zeros((options.episodes, steps, len(info_columns(())))), costs)
     return out
 
 
@@ -235,7 +249,7 @@ def mpc_episodes(planner: Planner, plant, first: Plan, seed: int, steps: int, st
         mpc = Episodes(
             np.zeros((o.episodes, steps + 1, plant.n_x)),
             np.zeros((o.episodes, steps, plant.n_u)),
-            np.zeros((o.episodes, steps, len(INFO))),
+            np.zeros((o.episodes, steps, len(info_columns(o.estimate)))),
         )
         mpc.states[0, 0] = plant.x0
     else:
@@ -248,12 +262,21 @@ def mpc_episodes(planner: Planner, plant, first: Plan, seed: int, steps: int, st
         while t < steps:
             if t > 0 and t % o.replan_every == 0 and (t > plan.t0):
                 replans += 1
-                offset = offset_estimate(model, mpc.states[e], mpc.controls[e], t) if o.offset else None
-                plan = replan(planner, plan, mpc.states[e, t], t, seed, e, replans, offset)
-                mpc.info[e, t, :3] = (1, plan.iterations, plan.seconds)
+                started = time.perf_counter()  # a replan's seconds include its fit and offset
+                fields, fitted = None, ""
+                if o.estimate:
+                    fields, sims = est.fit_fields(planner.run_config, o.estimate, mpc.states[e, : t + 1],
+                                                  mpc.controls[e, :t])  # fmt: skip
+                    mpc.info[e, t, len(INFO) :] = (sims, *(value for _, value in fields))
+                    fitted = ", " + ", ".join(f"{name} = {value:.6g}" for name, value in fields)
+                estimated = planner.base(fields)
+                offset = est.offset_estimate(estimated, mpc.states[e], mpc.controls[e], t) if o.offset else None
+                plan = replan(planner, plan, mpc.states[e, t], t, seed, e, replans, offset, fields)
+                seconds = time.perf_counter() - started
+                mpc.info[e, t, :3] = (1, plan.iterations, seconds)
                 reporter.note(
-                    f"episode {e} t = {t}: replan {replans}, {plan.iterations} iterations, model cost "
-                    f"{plan.cost:.6e}, {plan.seconds:.3f} s"
+                    f"episode {e} t = {t}: replan {replans}{fitted}, {plan.iterations} iterations, model cost "
+                    f"{plan.cost:.6e}, {seconds:.3f} s"
                 )
                 if store is not None:
                     store.save_mpc(e, t, replans, plan, mpc)
@@ -308,7 +331,7 @@ def control(
     """Episodes of a closed loop between a controller planning with ``model`` and a plant (see ``roilqr control``).
 
     ``options`` are :class:`ControlOptions`' fields (``noise``, ``episodes``,
-    ``replan_every``, ``replan_iterations``, ``offset``, ``horizon``, ``steps``, ``modes``,
+    ``replan_every``, ``replan_iterations``, ``estimate``, ``offset``, ``horizon``, ``steps``, ``modes``,
     ``backend``, ``address``, ``workers``, ``num_cpus``).  ``model`` is a
     problem name or import path (with ``set``), or a finished run's directory
     or URI (its result is the first plan).  ``output`` gets control.json,
@@ -330,12 +353,13 @@ def control(
         run_config, first = _model_config(model, set, seed, opts.backend)
         plant_rc = plant_config(run_config, plant, plant_set or {})
         seed_, source = run_config.solver.seed, str(model)
+    est.check_fields(run_config, opts.estimate)
     base, plant_model = run_config.build_problem(), plant_rc.build_problem()
     check_plant(base, plant_model)
     if opts.horizon is None and first is not None and first.policy.horizon != base.horizon:
         raise ConfigError(f"the run's plan has {first.policy.horizon} steps, the model T = {base.horizon}")
     steps = opts.steps or base.horizon
-    if {"open_loop", "feedback"} & set_of(opts.modes) and steps > (opts.horizon or base.horizon):
+    if {"open_loop", "feedback"} & frozenset(opts.modes) and steps > (opts.horizon or base.horizon):
         raise ConfigError(f"steps = {steps} exceeds the first plan's horizon: only modes = mpc can run past it")
     settings = {
         "source": source, "model": run_config.to_dict(), "plant": plant_rc.to_dict(), "options": opts.to_dict(),
@@ -373,8 +397,4 @@ def control(
     return result
 
 
-def set_of(items: Sequence[str]) -> frozenset[str]:
-    return frozenset(items)
-
-
-__all__ = ["MODES", "ControlOptions", "ControlResult", "Plan", "control", "plant_config"]
+__all__ = ["INFO", "MODES", "ControlOptions", "ControlResult", "Plan", "control", "plant_config"]

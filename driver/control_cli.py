@@ -28,7 +28,11 @@ def add_parser(sub, problem_help: str, positive_int, non_negative_int) -> argpar
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--replan-every", type=int, default=1, metavar="K", help="replan at t = K, 2K, ...")
     p.add_argument("--replan-iterations", type=int, default=3, metavar="M", help="most solver iterations a replan")
-    p.add_argument("--no-offset", action="store_true", help="replan the model alone (no estimated model-error offset)")
+    p.add_argument("--estimate", action="append", default=[], metavar="FIELD",
+                   help="re-fit this model field to the plant's steps before each replan (repeatable)")  # fmt: skip
+    p.add_argument("--offset", action=argparse.BooleanOptionalAction, default=None,
+                   help="add the model's estimated one-step error to every replan step (default: on, "
+                   "off with --estimate); --no-offset replans the model alone")  # fmt: skip
     p.add_argument("--horizon", type=int, metavar="H", help="replan a window of H steps (terminal weight at its end)")
     p.add_argument("--steps", type=int, metavar="S", help="episode length with --horizon (default: the model's T)")
     p.add_argument("--modes", nargs="+", metavar="MODE", help="open_loop feedback mpc (default: all three)")
@@ -48,7 +52,8 @@ def cmd_control(args: argparse.Namespace) -> int:
 
     options = {
         "noise": args.noise, "episodes": args.episodes, "replan_every": args.replan_every,
-        "replan_iterations": args.replan_iterations, "offset": not args.no_offset, "horizon": args.horizon,
+        "replan_iterations": args.replan_iterations, "estimate": tuple(args.estimate), "offset": args.offset,
+        "horizon": args.horizon,
         "steps": args.steps,
         "backend": args.backend, "address": args.address, "workers": args.workers, "num_cpus": args.num_cpus,
     }  # fmt: skip

@@ -43,6 +43,13 @@ from .results import read_summary
 SETTINGS_FILE, FIRST_FILE, CHECKPOINT_FILE = "control-settings.json", "control-first.npz", "control-checkpoint.npz"
 RESULT_FILE, TABLE_FILE, PLOT_FILE = "control.json", "control.parquet", "control.png"
 CONTROL_FORMAT = "roilqr-control/1"
+INFO = ("replanned", "replan_iterations", "replan_seconds", "pod_modes")  # per-step columns of an mpc episode
+ESTIMATE_INFO = "estimate_simulations"  # then one column per estimated field, "estimate_<name>"
+
+
+def info_columns(estimate) -> tuple[str, ...]:
+    """The per-step columns of an mpc episode: INFO, and with estimated fields their simulations and values."""
+    return INFO + ((ESTIMATE_INFO, *(f"estimate_{name}" for name in estimate)) if estimate else ())
 
 
 @dataclass(frozen=True)
@@ -65,7 +72,10 @@ class Plan:
 
 @dataclass
 class Episodes:
-    """The plant trajectories of one mode: states [E, S+1, n_x], controls [E, S, n_u], per-step info [E, S, 4]."""
+    """The plant trajectories of one mode: states [E, S+1, n_x], controls [E, S, n_u], per-step info [E, S, k].
+
+    info's columns are :func:`info_columns`: INFO, and with estimated fields 1 + their number more.
+    """
 
     states: np.ndarray
     controls: np.ndarray
@@ -127,6 +137,17 @@ def summary(settings: dict[str, Any], modes: dict, first) -> dict[str, Any]:
         replans["seconds_ratio"] = replans["mean_seconds"] / first.seconds if first.seconds > 0 else math.nan
         # one model simulation per replan estimates the offset (on top of each replan's solve)
         replans["offset_simulations"] = replans["count"] if settings["options"].get("offset", False) else 0
+        names = settings["options"].get("estimate") or []
+        if names:
+            last = [np.flatnonzero(done[e])[-1] if done[e].any() else None for e in range(done.shape[0])]
+            replans["estimate"] = {
+                "fields": list(names),
+                "simulations": int(info[..., len(INFO)].sum()),
+                "final": [
+                    None if j is None else {n: float(info[e, j, len(INFO) + 1 + i]) for i, n in enumerate(names)}
+                    for e, j in enumerate(last)
+                ],  # per episode: the last replan's estimate
+            }
     out["replans"] = replans
     return out
 
@@ -269,7 +290,8 @@ def control_plot(result, model, path) -> None:
         _save(fig, path)
 
 
-def control_schema(n_u: int) -> pa.Schema:
+def control_schema(n_u: int, estimate: list[str] | tuple[str, ...] = ()) -> pa.Schema:
+    """roilqr-control/1; with estimated fields, a nullable float column ``estimate_<name>`` for each."""
     return pa.schema(
         [
             pa.field("episode", pa.int32(), nullable=False),
@@ -282,12 +304,14 @@ def control_schema(n_u: int) -> pa.Schema:
             pa.field("replan_seconds", pa.float64(), nullable=False),
             pa.field("pod_modes", pa.int32(), nullable=False),
         ]
+        + [pa.field(f"estimate_{name}", pa.float64()) for name in estimate]
     )
 
 
 def control_table(result, model) -> pa.Table:
     """One row per (episode, mode, t), t = 0..S: the stage cost q w |x_t - g|^2 + r |u_t|^2 and the replan facts."""
-    columns: dict[str, list] = {name: [] for name in control_schema(1).names}
+    names = result.settings["options"].get("estimate") or []
+    columns: dict[str, list] = {name: [] for name in control_schema(1, names).names}
     for mode, ep in result.modes.items():
         e_count, steps, n_u = ep.controls.shape
         modes_default = 0 if mode == "open_loop" else result.first_plan.policy.p
@@ -304,8 +328,13 @@ def control_table(result, model) -> pa.Table:
             columns["replan_seconds"] += [float(x) for x in info[:, 2]]
             pods = info[:, 3] if mode == "mpc" else np.full(steps + 1, modes_default)
             columns["pod_modes"] += [int(x) for x in pods]
+            for i, name in enumerate(names):  # the estimate a replan used; null where none was made
+                values = info[:, len(INFO) + 1 + i] if mode == "mpc" else np.zeros(steps + 1)
+                fitted = info[:, 0] > 0 if mode == "mpc" else np.zeros(steps + 1, dtype=bool)
+                columns[f"estimate_{name}"] += [float(v) if ok else None for v, ok in zip(values, fitted, strict=True)]
     n_u = next(iter(result.modes.values())).controls.shape[2]
-    schema = control_schema(n_u).with_metadata(f.metadata(CONTROL_FORMAT, problem=result.settings["model"]["problem"]))
+    meta = f.metadata(CONTROL_FORMAT, problem=result.settings["model"]["problem"])
+    schema = control_schema(n_u, names).with_metadata(meta)
     return pa.Table.from_pydict(columns, schema=schema)
 
 

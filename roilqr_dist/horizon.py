@@ -13,6 +13,9 @@ no change to the model: the same simulator, goal and cost, another ``x0`` and
 An optional additive ``offset`` d (the spec's, [n_x]) makes every model step
 x_{s+1} = f(x_s, u_s) + d: an offset-free MPC's estimate of the model's
 one-step error on the plant, held constant over the sub-problem's horizon.
+Optional ``fields`` (``((name, value), ...)``) are the model's problem fields
+with other values: an adaptive controller's estimates of the plant's
+parameters (:mod:`roilqr_dist.estimate`); the view's model is built with them.
 
 The protocol's dynamics and costs are time-invariant (``step`` takes no t, the
 goal and weights are constants), so a step t of the sub-problem is step t0 + t
@@ -26,7 +29,7 @@ problem today; no model object is pickled.  Pure numpy: never imports Ray.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,6 +52,7 @@ class HorizonSpec:
     horizon: int
     window: bool = False
     offset: tuple[float, ...] | None = None  # d added to every model step (None: the model's own steps)
+    fields: tuple[tuple[str, float], ...] | None = None  # problem fields with other values (None: the model's)
 
     def __post_init__(self) -> None:
         v.positive_int("t0", self.t0, 0)
@@ -56,22 +60,39 @@ class HorizonSpec:
 
     @classmethod
     def of(
-        cls, x0: np.ndarray, t0: int, horizon: int, window: bool = False, offset: np.ndarray | None = None
+        cls,
+        x0: np.ndarray,
+        t0: int,
+        horizon: int,
+        window: bool = False,
+        offset: np.ndarray | None = None,
+        fields: Sequence[tuple[str, float]] | None = None,
     ) -> HorizonSpec:
-        return cls(_floats(x0), int(t0), int(horizon), bool(window), None if offset is None else _floats(offset))
+        return cls(
+            _floats(x0), int(t0), int(horizon), bool(window), None if offset is None else _floats(offset),
+            _fields(fields),
+        )  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (floats round-trip exactly through JSON and Ray's serialiser)."""
         offset = None if self.offset is None else list(self.offset)
-        return {"x0": list(self.x0), "t0": self.t0, "horizon": self.horizon, "window": self.window, "offset": offset}
+        fields = None if self.fields is None else [[k, v] for k, v in self.fields]
+        return {
+            "x0": list(self.x0), "t0": self.t0, "horizon": self.horizon, "window": self.window, "offset": offset,
+            "fields": fields,
+        }  # fmt: skip
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> HorizonSpec:
         offset = data.get("offset")
         return cls(
             _floats(data["x0"]), int(data["t0"]), int(data["horizon"]), bool(data["window"]),
-            None if offset is None else _floats(offset),
+            None if offset is None else _floats(offset), _fields(data.get("fields")),
         )  # fmt: skip
+
+
+def _fields(fields: Any) -> tuple[tuple[str, float], ...] | None:
+    return None if not fields else tuple((str(k), float(v)) for k, v in fields)
 
 
 def _floats(values: Any) -> tuple[float, ...]:
@@ -102,6 +123,12 @@ class SubProblem(Problem):
             raise ConfigError(
                 f"{base.name}: a sub-problem's offset has {self.offset.size} entries, the model n_x = {base.n_x}"
             )
+        config = getattr(base, "config", None)
+        for name, value in spec.fields or ():
+            if config is not None and getattr(config, name, value) != value:
+                raise ConfigError(
+                    f"{base.name}: a view with {name} = {value!r} needs its model built with it (base_problem)"
+                )
         self.base, self.spec, self.t0 = base, spec, spec.t0
         self.config = getattr(base, "config", None)
         self.name = base.name
@@ -125,11 +152,19 @@ def view(base: Problem, spec: HorizonSpec | None) -> Problem:
     return base if spec is None else SubProblem(base, spec)
 
 
+def base_problem(run_config: Mapping[str, Any], fields: Sequence[tuple[str, float]] | None = None) -> Problem:
+    """The model of a run-config dict (its view left out), with ``fields`` changed when there are any."""
+    data = {k: v for k, v in run_config.items() if k != VIEW_KEY}
+    if fields:
+        data["problem_config"] = {**data["problem_config"], **dict(fields)}
+    return _config.from_dict(data).build_problem()
+
+
 def build_problem(run_config: Mapping[str, Any]) -> Problem:
     """The problem of a run-config dict, seen through its ``"view"`` entry when it has one (what a worker builds)."""
-    base = _config.from_dict(run_config).build_problem()
-    spec = run_config.get(VIEW_KEY)
-    return view(base, None if spec is None else HorizonSpec.from_dict(spec))
+    data = run_config.get(VIEW_KEY)
+    spec = None if data is None else HorizonSpec.from_dict(data)
+    return view(base_problem(run_config, None if spec is None else spec.fields), spec)
 
 
-__all__ = ["VIEW_KEY", "HorizonSpec", "SubProblem", "build_problem", "steps_left", "view"]
+__all__ = ["VIEW_KEY", "HorizonSpec", "SubProblem", "base_problem", "build_problem", "steps_left", "view"]

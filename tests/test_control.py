@@ -10,6 +10,9 @@ against the model's own stage costs, its offset against the base model's step.
 Under mismatch the independent truth is the plant's own certified optimum
 (the best open-loop cost on the plant): an offset-free MPC must land closer
 to it than the first plan's feedback law and than replans of the model alone.
+A viscosity mismatch the dynamics damp defeats the constant offset; an
+adaptive MPC that re-fits the viscosity to the plant's transitions
+(``estimate``) must land closer to the plant's optimum than all three.
 """
 
 from __future__ import annotations
@@ -22,11 +25,11 @@ import pyarrow.parquet as pq
 import pytest
 
 from driver.api import control, run
-from driver.control import offset_estimate
 from roilqr_dist import horizon as hz
 from roilqr_dist.config import resolve
 from roilqr_dist.cost import stage_costs, trajectory_cost
 from roilqr_dist.errors import ConfigError
+from roilqr_dist.estimate import offset_estimate
 from roilqr_dist.problems import BurgersConfig
 from roilqr_dist.rollouts import forward
 
@@ -108,6 +111,36 @@ def test_offset_mpc_lands_closest_to_the_plants_optimum():
 
 
 @pytest.mark.slow
+def test_adaptive_mpc_lands_closest_to_the_plants_optimum_where_the_offset_fails():
+    """Burgers, plant nu +20 %, no noise: J(best) <= J(mpc, estimate nu), within a fifth of every other's gap.
+
+    Measured: gaps to the plant's optimum 0.0045 (estimate), 0.042 (feedback), 0.053 (model alone), 0.15 (offset).
+    """
+    plant = {"nu": 0.06}
+    best = run("burgers", set={**SMALL, **plant}, backend="serial", progress=False)
+    assert best.success, best.message
+    opts = {"set": SMALL, "plant_set": plant, "backend": "serial", "progress": False}
+    adaptive = control("burgers", estimate=["nu"], **opts)
+    assert adaptive.settings["options"]["offset"] is False  # off by default with estimated fields
+    fitted = adaptive.summary()["replans"]["estimate"]
+    assert fitted["final"][0]["nu"] == pytest.approx(0.06, rel=1e-8) and fitted["simulations"] > 0
+    offset, plain = (control("burgers", modes=["mpc"], offset=o, **opts).modes["mpc"].costs[0] for o in (True, False))
+    mpc, fb = adaptive.modes["mpc"].costs[0], adaptive.modes["feedback"].costs[0]
+    assert mpc >= best.final_cost * (1 - TOL)
+    for other in (fb, offset, plain):
+        assert mpc - best.final_cost < 0.2 * (other - best.final_cost), (mpc, other, best.final_cost)
+
+
+@pytest.mark.slow
+def test_estimating_on_the_model_itself_changes_no_bit():
+    """Plant = model, no noise: every fit returns the model's nu exactly, so the replans are the plain ones."""
+    opts = {"set": SMALL, "backend": "serial", "progress": False, "episodes": 2, "modes": ["mpc"], "offset": False}
+    plain, adaptive = control("burgers", **opts), control("burgers", estimate=["nu"], **opts)
+    assert np.array_equal(plain.modes["mpc"].states, adaptive.modes["mpc"].states)
+    assert np.all(adaptive.modes["mpc"].info[:, 1:, 5] == 0.05)
+
+
+@pytest.mark.slow
 def test_plant_equals_model_serial(optimum, tmp_path):
     out = tmp_path / "ctl"
     result = control("burgers", set=SMALL, backend="serial", episodes=2, output=out, progress=False)
@@ -161,6 +194,10 @@ def test_plant_equals_model_on_two_workers_matches_serial(optimum, ray_cluster):
     assert pooled.settings["workers"] == 2 and pooled.modes["mpc"].info[0, :, 0].sum() == SMALL["T"] - 1
     for mode in serial.modes:
         assert np.array_equal(serial.modes[mode].states, pooled.modes[mode].states), mode
+    adaptive = {**options, "modes": ["mpc"], "estimate": ["nu"]}  # workers rebuild the model with the estimate
+    serial, pooled = (control("burgers", backend=b, workers=w, **adaptive) for b, w in (("serial", None), ("ray", 2)))
+    assert np.array_equal(serial.modes["mpc"].states, pooled.modes["mpc"].states)
+    assert np.array_equal(serial.modes["mpc"].info[..., 4:], pooled.modes["mpc"].info[..., 4:])
     same = control("burgers", set=SMALL, backend="ray", workers=2, progress=False)
     assert abs(same.modes["mpc"].costs[0] / optimum.final_cost - 1.0) <= TOL
     assert np.array_equal(same.modes["feedback"].costs, same.modes["open_loop"].costs)

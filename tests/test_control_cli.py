@@ -29,6 +29,8 @@ KILL = "ROILQR_TEST_KILL_BEFORE"
         (["--noise", "-0.1"], "noise must be a finite number >= 0"),
         (["--modes", "mpc", "closed"], "modes must be one of open_loop, feedback, mpc"),
         (["--steps", "9"], "steps needs horizon"),
+        (["--estimate", "viscosity"], "estimate: unknown field 'viscosity' for burgers; allowed: n_nodes, nu"),
+        (["--estimate", "T"], "estimate: field 'T' = 6; only a real-valued"),
     ],
 )
 def test_bad_input_is_one_line_and_writes_nothing(extra, needle, tmp_path, capsys):
@@ -63,11 +65,12 @@ def _control(*args: str, kill: str | None = None) -> subprocess.CompletedProcess
 
 
 @pytest.mark.slow
-def test_resume_after_sigkill_gives_the_same_bits(tmp_path):
+@pytest.mark.parametrize("extra", [[], ["--estimate", "nu"]], ids=["offset", "estimate"])
+def test_resume_after_sigkill_gives_the_same_bits(extra, tmp_path):
     """Killed just before its 4th checkpoint (episode 1's second replan), resumed: the same costs and rows."""
     args = [
         "burgers", *SMALL, "--plant-set", "nu=0.06", "--noise", "0.01", "--episodes", "2",
-        "--replan-every", "2", "--replan-iterations", "2",
+        "--replan-every", "2", "--replan-iterations", "2", *extra,
     ]  # fmt: skip
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     assert _control(*args, "--output", str(whole)).returncode == 0
@@ -121,11 +124,12 @@ def test_benchmark_quick_writes_only_its_out(tmp_path):
         assert len(problem["cases"]) == 2  # one plant, noise 0 and small
         for case in problem["cases"]:
             assert all(case[m]["mean"] > 0 for m in ("open_loop", "feedback", "mpc_1", "mpc_2", "mpc_5"))
-            assert case["mpc_1_no_offset"]["mean"] > 0 and case["plant_optimum"]["certified"]
+            assert case["mpc_1_offset"]["mean"] > 0 and case["mpc_1_no_offset"]["mean"] > 0
+            assert case["plant_optimum"]["certified"] and len(case["estimate_final"]) == 2
             # no controller beats the plant's own optimum without noise (within the solver's tol 1e-4)
             if case["noise"] == 0:
-                assert min(case[m]["mean"] for m in ("open_loop", "feedback", "mpc_1", "mpc_1_no_offset")) >= (
-                    case["plant_optimum"]["cost"] * (1 - 1e-4)
-                )
+                assert min(
+                    case[m]["mean"] for m in ("open_loop", "feedback", "mpc_1", "mpc_1_offset", "mpc_1_no_offset")
+                ) >= (case["plant_optimum"]["cost"] * (1 - 1e-4))
         assert problem["timing"][0]["backend"] == "serial" and problem["timing"][0]["replan_seconds"] > 0
     assert (tmp_path / "control.md").read_text().startswith("# Receding-horizon control")

@@ -48,8 +48,11 @@ class RolloutWorkerImpl:
 
     def __init__(self, run_config: Mapping[str, Any]) -> None:
         ram.set_role("worker")  # check this worker's share of the memory estimate, not the whole solve's
-        self._base = horizon.build_problem({**run_config, horizon.VIEW_KEY: None})
-        self.problem = horizon.view(self._base, _spec(run_config.get(horizon.VIEW_KEY)))
+        self._run_config = dict(run_config)
+        spec = _spec(run_config.get(horizon.VIEW_KEY))
+        self._fields = None if spec is None else spec.fields
+        self._base = horizon.base_problem(run_config, self._fields)
+        self.problem = horizon.view(self._base, spec)
         self._last_candidates: tuple[np.ndarray, np.ndarray] | None = None  # applied controls, states
 
     def ping(self) -> dict:
@@ -67,9 +70,15 @@ class RolloutWorkerImpl:
         """Roll out the sub-problem ``spec`` (a :class:`~roilqr_dist.horizon.HorizonSpec` dict) from now on.
 
         A receding-horizon replan sends its start state and time; the model is
-        built once, the view is cheap.  Returns the new horizon.
+        built once, the view is cheap.  The model is rebuilt only when the
+        spec's estimated fields change (an adaptive controller's replans).
+        Returns the new horizon.
         """
-        self.problem = horizon.view(self._base, _spec(spec))
+        view = _spec(spec)
+        fields = None if view is None else view.fields
+        if fields != self._fields:
+            self._base, self._fields = horizon.base_problem(self._run_config, fields), fields
+        self.problem = horizon.view(self._base, view)
         self._last_candidates = None
         return self.problem.horizon
 
