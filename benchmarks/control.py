@@ -6,18 +6,20 @@ from the model's: Burgers with plant nu = 0.04 and 0.06 (model 0.05),
 Allen-Cahn with plant gamma -20 % and +20 %, each with process noise 0 and a
 small noise, 16 episodes (the same noise draws in every mode).  The table is
 the plant cost (the model's cost function on the plant's trajectory), mean and
-standard deviation over the episodes.  MPC replans are offset-free (the
-model's last one-step error added to every model step, the default); the
-column "MPC k=1 no offset" replans the model alone (``offset=False``).  The
-"plant optimum" is a full solve of the plant's own problem from x0: the best
-open-loop cost on the plant, what a controller that knew the plant would get
-without noise.  The timing part runs one episode of
-MPC every step, serially and on an embedded Ray pool of 2 workers, and
-reports the mean seconds per replan against a cold solve of the first plan
-on the same backend (timed after a warm-up solve, so that neither pays for
-the pool's start or the workers' first kernel calls).
+standard deviation over the episodes.  The MPC columns are the adaptive
+controller (``estimate=[field]``: before each replan the mismatched field is
+re-fitted to the plant's observed transitions); beside them MPC every step
+with the constant offset instead (the default without ``estimate``) and
+replanning the model alone (``offset=False``).  The "plant optimum" is a full
+solve of the plant's own problem from x0: the best open-loop cost on the
+plant, what a controller that knew the plant would get without noise.  The
+timing part runs one episode of adaptive MPC every step, serially and on an
+embedded Ray pool of 2 workers, and reports the mean seconds per replan (its
+fit included) against a cold solve of the first plan on the same backend
+(the median of 3 solves after a warm-up solve, so that neither pays for the
+pool's start or the workers' first kernel calls).
 
-    nice -n 10 python benchmarks/control.py            # ~15 min on 2 shared cores
+    nice -n 10 python benchmarks/control.py            # ~15 min on 2 cores
     python benchmarks/control.py --quick               # small sizes, 2 episodes, serial: results/quick/
 """
 
@@ -66,15 +68,20 @@ def cases(name: str, spec: dict[str, Any], episodes: int, work: Path) -> tuple[d
             common = {"plant_set": {spec["field"]: value}, "noise": noise, "episodes": episodes, "progress": False}
             row: dict[str, Any] = {"plant": {spec["field"]: value}, "noise": noise}
             row["plant_optimum"] = {"cost": optimum.final_cost, "certified": optimum.success}
-            base = control(run_dir, backend="serial", replan_every=1, **common)
+            adaptive = {"estimate": [spec["field"]]}
+            base = control(run_dir, backend="serial", replan_every=1, **adaptive, **common)
             row["open_loop"], row["feedback"], row["mpc_1"] = (
                 _stats(base, m) for m in ("open_loop", "feedback", "mpc")
             )
-            row["replan_seconds_1"] = base.summary()["replans"]["mean_seconds"]
+            replans = base.summary()["replans"]
+            row["replan_seconds_1"] = replans["mean_seconds"]
+            row["estimate_final"] = [e[spec["field"]] for e in replans["estimate"]["final"]]
+            offset = control(run_dir, backend="serial", replan_every=1, modes=["mpc"], **common)
+            row["mpc_1_offset"] = _stats(offset, "mpc")
             plain = control(run_dir, backend="serial", replan_every=1, modes=["mpc"], offset=False, **common)
             row["mpc_1_no_offset"] = _stats(plain, "mpc")
             for k in EVERY[1:]:
-                mpc = control(run_dir, backend="serial", replan_every=k, modes=["mpc"], **common)
+                mpc = control(run_dir, backend="serial", replan_every=k, modes=["mpc"], **adaptive, **common)
                 row[f"mpc_{k}"] = _stats(mpc, "mpc")
             m = {key: row[key]["mean"] for key in ("open_loop", "feedback", "mpc_1")}
             row["mpc_below_feedback_below_open_loop"] = m["mpc_1"] < m["feedback"] < m["open_loop"]
@@ -88,19 +95,21 @@ def cases(name: str, spec: dict[str, Any], episodes: int, work: Path) -> tuple[d
 def timing(name: str, spec: dict[str, Any], backend: str) -> dict[str, Any]:
     """One episode of MPC every step: a replan's seconds against a cold solve of the first plan on the same backend.
 
-    The cold solve is timed a second time on the open backend, so neither side pays for starting the pool
-    or the workers' first kernel calls.
+    The cold solve is timed 3 more times on the open backend (the median counts), so neither side pays for
+    starting the pool or the workers' first kernel calls; the replans' mean is over the episode's T - 1.
     """
     model = resolve(name, spec["set"])
     base = model.build_problem()
     options = ControlOptions(
-        modes=("mpc",), backend=backend, **({"workers": 2, "num_cpus": 2} if backend == "ray" else {})
-    )
+        modes=("mpc",), backend=backend, estimate=(spec["field"],),
+        **({"workers": 2, "num_cpus": 2} if backend == "ray" else {}),
+    )  # fmt: skip
     plant = plant_config(model, None, {spec["field"]: spec["plants"][-1]}).build_problem()
     planner = Planner(model, base, options)
     try:
         first_plan(planner, None)  # warm-up: pool start, compiled kernels
-        first = first_plan(planner, None)
+        colds = [first_plan(planner, None) for _ in range(3)]
+        first = sorted(colds, key=lambda plan: plan.seconds)[1]  # the median of 3 cold solves
         mpc = mpc_episodes(planner, plant, first, model.solver.seed, base.horizon, None, Progress(name, 0, quiet=True))
         workers = planner.workers()
     finally:
@@ -123,18 +132,16 @@ def tables(data: dict[str, Any]) -> str:
     def ms(s: dict[str, float]) -> str:
         return f"{s['mean']:.5g} ± {s['std']:.2g}"
 
-    first = next(iter(data["problems"].values()))["cases"][0]
-    offset = "mpc_1_no_offset" in first  # a result file from before the offset column replanned the model alone
-    modes = ["open_loop", "feedback", "mpc_1", "mpc_2", "mpc_5"] + (["mpc_1_no_offset"] if offset else [])
+    modes = ["open_loop", "feedback", "mpc_1", "mpc_2", "mpc_5", "mpc_1_offset", "mpc_1_no_offset"]
     rows = []
     for name, problem in data["problems"].items():
         for r in problem["cases"]:
             plant = ", ".join(f"{k} = {v:g}" for k, v in r["plant"].items())
-            optimum = [f"{r['plant_optimum']['cost']:.5g}"] if offset else []
+            optimum = f"{r['plant_optimum']['cost']:.5g}"
             below = "yes" if r["mpc_below_feedback_below_open_loop"] else "no"
-            rows.append([name, plant, f"{r['noise']:g}", *[ms(r[m]) for m in modes], *optimum, below])
+            rows.append([name, plant, f"{r['noise']:g}", *[ms(r[m]) for m in modes], optimum, below])
     header = ["model", "plant", "noise", "open loop", "feedback", "MPC k=1", "MPC k=2", "MPC k=5"]
-    header += ["MPC k=1 no offset", "plant optimum", "MPC<fb<open"] if offset else ["MPC<fb<open"]
+    header += ["MPC k=1 offset", "MPC k=1 model alone", "plant optimum", "MPC<fb<open"]
     times = []
     for name, problem in data["problems"].items():
         for t in problem["timing"]:
@@ -151,9 +158,10 @@ def markdown(data: dict[str, Any]) -> str:
         [
             "# Receding-horizon control on a mismatched plant",
             f"Plant cost, mean ± std over {data['episodes']} episodes, and seconds per replan (one episode, MPC "
-            f"every step) against the cold solve of the first plan (command: `{data['command']}`). MPC replans are "
-            'offset-free (the model\'s last one-step error added to every model step) unless marked "no offset"; '
-            "the plant optimum is a full solve of the plant's own problem from x0.",
+            f"every step) against the cold solve of the first plan (command: `{data['command']}`). MPC k: adaptive "
+            "replans every k steps (the mismatched field re-fitted to the plant's transitions, `--estimate`); "
+            '"offset": the constant model-error offset instead, "model alone": neither; the plant optimum is a full '
+            "solve of the plant's own problem from x0.",
             tables(data),
             c.machine_line(data["machine"]),
         ]
