@@ -27,9 +27,7 @@ keyed by (seed, episode, replan, iteration, t) through the replan's seed, so
 the numbers are the same serially and on any number of workers.  Replans run
 with ``refine = False``: the decrease test may still stop one early, with the
 full-order check of its (short) sub-problem, but no refining step is taken; and
-with ``adapt = False``: the basis is the POD of the warm start and the previous
-plan's path, and does not climb the adaptation ladder (see docs/control.md).
-Files and the checkpoint are :mod:`driver.control_io`'s.
+``adapt = False``: no climb of the basis ladder (docs/control.md).  Files: :mod:`driver.control_io`.
 """
 
 from __future__ import annotations
@@ -97,6 +95,8 @@ class ControlOptions:
             one_of("modes", mode, MODES)
         check_backend(self.backend)
         check_worker_options(self.workers, None, self.num_cpus)
+        if self.estimate and "mpc" not in self.modes:
+            raise ConfigError("estimate: only the mpc mode replans (and fits); add mpc to modes")
         if self.steps is not None and self.horizon is None:
             raise ConfigError("steps needs horizon (a window of H steps); without it an episode has the model's T")
         if self.horizon is not None and self.replan_every > self.horizon:
@@ -145,7 +145,7 @@ class Planner:
         if not fields:
             return self.model
         if self._estimated is None or self._estimated[0] != fields:
-            self._estimated = (fields, est.with_fields(self.run_config, fields).build_problem())
+            self._estimated = (fields, est.model_with(self.run_config, fields))
         return self._estimated[1]
 
     def solve(self, spec: hz.HorizonSpec | None, cfg, resume: LoopState | None):
@@ -362,8 +362,8 @@ def control(
     if {"open_loop", "feedback"} & frozenset(opts.modes) and steps > (opts.horizon or base.horizon):
         raise ConfigError(f"steps = {steps} exceeds the first plan's horizon: only modes = mpc can run past it")
     settings = {
-        "source": source, "model": run_config.to_dict(), "plant": plant_rc.to_dict(), "options": opts.to_dict(),
-        "seed": seed_, "steps": steps,
+        "format": control_io.SETTINGS_FORMAT, "source": source, "model": run_config.to_dict(),
+        "plant": plant_rc.to_dict(), "options": opts.to_dict(), "seed": seed_, "steps": steps,
     }  # fmt: skip
     store = control_io.ControlStore.open(output, settings) if output is not None else None
     reporter = Progress(run_config.problem, 0, quiet=not progress)

@@ -43,6 +43,8 @@ from .results import read_summary
 SETTINGS_FILE, FIRST_FILE, CHECKPOINT_FILE = "control-settings.json", "control-first.npz", "control-checkpoint.npz"
 RESULT_FILE, TABLE_FILE, PLOT_FILE = "control.json", "control.parquet", "control.png"
 CONTROL_FORMAT = "roilqr-control/1"
+# The resume state's version: /2 since replans run without the basis adaptation and may fit fields.
+SETTINGS_FORMAT = "roilqr-control-settings/2"
 INFO = ("replanned", "replan_iterations", "replan_seconds", "pod_modes")  # per-step columns of an mpc episode
 ESTIMATE_INFO = "estimate_simulations"  # then one column per estimated field, "estimate_<name>"
 
@@ -177,7 +179,14 @@ def read_settings(resume: Any) -> dict[str, Any]:
     store = storage.open_run(resume)
     if not store.exists(SETTINGS_FILE):
         raise ConfigError(f"resume: {store.display} holds no control run ({SETTINGS_FILE} is missing)")
-    return json.loads(store.read_text(SETTINGS_FILE))
+    settings = json.loads(store.read_text(SETTINGS_FILE))
+    found = settings.get("format", "roilqr-control-settings/1")
+    if found != SETTINGS_FORMAT:
+        raise ConfigError(
+            f"resume: {store.display} holds a control run of another version ({found}, this roilqr writes "
+            f"{SETTINGS_FORMAT}); its replans cannot be continued to the same bits: start it again"
+        )
+    return settings
 
 
 def _npz(arrays: dict[str, np.ndarray]) -> bytes:

@@ -19,21 +19,28 @@ least squares over every transition observed so far,
 one batched model step of the s = 0..t-1 rows per residual evaluation, from
 the model's own values (not the previous estimate, so a resumed run refits
 the same numbers).  Each field stays within a factor of 10 of the model's
-value, on its side of zero; a field that is 0, an integer or not a number
-cannot be estimated (one line).  Pure numpy/scipy on the driver: the
-estimate is the same bits serially and on any number of workers.
+value, on its side of zero, and within what the model's Config accepts (a
+stability limit such as Burgers' nu < dx^2 / (2 dt) moves the bound in); a
+field that is 0, not a real number, or not part of the step cannot be
+estimated (one line).  Pure numpy/scipy on the driver, single-threaded
+linear algebra: the estimate is the same bits serially, on any number of
+workers and in a Ray task.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
+from . import horizon as hz
+from .blas import single_threaded
 from .config import RunConfig
 from .errors import ConfigError, SimulationError
+from .problems.base import Problem
 
 Fields = tuple[tuple[str, float], ...]  # (name, value) pairs: plain data, hashable, JSON- and Ray-safe
 BOUND_FACTOR = 10.0  # an estimate stays within [value / 10, value * 10] of the model's value
@@ -51,31 +58,102 @@ def offset_estimate(model, states: np.ndarray, controls: np.ndarray, t: int) -> 
     return states[t] - model.step(states[t - 1][None, :], controls[t - 1][None, :])[0]
 
 
+def _real_fields(run_config: RunConfig) -> dict[str, float]:
+    """The problem fields that are real numbers (declared float, or holding one), finite and non-zero."""
+    config = run_config.problem_config
+    out = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        declared = "float" in str(f.type)
+        real = isinstance(value, float) or (declared and isinstance(value, int) and not isinstance(value, bool))
+        if f.init and real and value != 0 and math.isfinite(value):
+            out[f.name] = float(value)
+    return out
+
+
+def model_with(run_config: RunConfig, fields: Fields | None) -> Problem:
+    """The model with ``fields`` changed, validated as a run config is (what a worker builds from the same data)."""
+    return hz.base_problem(run_config.to_dict(), fields)
+
+
+def _accepts(run_config: RunConfig, fields: Fields) -> bool:
+    try:
+        model_with(run_config, fields)
+    except ConfigError:
+        return False
+    return True
+
+
 def check_fields(run_config: RunConfig, names: Sequence[str]) -> None:
-    """Refuse, in one line, a name that is not a real-valued, non-zero problem field of the model."""
-    fields = dataclasses.asdict(run_config.problem_config)
+    """Refuse, in one line, a name that is not a real, non-zero problem field that changes the model's step.
+
+    The step is probed once, from x0 and from x0 + 0.1 z (z standard normal, seed 0) with every control
+    0.1, at the field's value and 0.1 % above it:
+    a field that only sets the cost or the initial state (q, r, a warm-up) has nothing to fit.
+    """
+    real = _real_fields(run_config)
+    every = [f.name for f in dataclasses.fields(run_config.problem_config)]
     for name in names:
-        if name not in fields:
+        if name not in every:
             raise ConfigError(
-                f"estimate: unknown field {name!r} for {run_config.problem}; allowed: {', '.join(fields)}"
+                f"estimate: unknown field {name!r} for {run_config.problem}; real-valued fields: {', '.join(real)}"
             )
-        value = fields[name]
-        if isinstance(value, bool) or not isinstance(value, float) or value == 0.0 or not math.isfinite(value):
+        if name not in real:
+            value = getattr(run_config.problem_config, name)
             raise ConfigError(
                 f"estimate: field {name!r} = {value!r}; only a real-valued, finite, non-zero field can be estimated"
+                f" ({', '.join(real)})"
             )
     if len(set(names)) != len(names):
         raise ConfigError(f"estimate: a field is named twice in {list(names)}")
+    model = model_with(run_config, None)
+    z = np.random.default_rng(0).standard_normal(model.n_x)  # x0 may be uniform (a Laplacian's field sees 0)
+    x, u = np.stack([model.x0, model.x0 + 0.1 * z]), np.full((2, model.n_u), 0.1)
+    for name in names:
+        nudged = ((name, real[name] * (1.0 + 1e-3)),)
+        if not _accepts(run_config, nudged):
+            continue  # at a limit of what the model accepts: the fit's bounds take care of it
+        if np.array_equal(model.step(x, u), model_with(run_config, nudged).step(x, u)):
+            raise ConfigError(
+                f"estimate: field {name!r} does not change the model's step (probed near x0 with controls 0.1); "
+                "only a field of the dynamics can be fitted to the plant's transitions"
+            )
 
 
-def with_fields(run_config: RunConfig, fields: Mapping[str, float] | Fields | None) -> RunConfig:
-    """The model's run config with ``fields`` changed (the model itself when there are none)."""
-    if not fields:
-        return run_config
+_BOUNDS: dict[tuple[str, tuple[str, ...]], tuple[np.ndarray, np.ndarray]] = {}  # per (model, names): a pure cache
+
+
+def _bounds(run_config: RunConfig, names: Sequence[str], theta0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """[value / 10, value * 10] per field, an end the model refuses moved in to the last value it accepts.
+
+    Bisection between the model's value (accepted) and the refused end, 30 halvings (to 1e-9 of the
+    range); computed once per model and fields, since each probe validates a run config (1-2 ms).
+    """
+    key = (json.dumps(run_config.to_dict(), sort_keys=True, default=str), tuple(names))
+    if key not in _BOUNDS:
+        lo = np.minimum(theta0 / BOUND_FACTOR, theta0 * BOUND_FACTOR)
+        hi = np.maximum(theta0 / BOUND_FACTOR, theta0 * BOUND_FACTOR)
+        for i, name in enumerate(names):
+            for end in (lo, hi):
+                if _accepts(run_config, ((name, float(end[i])),)):
+                    continue
+                inner, outer = float(theta0[i]), float(end[i])
+                for _ in range(30):
+                    middle = 0.5 * (inner + outer)
+                    inner, outer = (middle, outer) if _accepts(run_config, ((name, middle),)) else (inner, middle)
+                end[i] = inner
+        _BOUNDS[key] = (lo, hi)
+    lo, hi = _BOUNDS[key]
+    return lo.copy(), hi.copy()
+
+
+def _replaced(run_config: RunConfig, fields: Fields) -> Problem:
+    """The model with ``fields`` built directly (inside the fit: a resolve per evaluation would cost 1-2 ms)."""
     problem_config = dataclasses.replace(run_config.problem_config, **dict(fields))
-    return dataclasses.replace(run_config, problem_config=problem_config)
+    return dataclasses.replace(run_config, problem_config=problem_config).build_problem()
 
 
+@single_threaded  # least squares' SVD and products round by thread count (roilqr_dist.blas)
 def fit_fields(
     run_config: RunConfig, names: Sequence[str], states: np.ndarray, controls: np.ndarray
 ) -> tuple[Fields, int]:
@@ -83,36 +161,40 @@ def fit_fields(
 
     ``states`` [t+1, n_x], ``controls`` [t, n_u] (t >= 1) are what the plant did.
     Without a mismatch the residual is 0 at the model's values and the fit returns them exactly.
+    A trial value the model refuses, or one whose step is not finite, gets a large residual, so the
+    trust region steps back from it.
     """
     from scipy.optimize import least_squares  # here: the CLI's start does not pay for scipy.optimize
 
-    base = dataclasses.asdict(run_config.problem_config)
-    theta0 = np.array([float(base[n]) for n in names])
-    lo = np.minimum(theta0 / BOUND_FACTOR, theta0 * BOUND_FACTOR)
-    hi = np.maximum(theta0 / BOUND_FACTOR, theta0 * BOUND_FACTOR)
+    real = _real_fields(run_config)
+    theta0 = np.array([real[n] for n in names])
     x, u, target = states[:-1], controls, states[1:]
-    simulations = 0
+    simulations, penalty = 0, None
 
     def residual(theta: np.ndarray) -> np.ndarray:
         nonlocal simulations
-        fields = _pairs(names, theta)
         try:
-            model = with_fields(run_config, fields).build_problem()
-        except ConfigError as exc:
-            raise ConfigError(f"estimate: the model refused {dict(fields)}: {exc}") from None
-        with np.errstate(all="ignore"):
-            predicted = np.asarray(model.step(x, u), dtype=float)
+            model = _replaced(run_config, _pairs(names, theta))
+            with np.errstate(all="ignore"):
+                predicted = np.asarray(model.step(x, u), dtype=float)
+        except Exception:  # noqa: BLE001 - a value the model (a user's too) refuses is a bad trial, not an error
+            if penalty is None:
+                raise
+            return penalty
         simulations += x.shape[0]
         r = (target - predicted).ravel()
         if not np.all(np.isfinite(r)):
-            raise SimulationError(f"estimate: the model with {dict(fields)} gave a non-finite state")
+            if penalty is None:
+                raise SimulationError("estimate: the model gives a non-finite state on the plant's transitions")
+            return penalty
         return r
 
     r0 = residual(theta0)
     if not r0.any():  # the model explains every transition: nothing to fit (plant = model, no noise)
         return _pairs(names, theta0), simulations
+    penalty = np.full_like(r0, 1e3 * (1.0 + np.abs(r0).max()))
     fit = least_squares(
-        residual, theta0, bounds=(lo, hi), x_scale=np.abs(theta0), diff_step=1e-6,
+        residual, theta0, bounds=_bounds(run_config, names, theta0), x_scale=np.abs(theta0), diff_step=1e-6,
         xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=100,
     )  # fmt: skip
     theta = fit.x if fit.cost < 0.5 * float(r0 @ r0) else theta0
@@ -123,4 +205,4 @@ def _pairs(names: Sequence[str], values: np.ndarray) -> Fields:
     return tuple((name, float(value)) for name, value in zip(names, values, strict=True))
 
 
-__all__ = ["BOUND_FACTOR", "Fields", "check_fields", "fit_fields", "offset_estimate", "with_fields"]
+__all__ = ["BOUND_FACTOR", "Fields", "check_fields", "fit_fields", "model_with", "offset_estimate"]

@@ -1,4 +1,5 @@
-"""A plant for tests/test_control*.py that fails on purpose after a few steps: it raises, or returns NaN."""
+"""Plants for tests/test_control*.py and tests/test_estimate.py: one fails on purpose (raises or returns NaN),
+one drifts (a user's model with a negative dynamics field)."""
 
 from __future__ import annotations
 
@@ -34,3 +35,21 @@ class FailingBurgers(Burgers):
         if self.config.how == "raise":
             raise RuntimeError("the rig tripped")
         return np.full_like(out, np.nan)
+
+
+@dataclass(frozen=True)
+class DriftingConfig(BurgersConfig):
+    drift: float = -0.02  # added to every state entry each step: a negative field of the dynamics
+
+    def build(self):
+        return DriftingBurgers(self)
+
+
+class DriftingBurgers(Burgers):
+    """Burgers with a constant drift of every state entry: a user's model whose field is negative."""
+
+    Config = DriftingConfig
+    name = "drifting_burgers"
+
+    def step(self, states, controls):
+        return super().step(states, controls) + self.config.drift

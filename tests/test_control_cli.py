@@ -29,8 +29,10 @@ KILL = "ROILQR_TEST_KILL_BEFORE"
         (["--noise", "-0.1"], "noise must be a finite number >= 0"),
         (["--modes", "mpc", "closed"], "modes must be one of open_loop, feedback, mpc"),
         (["--steps", "9"], "steps needs horizon"),
-        (["--estimate", "viscosity"], "estimate: unknown field 'viscosity' for burgers; allowed: n_nodes, nu"),
+        (["--estimate", "viscosity"], "estimate: unknown field 'viscosity' for burgers; real-valued fields: nu, dt"),
         (["--estimate", "T"], "estimate: field 'T' = 6; only a real-valued"),
+        (["--estimate", "r"], "estimate: field 'r' does not change the model's step"),
+        (["--estimate", "nu", "--modes", "feedback"], "estimate: only the mpc mode replans"),
     ],
 )
 def test_bad_input_is_one_line_and_writes_nothing(extra, needle, tmp_path, capsys):
@@ -39,6 +41,18 @@ def test_bad_input_is_one_line_and_writes_nothing(extra, needle, tmp_path, capsy
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err, err
     assert not out.exists()
+
+
+def test_a_control_run_of_an_earlier_version_is_refused_on_resume(tmp_path, capsys):
+    """Settings without this version's format (replans then climbed the basis ladder): one line, exit 2."""
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "control-settings.json").write_text(json.dumps({"source": "burgers", "options": {"offset": True}}))
+    before = sorted(p.name for p in old.iterdir())
+    assert main(["control", "--resume", str(old)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "roilqr-control-settings/1" in err and "start it again" in err, err
+    assert sorted(p.name for p in old.iterdir()) == before
 
 
 @pytest.mark.slow

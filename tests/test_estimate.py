@@ -13,6 +13,7 @@ over seeds), while the model's value is 20 % off.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -70,10 +71,12 @@ def test_fit_under_noise_is_close(seed):
 @pytest.mark.parametrize(
     "names, needle",
     [
-        (["viscosity"], "unknown field 'viscosity'"),
+        (["viscosity"], "unknown field 'viscosity' for burgers; real-valued fields: nu, dt, q, qT, r, goal_value"),
         (["n_nodes"], "field 'n_nodes' = 100; only a real-valued"),
         (["kernel"], "only a real-valued"),
         (["nu", "nu"], "named twice"),
+        (["q"], "field 'q' does not change the model's step"),
+        (["goal_value"], "field 'goal_value' does not change the model's step"),
     ],
 )
 def test_check_fields_refuses_what_cannot_be_estimated(names, needle):
@@ -97,6 +100,27 @@ def test_view_with_fields_travels_as_plain_data_and_steps_as_the_plant():
     rng = np.random.default_rng(3)
     x, u = rng.normal(0, 1, (3, plant.n_x)), rng.normal(0, 0.3, (3, plant.n_u))
     assert np.array_equal(worker.step(x, u), plant.step(x, u))
-    assert np.array_equal(hz.base_problem(model.to_dict(), spec.fields).step(x, u), plant.step(x, u))
+    assert np.array_equal(est.model_with(model, spec.fields).step(x, u), plant.step(x, u))
     with pytest.raises(ConfigError, match="needs its model built with it"):
         hz.SubProblem(model.build_problem(), spec)  # the model's own values under a spec that names others
+
+
+def test_a_refused_trial_value_is_stepped_back_from_not_an_error():
+    """Burgers at 100 nodes refuses nu >= 0.1 (its explicit scheme's limit); a plant at nu = 0.095 is fitted."""
+    model = resolve("burgers", {"T": 4})
+    with pytest.raises(ConfigError, match="nu"):
+        resolve("burgers", {"T": 4, "nu": 0.1})
+    states, controls = _trajectory("burgers", {"T": 4, "nu": 0.095})
+    fields, _ = est.fit_fields(model, ["nu"], states, controls)
+    assert dict(fields)["nu"] == pytest.approx(0.095, rel=1e-8)
+
+
+def test_a_negative_field_of_a_users_model_is_fitted_on_its_side_of_zero(monkeypatch):
+    """A model by import path whose drift field is negative: bounds [10 d, d / 10], and the plant's value back."""
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))
+    sets = {**SMALL, "drift": -0.02}
+    model = resolve("control_plants:DriftingBurgers", sets)
+    est.check_fields(model, ["drift", "nu"])
+    states, controls = _trajectory("control_plants:DriftingBurgers", {**sets, "drift": -0.03, "nu": 0.055})
+    fields, _ = est.fit_fields(model, ["drift", "nu"], states, controls)
+    assert dict(fields) == pytest.approx({"drift": -0.03, "nu": 0.055}, rel=1e-7)
