@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 
 from roilqr_dist.config import parse_set
+from roilqr_dist.errors import ConfigError
 
 from .backends import BACKENDS
 
@@ -60,6 +61,7 @@ def cmd_control(args: argparse.Namespace) -> int:
     if args.modes:
         options["modes"] = args.modes
     if args.resume:
+        _refuse_changes_on_resume(args)
         control(resume=args.resume, progress=not args.quiet)
         return 0
     control(
@@ -67,3 +69,18 @@ def cmd_control(args: argparse.Namespace) -> int:
         seed=args.seed, output=args.output, progress=not args.quiet, **options,
     )  # fmt: skip
     return 0
+
+
+def _refuse_changes_on_resume(args: argparse.Namespace) -> None:
+    """A resumed control run keeps its own settings (its bits depend on them): a changed option is one line."""
+    from .cli import build_parser
+
+    defaults = vars(build_parser().parse_args(["control", "--resume", args.resume]))
+    changed = [k for k, v in vars(args).items() if k not in ("resume", "quiet", "verbose") and v != defaults.get(k)]
+    if args.model is not None or changed:
+        flags = {"sets": "--set", "plant_sets": "--plant-set"}  # the two options whose dest is not the flag
+        name = "MODEL" if args.model is not None else flags.get(changed[0], "--" + changed[0].replace("_", "-"))
+        raise ConfigError(
+            f"resume: {args.resume} continues with the settings it was started with; {name} cannot be given "
+            "with --resume"
+        )

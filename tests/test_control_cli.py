@@ -43,6 +43,20 @@ def test_bad_input_is_one_line_and_writes_nothing(extra, needle, tmp_path, capsy
     assert not out.exists()
 
 
+@pytest.mark.parametrize(
+    "extra, needle",
+    [(["--episodes", "5"], "--episodes"), (["--plant-set", "nu=0.06"], "--plant-set"), (["--no-offset"], "--offset")],
+)
+def test_resume_refuses_a_changed_setting_in_one_line(extra, needle, tmp_path, capsys):
+    """--resume continues with the run's own settings: a flag that would change them is refused, nothing touched."""
+    run_dir = tmp_path / "ctl"
+    run_dir.mkdir()
+    assert main(["control", "--resume", str(run_dir), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{needle} cannot be given with --resume" in err, err
+    assert not any(run_dir.iterdir())
+
+
 def test_a_control_run_of_an_earlier_version_is_refused_on_resume(tmp_path, capsys):
     """Settings without this version's format (replans then climbed the basis ladder): one line, exit 2."""
     old = tmp_path / "old"
