@@ -73,10 +73,10 @@ def cmd_control(args: argparse.Namespace) -> int:
 
 def _refuse_changes_on_resume(args: argparse.Namespace) -> None:
     """A resumed control run keeps its own settings (its bits depend on them): a changed option is one line."""
-    from .cli import build_parser
-
-    defaults = vars(build_parser().parse_args(["control", "--resume", args.resume]))
-    changed = [k for k, v in vars(args).items() if k not in ("resume", "quiet", "verbose") and v != defaults.get(k)]
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers(dest="command"), "", int, int)  # this sub-command's own defaults
+    defaults = vars(parser.parse_args(["control", "--resume", args.resume]))
+    changed = [k for k, v in vars(args).items() if k in defaults and k not in ("resume", "quiet") and v != defaults[k]]
     if args.model is not None or changed:
         flags = {"sets": "--set", "plant_sets": "--plant-set"}  # the two options whose dest is not the flag
         name = "MODEL" if args.model is not None else flags.get(changed[0], "--" + changed[0].replace("_", "-"))
