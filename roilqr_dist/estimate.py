@@ -109,11 +109,13 @@ def check_fields(run_config: RunConfig, names: Sequence[str]) -> None:
     model = model_with(run_config, None)
     z = np.random.default_rng(0).standard_normal(model.n_x)  # x0 may be uniform (a Laplacian's field sees 0)
     x, u = np.stack([model.x0, model.x0 + 0.1 * z]), np.full((2, model.n_u), 0.1)
+    stepped = model.step(x, u)
     for name in names:
-        nudged = ((name, real[name] * (1.0 + 1e-3)),)
-        if not _accepts(run_config, nudged):
+        try:
+            nudged = model_with(run_config, ((name, real[name] * (1.0 + 1e-3)),))
+        except ConfigError:
             continue  # at a limit of what the model accepts: the fit's bounds take care of it
-        if np.array_equal(model.step(x, u), model_with(run_config, nudged).step(x, u)):
+        if np.array_equal(stepped, nudged.step(x, u)):
             raise ConfigError(
                 f"estimate: field {name!r} does not change the model's step (probed near x0 with controls 0.1); "
                 "only a field of the dynamics can be fitted to the plant's transitions"
