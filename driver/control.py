@@ -267,7 +267,7 @@ def mpc_episodes(planner: Planner, plant, first: Plan, seed: int, steps: int, st
                 if o.estimate:
                     fields, sims = est.fit_fields(planner.run_config, o.estimate, mpc.states[e, : t + 1],
                                                   mpc.controls[e, :t])  # fmt: skip
-                    mpc.info[e, t, len(INFO) :] = (sims, *(value for _, value in fields))
+                    mpc.info[e, t, control_io.SIMULATIONS_AT :] = (sims, *(value for _, value in fields))
                     fitted = ", " + ", ".join(f"{name} = {value:.6g}" for name, value in fields)
                 estimated = planner.base(fields)
                 offset = est.offset_estimate(estimated, mpc.states[e], mpc.controls[e], t) if o.offset else None

@@ -47,6 +47,7 @@ CONTROL_FORMAT = "roilqr-control/1"
 SETTINGS_FORMAT = "roilqr-control-settings/2"
 INFO = ("replanned", "replan_iterations", "replan_seconds", "pod_modes")  # per-step columns of an mpc episode
 ESTIMATE_INFO = "estimate_simulations"  # then one column per estimated field, "estimate_<name>"
+SIMULATIONS_AT, FIELDS_AT = len(INFO), len(INFO) + 1  # where the estimate's columns start in an mpc info array
 
 
 def info_columns(estimate) -> tuple[str, ...]:
@@ -144,9 +145,9 @@ def summary(settings: dict[str, Any], modes: dict, first) -> dict[str, Any]:
             last = [np.flatnonzero(done[e])[-1] if done[e].any() else None for e in range(done.shape[0])]
             replans["estimate"] = {
                 "fields": list(names),
-                "simulations": int(info[..., len(INFO)].sum()),
+                "simulations": int(info[..., SIMULATIONS_AT].sum()),
                 "final": [
-                    None if j is None else {n: float(info[e, j, len(INFO) + 1 + i]) for i, n in enumerate(names)}
+                    None if j is None else {n: float(info[e, j, FIELDS_AT + i]) for i, n in enumerate(names)}
                     for e, j in enumerate(last)
                 ],  # per episode: the last replan's estimate
             }
@@ -313,7 +314,7 @@ def control_schema(n_u: int, estimate: list[str] | tuple[str, ...] = ()) -> pa.S
             pa.field("replan_seconds", pa.float64(), nullable=False),
             pa.field("pod_modes", pa.int32(), nullable=False),
         ]
-        + [pa.field(f"estimate_{name}", pa.float64()) for name in estimate]
+        + [pa.field(column, pa.float64()) for column in info_columns(estimate)[FIELDS_AT:]]
     )
 
 
@@ -337,10 +338,10 @@ def control_table(result, model) -> pa.Table:
             columns["replan_seconds"] += [float(x) for x in info[:, 2]]
             pods = info[:, 3] if mode == "mpc" else np.full(steps + 1, modes_default)
             columns["pod_modes"] += [int(x) for x in pods]
-            for i, name in enumerate(names):  # the estimate a replan used; null where none was made
-                values = info[:, len(INFO) + 1 + i] if mode == "mpc" else np.zeros(steps + 1)
+            for i, column in enumerate(info_columns(names)[FIELDS_AT:]):  # the estimate a replan used, else null
+                values = info[:, FIELDS_AT + i] if mode == "mpc" else np.zeros(steps + 1)
                 fitted = info[:, 0] > 0 if mode == "mpc" else np.zeros(steps + 1, dtype=bool)
-                columns[f"estimate_{name}"] += [float(v) if ok else None for v, ok in zip(values, fitted, strict=True)]
+                columns[column] += [float(v) if ok else None for v, ok in zip(values, fitted, strict=True)]
     n_u = next(iter(result.modes.values())).controls.shape[2]
     meta = f.metadata(CONTROL_FORMAT, problem=result.settings["model"]["problem"])
     schema = control_schema(n_u, names).with_metadata(meta)
