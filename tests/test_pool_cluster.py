@@ -108,7 +108,10 @@ def _main() -> None:
 
         # (a) Grow: 2 nodes, a third joins after iteration 0.
         rc, problem, ref = reference(GROW)
-        with WorkerPool(rc.to_dict()) as pool:
+        # An iteration's start waits once for a worker started since the last one (10 s by default;
+        # slower ones join mid-phase). A new node's first actor can take longer than that beside a
+        # loaded CI (a 3-iteration run then ended [2, 2, 2]), so this run waits as long as a start may.
+        with WorkerPool(rc.to_dict(), grow_wait_s=60) as pool:
             pool.wait_for_workers(60)  # both nodes' workers before iteration 0, so that growth is the third node's
 
             def add_node(record, state):

@@ -91,6 +91,8 @@ class WorkerPool(RolloutBackend):
             sized to a small share of a phase, so only the forward pass or a
             line-search candidate of a very large problem comes near it.
         placement_wait_s: how long the start waits for CPUs held by other jobs.
+        grow_wait_s: how long an iteration's start waits, once, for workers started
+            since the last one (growth, replacements); slower ones join mid-phase.
         on_dispatch: ``on_dispatch(phase, [{"unit", "wid", "pid", "node_id", "duplicate"}])``
             after each round of dispatches (phase: forward, perturb, candidates, evaluate).
 
@@ -108,6 +110,7 @@ class WorkerPool(RolloutBackend):
         spawn_timeout_s: float = 60.0,
         worker_timeout_s: float = DEFAULT_WORKER_TIMEOUT_S,
         placement_wait_s: float = 3.0,
+        grow_wait_s: float = 10.0,
         on_dispatch: Callable[[str, list[dict]], None] | None = None,
     ) -> None:
         if not ray.is_initialized():
@@ -121,6 +124,7 @@ class WorkerPool(RolloutBackend):
             ("worker_cpus", worker_cpus),
             ("worker_timeout_s", worker_timeout_s),
             ("spawn_timeout_s", spawn_timeout_s),
+            ("grow_wait_s", grow_wait_s),
         ):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise ValueError(f"{name} must be a number > 0, got {value!r}")
@@ -139,6 +143,7 @@ class WorkerPool(RolloutBackend):
             worker_cpus=worker_cpus,
             spawn_timeout_s=spawn_timeout_s,
             placement_wait_s=placement_wait_s,
+            grow_wait_s=grow_wait_s,
             worker_timeout_s=worker_timeout_s,
             on_dispatch=on_dispatch,
         )

@@ -88,6 +88,7 @@ class ActorSlots:
         worker_cpus: float = 1.0,
         spawn_timeout_s: float = 60.0,
         placement_wait_s: float = 3.0,
+        grow_wait_s: float = 10.0,
         worker_timeout_s: float = DEFAULT_WORKER_TIMEOUT_S,
         straggler_factor: float = 3.0,
         straggler_floor_s: float = 0.5,
@@ -96,6 +97,7 @@ class ActorSlots:
         self.factory, self.requested, self.max_workers = factory, target, max_workers
         self.max_failures, self.worker_cpus = max_failures, float(worker_cpus)
         self.spawn_timeout_s, self.placement_wait_s = float(spawn_timeout_s), float(placement_wait_s)
+        self.grow_wait_s = float(grow_wait_s)
         self.worker_timeout_s = float(worker_timeout_s)
         self.straggler_factor, self.straggler_floor_s = float(straggler_factor), float(straggler_floor_s)
         self.on_dispatch = on_dispatch
@@ -213,7 +215,7 @@ class ActorSlots:
             rounds.append(time.perf_counter())
         self.overhead_s = float(np.median(np.diff(rounds)))
 
-    def reconcile(self, grow_wait_s: float = 10.0) -> None:
+    def reconcile(self, grow_wait_s: float | None = None) -> None:
         """Between phases: drop workers whose node left, settle starting ones, grow towards the target."""
         if self.closed:
             raise RuntimeError("the worker pool is closed")
@@ -245,7 +247,7 @@ class ActorSlots:
         # Workers started since the last iteration (replacements, growth) had a CPU: they
         # start in seconds, so wait for them once; any still starting then join mid-phase.
         fresh = [ref for ref in self._pending if ref not in self._waited]
-        deadline = time.monotonic() + grow_wait_s
+        deadline = time.monotonic() + (self.grow_wait_s if grow_wait_s is None else grow_wait_s)
         while fresh and time.monotonic() < deadline:
             ready, fresh = ray.wait(fresh, num_returns=1, timeout=max(0.0, deadline - time.monotonic()))
             for ref in ready:
