@@ -44,6 +44,9 @@ __all__ = ["burgers", "phase_field", "set_threads", "threads"]
 
 # Cell-updates (rows x cells x substeps) below which a batch runs on one thread (~1-2 ms of work).
 PARALLEL_MIN_WORK = 1 << 22
+# 2-D grids from this size run a substep as one flat loop over the grid (smaller ones line by line, which
+# the flat loop's redone wrapped ends cost more than it saves: 10 % slower at N = 20-50).
+FLAT_MIN_2D = 100
 
 
 def _initial_threads() -> None:
@@ -125,8 +128,9 @@ def burgers(states: np.ndarray, controls: np.ndarray, substeps: int, adv: float,
 #
 # -mu = (((-4 phi) phi + (-2T)) phi + (-h)) + gamma lap(phi), the Laplacian summed left to right as
 # (-2d phi) + phi_{i-1} + phi_{i+1} + phi_{j-1} + phi_{j+1} [+ phi_{k-1} + phi_{k+1}].  Grids are
-# [N, N] or [N, N, N] views; each loop runs along the last axis over views of the neighbouring lines,
-# which the compiler vectorises (flat arrays with computed offsets ran 2-4x slower).  -2T, -h are
+# [N, N] or [N, N, N] views.  A loop indexes views of its neighbours with one index, which the compiler
+# vectorises (computed offsets into one flat array ran 2-4x slower); a plane's interior lines run as
+# one loop over its flat [N^2] view (:func:`_potential_plane`), short grids line by line.  -2T, -h are
 # picked per cell from the uint8 region mask (1: region A), which costs one byte per cell instead of
 # sixteen.  Allen-Cahn: phi' = phi + (-mu) (M dt), one pass between two buffers.  Cahn-Hilliard:
 # -mu into a work grid, then phi += lap(-mu) (-M dt), centre term -4 (-mu) (3-D: -6).
@@ -146,78 +150,160 @@ def _cell(p, lap, mask, ta, ha, tb, hb, gamma, rate, mode):
     return p + v * rate if mode == 0 else v
 
 
+@njit(cache=True, inline="always")
+def _wrap(i, n):
+    """The periodic neighbours i - 1 and i + 1 of index ``i`` in 0 .. n-1."""
+    return i - 1 if i > 0 else n - 1, i + 1 if i < n - 1 else 0
+
+
+@njit(cache=True, inline="always")
+def _lap(p, xm, xp, ym, yp, km, kp, three):
+    """The Laplacian in the oracle's order: 5-point, or 7-point (``three``) with the x-neighbours first."""
+    if three:
+        return ((((((-6.0 * p) + xm) + xp) + ym) + yp) + km) + kp
+    return ((((-4.0 * p) + ym) + yp) + km) + kp
+
+
 @njit(cache=True)
-def _potential_2d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode):
-    """dst = src + (-mu) rate (mode 0) or dst = -mu (mode 1) on an [N, N] grid; the wrapped ends of each line apart."""
+def _potential_lines_2d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode, step):
+    """Lines 0, step, 2 step, .. of an [N, N] grid (-mu pass), each over views of its neighbour lines."""
     n = src.shape[0]
-    for i in range(n):
-        here, up, down, out, m = src[i], src[i - 1 if i > 0 else n - 1], src[i + 1 if i < n - 1 else 0], dst[i], mask[i]
+    for i in range(0, n, step):
+        lo, hi = _wrap(i, n)
+        here, up, down, out, m = src[i], src[lo], src[hi], dst[i], mask[i]
         for j in range(1, n - 1):
             p = here[j]
             lap = ((((-4.0 * p) + up[j]) + down[j]) + here[j - 1]) + here[j + 1]
             out[j] = _cell(p, lap, m[j], ta, ha, tb, hb, gamma, rate, mode)
         for j in (0, n - 1):
-            p = here[j]
-            lap = ((((-4.0 * p) + up[j]) + down[j]) + here[j - 1 if j > 0 else n - 1]) + here[j + 1 if j < n - 1 else 0]
-            out[j] = _cell(p, lap, m[j], ta, ha, tb, hb, gamma, rate, mode)
+            jm, jp = _wrap(j, n)
+            lap = ((((-4.0 * here[j]) + up[j]) + down[j]) + here[jm]) + here[jp]
+            out[j] = _cell(here[j], lap, m[j], ta, ha, tb, hb, gamma, rate, mode)
+
+
+@njit(cache=True)
+def _laplacian_lines_2d(src, dst, rate, step):
+    """dst += lap(src) rate on lines 0, step, 2 step, .. of an [N, N] grid."""
+    n = src.shape[0]
+    for i in range(0, n, step):
+        lo, hi = _wrap(i, n)
+        here, up, down, out = src[i], src[lo], src[hi], dst[i]
+        for j in range(1, n - 1):
+            out[j] = out[j] + (((((-4.0 * here[j]) + up[j]) + down[j]) + here[j - 1]) + here[j + 1]) * rate
+        for j in (0, n - 1):
+            jm, jp = _wrap(j, n)
+            out[j] = out[j] + (((((-4.0 * here[j]) + up[j]) + down[j]) + here[jm]) + here[jp]) * rate
+
+
+@njit(cache=True)
+def _edge_lines_3d(src, dst, mask, i, ta, ha, tb, hb, gamma, rate, mode):
+    """Lines (i, 0) and (i, N-1) of an [N, N, N] grid, wrapped in y: -mu (mode 0, 1) or += lap * rate (mode 2)."""
+    n = src.shape[0]
+    lo, hi = _wrap(i, n)
+    for j in (0, n - 1):
+        jm, jp = _wrap(j, n)
+        here, xm, xp, ym, yp, out, m = src[i, j], src[lo, j], src[hi, j], src[i, jm], src[i, jp], dst[i, j], mask[i, j]
+        for k in range(n):
+            km, kp = _wrap(k, n)
+            lap = _lap(here[k], xm[k], xp[k], ym[k], yp[k], here[km], here[kp], True)
+            out[k] = out[k] + lap * rate if mode == 2 else _cell(here[k], lap, m[k], ta, ha, tb, hb, gamma, rate, mode)
+
+
+@njit(cache=True)
+def _potential_plane(here, xm, xp, out, m, n, three, ta, ha, tb, hb, gamma, rate, mode):
+    """Lines 1 .. N-2 of a flat [N^2] plane (-mu pass) as one loop over views at +-1 and +-N; then their wrapped ends.
+
+    ``xm``, ``xp``: the planes below and above (3-D, ``three``; 2-D passes ``here``, unused).  One loop
+    N^2 - 2N long instead of N - 2 loops N - 2 long: 1.3-1.6x faster on 64^3 grids and 1.1-1.2x on
+    512^2, the same bits (each wrapped end is computed twice, the second time with its wrapped neighbours).
+    """
+    nn = n * n
+    c_, ym_, yp_, km_, kp_ = (
+        here[n : nn - n],
+        here[: nn - 2 * n],
+        here[2 * n :],
+        here[n - 1 : nn - n - 1],
+        here[n + 1 :],
+    )
+    xm_, xp_, o_, m_ = xm[n : nn - n], xp[n : nn - n], out[n : nn - n], m[n : nn - n]
+    for q in range(nn - 2 * n):
+        lap = _lap(c_[q], xm_[q], xp_[q], ym_[q], yp_[q], km_[q], kp_[q], three)
+        o_[q] = _cell(c_[q], lap, m_[q], ta, ha, tb, hb, gamma, rate, mode)
+    for j in range(1, n - 1):
+        for q, km, kp in ((j * n, j * n + n - 1, j * n + 1), (j * n + n - 1, j * n + n - 2, j * n)):
+            lap = _lap(here[q], xm[q], xp[q], here[q - n], here[q + n], here[km], here[kp], three)
+            out[q] = _cell(here[q], lap, m[q], ta, ha, tb, hb, gamma, rate, mode)
+
+
+@njit(cache=True)
+def _laplacian_plane(here, xm, xp, out, n, three, rate, saved):
+    """out += lap(here) rate as :func:`_potential_plane`; the wrapped ends' values are ``saved`` [2N] first."""
+    nn = n * n
+    for j in range(1, n - 1):
+        saved[2 * j], saved[2 * j + 1] = out[j * n], out[j * n + n - 1]
+    c_, ym_, yp_, km_, kp_ = (
+        here[n : nn - n],
+        here[: nn - 2 * n],
+        here[2 * n :],
+        here[n - 1 : nn - n - 1],
+        here[n + 1 :],
+    )
+    xm_, xp_, o_ = xm[n : nn - n], xp[n : nn - n], out[n : nn - n]
+    for q in range(nn - 2 * n):
+        o_[q] = o_[q] + _lap(c_[q], xm_[q], xp_[q], ym_[q], yp_[q], km_[q], kp_[q], three) * rate
+    for j in range(1, n - 1):
+        for s, q, km, kp in ((0, j * n, j * n + n - 1, j * n + 1), (1, j * n + n - 1, j * n + n - 2, j * n)):
+            lap = _lap(here[q], xm[q], xp[q], here[q - n], here[q + n], here[km], here[kp], three)
+            out[q] = saved[2 * j + s] + lap * rate
+
+
+@njit(cache=True)
+def _potential_2d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode):
+    """dst = src + (-mu) rate (mode 0) or dst = -mu (mode 1) on an [N, N] grid; flat from N = FLAT_MIN_2D."""
+    n = src.shape[0]
+    if n < FLAT_MIN_2D:
+        _potential_lines_2d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode, 1)
+        return
+    here = src.reshape(-1)
+    _potential_plane(here, here, here, dst.reshape(-1), mask.reshape(-1), n, False, ta, ha, tb, hb, gamma, rate, mode)
+    _potential_lines_2d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode, n - 1)  # lines 0 and N-1
 
 
 @njit(cache=True)
 def _laplacian_step_2d(src, dst, rate):
     """dst += lap(src) rate on an [N, N] grid (Cahn-Hilliard's update, src = -mu)."""
     n = src.shape[0]
-    for i in range(n):
-        here, up, down, out = src[i], src[i - 1 if i > 0 else n - 1], src[i + 1 if i < n - 1 else 0], dst[i]
-        for j in range(1, n - 1):
-            out[j] = out[j] + (((((-4.0 * here[j]) + up[j]) + down[j]) + here[j - 1]) + here[j + 1]) * rate
-        for j in (0, n - 1):
-            lap = ((((-4.0 * here[j]) + up[j]) + down[j]) + here[j - 1 if j > 0 else n - 1]) + here[
-                j + 1 if j < n - 1 else 0
-            ]
-            out[j] = out[j] + lap * rate
+    if n < FLAT_MIN_2D:
+        _laplacian_lines_2d(src, dst, rate, 1)
+        return
+    here = src.reshape(-1)
+    _laplacian_plane(here, here, here, dst.reshape(-1), n, False, rate, np.empty(2 * n))
+    _laplacian_lines_2d(src, dst, rate, n - 1)
 
 
 @njit(cache=True)
 def _potential_3d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode):
-    """As :func:`_potential_2d` on an [N, N, N] grid (7-point Laplacian)."""
+    """As :func:`_potential_2d` on an [N, N, N] grid (7-point Laplacian), flat plane by plane."""
     n = src.shape[0]
+    flat_src, flat_dst, flat_mask = src.reshape(n, n * n), dst.reshape(n, n * n), mask.reshape(n, n * n)
     for i in range(n):
-        plane, below, above = src[i], src[i - 1 if i > 0 else n - 1], src[i + 1 if i < n - 1 else 0]
-        for j in range(n):
-            here, xm, xp = plane[j], below[j], above[j]
-            ym, yp = plane[j - 1 if j > 0 else n - 1], plane[j + 1 if j < n - 1 else 0]
-            out, m = dst[i, j], mask[i, j]
-            for k in range(1, n - 1):
-                p = here[k]
-                lap = ((((((-6.0 * p) + xm[k]) + xp[k]) + ym[k]) + yp[k]) + here[k - 1]) + here[k + 1]
-                out[k] = _cell(p, lap, m[k], ta, ha, tb, hb, gamma, rate, mode)
-            for k in (0, n - 1):
-                p = here[k]
-                lap = ((((((-6.0 * p) + xm[k]) + xp[k]) + ym[k]) + yp[k]) + here[k - 1 if k > 0 else n - 1]) + here[
-                    k + 1 if k < n - 1 else 0
-                ]
-                out[k] = _cell(p, lap, m[k], ta, ha, tb, hb, gamma, rate, mode)
+        lo, hi = _wrap(i, n)
+        here, out = flat_src[i], flat_dst[i]
+        _potential_plane(
+            here, flat_src[lo], flat_src[hi], out, flat_mask[i], n, True, ta, ha, tb, hb, gamma, rate, mode
+        )
+        _edge_lines_3d(src, dst, mask, i, ta, ha, tb, hb, gamma, rate, mode)
 
 
 @njit(cache=True)
 def _laplacian_step_3d(src, dst, rate):
+    """As :func:`_laplacian_step_2d` on an [N, N, N] grid."""
     n = src.shape[0]
+    flat_src, flat_dst, saved = src.reshape(n, n * n), dst.reshape(n, n * n), np.empty(2 * n)
     for i in range(n):
-        plane, below, above = src[i], src[i - 1 if i > 0 else n - 1], src[i + 1 if i < n - 1 else 0]
-        for j in range(n):
-            here, xm, xp = plane[j], below[j], above[j]
-            ym, yp = plane[j - 1 if j > 0 else n - 1], plane[j + 1 if j < n - 1 else 0]
-            out = dst[i, j]
-            for k in range(1, n - 1):
-                out[k] = (
-                    out[k]
-                    + (((((((-6.0 * here[k]) + xm[k]) + xp[k]) + ym[k]) + yp[k]) + here[k - 1]) + here[k + 1]) * rate
-                )
-            for k in (0, n - 1):
-                lap = (
-                    (((((-6.0 * here[k]) + xm[k]) + xp[k]) + ym[k]) + yp[k]) + here[k - 1 if k > 0 else n - 1]
-                ) + here[k + 1 if k < n - 1 else 0]
-                out[k] = out[k] + lap * rate
+        lo, hi = _wrap(i, n)
+        _laplacian_plane(flat_src[i], flat_src[lo], flat_src[hi], flat_dst[i], n, True, rate, saved)
+        _edge_lines_3d(src, dst, src, i, 0.0, 0.0, 0.0, 0.0, 0.0, rate, 2)  # the mask argument unused
 
 
 @njit(cache=True)
