@@ -133,7 +133,7 @@ def _checked(problem: Problem, states: np.ndarray, what: str, expected_rows: int
         raise SimulationError(
             f"{problem.name}: step returned shape {states.shape} during {what}, expected {(expected_rows, problem.n_x)}"
         )
-    if not np.all(np.isfinite(states)):
+    if not _rowwise().finite_rows(states).all():
         raise SimulationError(f"{problem.name}: non-finite state (NaN or inf) during {what}")
     return states
 
@@ -245,16 +245,17 @@ def _rowwise():
     return rowwise
 
 
-def project_rows(Phi: np.ndarray | None, dx: np.ndarray) -> np.ndarray:
-    """alpha = Phi^T dx for rows dx [B, n_x], the same bits for a row whatever B and wherever it runs.
+def project_rows(Phi: np.ndarray | None, x: np.ndarray, x_bar: np.ndarray | None = None) -> np.ndarray:
+    """alpha = Phi^T x, or Phi^T (x - x_bar) for one row x_bar [n_x], for rows x [B, n_x]: the same bits for
+    a row whatever B and wherever it runs (with ``x_bar``, those of projecting x - x_bar, without forming it).
 
     Neither BLAS (its order follows its thread count: the driver runs it
     multi-threaded, a Ray worker with one thread) nor ``np.einsum`` (its order
     followed the batch's shape): :func:`roilqr_dist.rowwise.project` fixes the order.
     """
     if Phi is None:
-        return dx.copy()
-    return _rowwise().project(Phi, dx)
+        return x.copy() if x_bar is None else x - x_bar
+    return _rowwise().project(Phi, x) if x_bar is None else _rowwise().project_deviation(Phi, x, x_bar)
 
 
 def feedback_law(
@@ -274,7 +275,7 @@ def feedback_law(
     """
     u = u_open
     if gain is not None:
-        alpha = project_rows(Phi, x - x_bar)
+        alpha = project_rows(Phi, x, x_bar)
         u = u + np.stack([gain @ alpha[i] for i in range(x.shape[0])])
     return u if limits is None else limits.clip(u)
 
@@ -321,8 +322,9 @@ def closed_loop(
                 )
             if noise is not None:
                 x = x + noise[:, t]
-            alive &= np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(u), axis=1)
-            x = np.where(alive[:, None], x, problem.x0)  # a dead row stops; keep the others finite
+            alive &= _rowwise().finite_rows(x) & np.all(np.isfinite(u), axis=1)
+            if not alive.all():
+                x = np.where(alive[:, None], x, problem.x0)  # a dead row stops; keep the others finite
             states[:, t + 1] = x
     costs = trajectory_cost(problem.cost, problem.goal, states, controls)
     costs[~alive] = np.inf

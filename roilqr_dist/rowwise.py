@@ -41,24 +41,39 @@ from numba import njit, prange
 
 from .problems.kernels import get_num_threads
 
-__all__ = ["antithetic_states", "lift", "project", "project_half_difference", "squared_distances", "warm"]
+__all__ = [
+    "antithetic_states",
+    "finite_rows",
+    "lift",
+    "project",
+    "project_deviation",
+    "project_half_difference",
+    "squared_distances",
+    "warm",
+]
 
 PARALLEL_MIN_WORK = 1 << 20  # multiply-adds below which a batch stays on the calling thread
 _ROWS = 4  # rows that share one pass over the basis
+_TILE = 512  # states per tile of the lift (its transposed basis tile and sums stay in L1)
 
 
 # ---------------------------------------------------------------- one block of rows [first, last)
 
 
 @njit(cache=True)
-def _project_block(x, y, half, phi, out, first, last):
-    """out[r] = Phi^T x[r], or Phi^T ((x[r] - y[r]) * 0.5) when ``half`` (y unused otherwise)."""
+def _project_block(x, y, mode, phi, out, first, last):
+    """out[r] = Phi^T v[r]: v = x (mode 0), (x[r] - y[r]) * 0.5 (1), or x[r] - y[0] (2; y one row)."""
     n, p = phi.shape
     rows = last - first
     acc = np.zeros((rows, p))
     for j in range(n):
         for r in range(rows):
-            v = (x[first + r, j] - y[first + r, j]) * 0.5 if half else x[first + r, j]
+            if mode == 0:
+                v = x[first + r, j]
+            elif mode == 1:
+                v = (x[first + r, j] - y[first + r, j]) * 0.5
+            else:
+                v = x[first + r, j] - y[0, j]
             for k in range(p):
                 acc[r, k] = acc[r, k] + v * phi[j, k]
     out[first:last, :] = acc
@@ -66,34 +81,49 @@ def _project_block(x, y, half, phi, out, first, last):
 
 @njit(cache=True)
 def _lift_block(rows_t, base, alpha, phi, plus, minus, antithetic, first, last):
-    """plus[r] = Phi alpha[r], or base[t_r] + Phi alpha[r] and minus[r] = base[t_r] - Phi alpha[r]."""
+    """plus[r] = Phi alpha[r], or base[t_r] + Phi alpha[r] and minus[r] = base[t_r] - Phi alpha[r].
+
+    In tiles of _TILE states: the tile of Phi is transposed once for the block's rows, so that each
+    row's sums run over the tile's states as vectors (entry j still sums its modes k = 0, 1, ...).
+    """
     n, p = phi.shape
-    for j in range(n):
+    pt, s = np.empty((p, _TILE)), np.empty(_TILE)
+    for j0 in range(0, n, _TILE):
+        w = min(_TILE, n - j0)
+        for k in range(p):
+            for j in range(w):
+                pt[k, j] = phi[j0 + j, k]
         for r in range(first, last):
-            s = 0.0
+            for j in range(w):
+                s[j] = 0.0
             for k in range(p):
-                s = s + alpha[r, k] * phi[j, k]
+                a, row = alpha[r, k], pt[k]
+                for j in range(w):
+                    s[j] = s[j] + a * row[j]
             if antithetic:
-                b = base[rows_t[r], j]
-                plus[r, j] = b + s
-                minus[r, j] = b - s
+                b, up, down = base[rows_t[r], j0 : j0 + w], plus[r, j0 : j0 + w], minus[r, j0 : j0 + w]
+                for j in range(w):
+                    up[j] = b[j] + s[j]
+                    down[j] = b[j] - s[j]
             else:
-                plus[r, j] = s
+                up = plus[r, j0 : j0 + w]
+                for j in range(w):
+                    up[j] = s[j]
 
 
 # ---------------------------------------------------------------- batch drivers: serial, threaded
 
 
 @njit(cache=True)
-def _project_ser(x, y, half, phi, out, size):
+def _project_ser(x, y, mode, phi, out, size):
     for first in range(0, x.shape[0], size):
-        _project_block(x, y, half, phi, out, first, min(first + size, x.shape[0]))
+        _project_block(x, y, mode, phi, out, first, min(first + size, x.shape[0]))
 
 
 @njit(cache=True, parallel=True)
-def _project_par(x, y, half, phi, out, size):
+def _project_par(x, y, mode, phi, out, size):
     for b in prange((x.shape[0] + size - 1) // size):
-        _project_block(x, y, half, phi, out, b * size, min(b * size + size, x.shape[0]))
+        _project_block(x, y, mode, phi, out, b * size, min(b * size + size, x.shape[0]))
 
 
 @njit(cache=True)
@@ -129,23 +159,47 @@ def _c(a: np.ndarray, dtype: type = np.float64) -> np.ndarray:
     return view
 
 
-def _projected(x: np.ndarray, y: np.ndarray | None, phi: np.ndarray) -> np.ndarray:
+def _projected(x: np.ndarray, y: np.ndarray | None, mode: int, phi: np.ndarray) -> np.ndarray:
     x, phi = _c(x), _c(phi)
     out = np.empty((x.shape[0], phi.shape[1]))
     if x.shape[0]:
         threaded, size = _plan(x.shape[0], *phi.shape)
-        (_project_par if threaded else _project_ser)(x, x if y is None else _c(y), y is not None, phi, out, size)
+        (_project_par if threaded else _project_ser)(x, x if y is None else _c(y), mode, phi, out, size)
     return out
 
 
 def project(phi: np.ndarray, x: np.ndarray) -> np.ndarray:
     """alpha = Phi^T x for rows x [B, n] and a basis Phi [n, p]: [B, p]."""
-    return _projected(x, None, phi)
+    return _projected(x, None, 0, phi)
 
 
 def project_half_difference(phi: np.ndarray, plus: np.ndarray, minus: np.ndarray) -> np.ndarray:
     """Phi^T ((plus - minus) * 0.5) for rows [B, n]: the central difference's reduced response, [B, p]."""
-    return _projected(plus, minus, phi)
+    return _projected(plus, minus, 1, phi)
+
+
+def project_deviation(phi: np.ndarray, x: np.ndarray, x_bar: np.ndarray) -> np.ndarray:
+    """Phi^T (x - x_bar) for rows x [B, n] and one row x_bar [n], without forming x - x_bar: [B, p]."""
+    return _projected(x, np.reshape(x_bar, (1, -1)), 2, phi)
+
+
+@njit(cache=True)
+def _finite_rows(x, out):
+    for i in range(x.shape[0]):
+        row, ok = x[i], True
+        for j in range(x.shape[1]):
+            if not np.isfinite(row[j]):
+                ok = False
+                break
+        out[i] = ok
+
+
+def finite_rows(x: np.ndarray) -> np.ndarray:
+    """Whether each row of x [B, n] is all finite: one pass, no temporary (np.isfinite makes one of B n)."""
+    x = _c(x)
+    out = np.empty(x.shape[0], dtype=np.bool_)
+    _finite_rows(x, out)
+    return out
 
 
 def _unused() -> tuple[np.ndarray, np.ndarray]:
@@ -236,7 +290,7 @@ def warm() -> None:
             project(phi, np.ones((rows, 3))), lift(phi, np.ones((rows, 2)))
             plus, minus = np.empty((rows, 3)), np.empty((rows, 3))
             antithetic_states(phi, states, np.zeros(rows, np.int64), np.ones((rows, 2)), plus, minus)
-            project_half_difference(phi, plus, minus)
-        squared_distances(np.ones((2, 3)), np.zeros(3))
+            project_half_difference(phi, plus, minus), project_deviation(phi, plus, states[0])
+        squared_distances(np.ones((2, 3)), np.zeros(3)), finite_rows(np.ones((2, 3)))
     finally:
         PARALLEL_MIN_WORK = saved

@@ -106,3 +106,21 @@ def test_the_fused_perturbation_passes_equal_the_unfused_ones_bit_for_bit(n, p):
     assert np.array_equal(threaded_plus, plus) and np.array_equal(threaded_minus, minus)
     for parts in _splits(9):
         assert np.array_equal(np.concatenate([rowwise.project_half_difference(phi, a[s], b[s]) for s in parts]), got)
+
+
+@pytest.mark.parametrize("n,p", [(9, 2), (8193, 1), (20000, 5)])
+def test_the_closed_loops_projection_and_finite_check_equal_their_numpy_forms(n, p):
+    """Phi^T (x - x_bar) without forming x - x_bar, and a one-pass finite check of each row."""
+    rng = np.random.default_rng(n)
+    phi, x, x_bar = rng.standard_normal((n, p)), rng.standard_normal((7, n)), rng.standard_normal(n)
+    got = project_rows(phi, x, x_bar)
+    assert np.array_equal(got, rowwise.project(phi, x - x_bar))
+    assert np.array_equal(_threaded(project_rows, phi, x, x_bar), got)
+    for parts in _splits(7):
+        assert np.array_equal(np.concatenate([project_rows(phi, x[s], x_bar) for s in parts]), got)
+    assert np.array_equal(project_rows(None, x, x_bar), x - x_bar)
+    for i, j, bad in ((1, 0, np.nan), (3, n - 1, np.inf), (4, n // 2, -np.inf), (6, 1 % n, np.nan)):
+        x[i, j] = bad
+    assert np.array_equal(rowwise.finite_rows(x), np.all(np.isfinite(x), axis=1))
+    assert list(rowwise.finite_rows(x)) == [True, False, True, False, False, True, False]
+    assert rowwise.finite_rows(x[:0]).shape == (0,)
