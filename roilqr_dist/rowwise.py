@@ -186,12 +186,10 @@ def project_deviation(phi: np.ndarray, x: np.ndarray, x_bar: np.ndarray) -> np.n
 @njit(cache=True)
 def _finite_rows(x, out):
     for i in range(x.shape[0]):
-        row, ok = x[i], True
-        for j in range(x.shape[1]):
-            if not np.isfinite(row[j]):
-                ok = False
-                break
-        out[i] = ok
+        row, bad = x[i], 0
+        for j in range(x.shape[1]):  # no early exit: an OR over the row, which vectorises
+            bad = bad | (0 if row[j] - row[j] == 0.0 else 1)  # v - v is NaN for +-inf and NaN
+        out[i] = bad == 0
 
 
 def finite_rows(x: np.ndarray) -> np.ndarray:
