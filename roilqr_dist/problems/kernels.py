@@ -164,7 +164,7 @@ def _lap(p, xm, xp, ym, yp, km, kp, three):
     return ((((-4.0 * p) + ym) + yp) + km) + kp
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _potential_lines_2d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode, step):
     """Lines 0, step, 2 step, .. of an [N, N] grid (-mu pass), each over views of its neighbour lines."""
     n = src.shape[0]
@@ -176,12 +176,12 @@ def _potential_lines_2d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode, step)
             lap = ((((-4.0 * p) + up[j]) + down[j]) + here[j - 1]) + here[j + 1]
             out[j] = _cell(p, lap, m[j], ta, ha, tb, hb, gamma, rate, mode)
         for j in (0, n - 1):
-            jm, jp = _wrap(j, n)
-            lap = ((((-4.0 * here[j]) + up[j]) + down[j]) + here[jm]) + here[jp]
-            out[j] = _cell(here[j], lap, m[j], ta, ha, tb, hb, gamma, rate, mode)
+            p = here[j]
+            lap = ((((-4.0 * p) + up[j]) + down[j]) + here[j - 1 if j > 0 else n - 1]) + here[j + 1 if j < n - 1 else 0]
+            out[j] = _cell(p, lap, m[j], ta, ha, tb, hb, gamma, rate, mode)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _laplacian_lines_2d(src, dst, rate, step):
     """dst += lap(src) rate on lines 0, step, 2 step, .. of an [N, N] grid."""
     n = src.shape[0]
@@ -191,8 +191,10 @@ def _laplacian_lines_2d(src, dst, rate, step):
         for j in range(1, n - 1):
             out[j] = out[j] + (((((-4.0 * here[j]) + up[j]) + down[j]) + here[j - 1]) + here[j + 1]) * rate
         for j in (0, n - 1):
-            jm, jp = _wrap(j, n)
-            out[j] = out[j] + (((((-4.0 * here[j]) + up[j]) + down[j]) + here[jm]) + here[jp]) * rate
+            lap = ((((-4.0 * here[j]) + up[j]) + down[j]) + here[j - 1 if j > 0 else n - 1]) + here[
+                j + 1 if j < n - 1 else 0
+            ]
+            out[j] = out[j] + lap * rate
 
 
 @njit(cache=True)
@@ -209,6 +211,13 @@ def _edge_lines_3d(src, dst, mask, i, ta, ha, tb, hb, gamma, rate, mode):
             out[k] = out[k] + lap * rate if mode == 2 else _cell(here[k], lap, m[k], ta, ha, tb, hb, gamma, rate, mode)
 
 
+@njit(cache=True, inline="always")
+def _plane_views(here, n):
+    """Views of a flat [N^2] plane for its lines 1 .. N-2: the cells, and their neighbours at -N, +N, -1, +1."""
+    nn = n * n
+    return here[n : nn - n], here[: nn - 2 * n], here[2 * n :], here[n - 1 : nn - n - 1], here[n + 1 :]
+
+
 @njit(cache=True)
 def _potential_plane(here, xm, xp, out, m, n, three, ta, ha, tb, hb, gamma, rate, mode):
     """Lines 1 .. N-2 of a flat [N^2] plane (-mu pass) as one loop over views at +-1 and +-N; then their wrapped ends.
@@ -218,13 +227,7 @@ def _potential_plane(here, xm, xp, out, m, n, three, ta, ha, tb, hb, gamma, rate
     512^2, the same bits (each wrapped end is computed twice, the second time with its wrapped neighbours).
     """
     nn = n * n
-    c_, ym_, yp_, km_, kp_ = (
-        here[n : nn - n],
-        here[: nn - 2 * n],
-        here[2 * n :],
-        here[n - 1 : nn - n - 1],
-        here[n + 1 :],
-    )
+    c_, ym_, yp_, km_, kp_ = _plane_views(here, n)
     xm_, xp_, o_, m_ = xm[n : nn - n], xp[n : nn - n], out[n : nn - n], m[n : nn - n]
     for q in range(nn - 2 * n):
         lap = _lap(c_[q], xm_[q], xp_[q], ym_[q], yp_[q], km_[q], kp_[q], three)
@@ -241,13 +244,7 @@ def _laplacian_plane(here, xm, xp, out, n, three, rate, saved):
     nn = n * n
     for j in range(1, n - 1):
         saved[2 * j], saved[2 * j + 1] = out[j * n], out[j * n + n - 1]
-    c_, ym_, yp_, km_, kp_ = (
-        here[n : nn - n],
-        here[: nn - 2 * n],
-        here[2 * n :],
-        here[n - 1 : nn - n - 1],
-        here[n + 1 :],
-    )
+    c_, ym_, yp_, km_, kp_ = _plane_views(here, n)
     xm_, xp_, o_ = xm[n : nn - n], xp[n : nn - n], out[n : nn - n]
     for q in range(nn - 2 * n):
         o_[q] = o_[q] + _lap(c_[q], xm_[q], xp_[q], ym_[q], yp_[q], km_[q], kp_[q], three) * rate
