@@ -186,7 +186,9 @@ def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cl
         solve(pool.problem, rc.solver, pool, on_iteration=lambda record, state: longest.append(_longest_call(pool)))
         undisturbed = time.monotonic() - t0
     assert time.monotonic() - started < 90
-    timeout = max(2.0, 4.0 * max(longest))
+    # At least 6 s: beside the floors step of a fresh-clone CI, a healthy perturbation unit ran past
+    # 2.5 s (4x the longest undisturbed call of the minute before), and was declared hung too.
+    timeout = max(6.0, 4.0 * max(longest))
 
     stopped: list[dict] = []
     waited: list[float] = []
