@@ -136,7 +136,7 @@ def test_a_slow_first_worker_and_its_anchor_leave_the_pool_at_its_target(ray_clu
     deadline = time.monotonic() + 30
     while ray.available_resources().get("CPU", 0.0) < 1 and time.monotonic() < deadline:
         time.sleep(0.2)
-    slots = ActorSlots(factory, 1, placement_wait_s=0.0)
+    slots = ActorSlots(factory, 1, placement_wait_s=0.0, grow_wait_s=0.0)
     try:
         slots.start()  # waits placement_wait_s + 5 s for the first, then starts the anchor
         assert len(slots.live) == 1 and len(slots.refs()) == 1  # the anchor live, the slow one starting
@@ -144,7 +144,7 @@ def test_a_slow_first_worker_and_its_anchor_leave_the_pool_at_its_target(ray_clu
         assert ready, "the slow worker never answered"
         assert slots.answered(ready[0]) is None  # surplus: retired, not handed work
         assert len(slots.live) == 1 and slots.refs() == [] and slots.failures == 0
-        slots.reconcile(grow_wait_s=0.0)
+        slots.reconcile()
         assert len(slots.live) == 1
     finally:
         slots.close()

@@ -215,7 +215,7 @@ class ActorSlots:
             rounds.append(time.perf_counter())
         self.overhead_s = float(np.median(np.diff(rounds)))
 
-    def reconcile(self, grow_wait_s: float | None = None) -> None:
+    def reconcile(self) -> None:
         """Between phases: drop workers whose node left, settle starting ones, grow towards the target."""
         if self.closed:
             raise RuntimeError("the worker pool is closed")
@@ -247,7 +247,7 @@ class ActorSlots:
         # Workers started since the last iteration (replacements, growth) had a CPU: they
         # start in seconds, so wait for them once; any still starting then join mid-phase.
         fresh = [ref for ref in self._pending if ref not in self._waited]
-        deadline = time.monotonic() + (self.grow_wait_s if grow_wait_s is None else grow_wait_s)
+        deadline = time.monotonic() + self.grow_wait_s
         while fresh and time.monotonic() < deadline:
             ready, fresh = ray.wait(fresh, num_returns=1, timeout=max(0.0, deadline - time.monotonic()))
             for ref in ready:
