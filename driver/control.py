@@ -20,7 +20,7 @@ Three modes are compared under the same process-noise draws (keyed by
   (see :func:`roilqr_dist.estimate.offset_estimate`); with estimated fields the offset is off
   unless asked for, since what the fields leave is mostly the last noise draw.
 
-Every mode's plant steps go through :func:`roilqr_dist.rollouts.closed_loop`
+Every mode's plant steps go through :func:`roilqr_dist.closed_loop.closed_loop`
 (the line search's and ``evaluate``'s rollout).  A replan is an ordinary
 :func:`roilqr_dist.solver.solve` on the run's backend; its random streams are
 keyed by (seed, episode, replan, iteration, t) through the replan's seed, so
@@ -44,10 +44,10 @@ from roilqr_dist import estimate as est
 from roilqr_dist import horizon as hz
 from roilqr_dist.adaptive import BasisState
 from roilqr_dist.backend import SerialBackend
+from roilqr_dist.closed_loop import closed_loop
 from roilqr_dist.config import RunConfig, from_dict
 from roilqr_dist.errors import ConfigError, SimulationError
 from roilqr_dist.policy import noise_draws
-from roilqr_dist.rollouts import closed_loop
 from roilqr_dist.solver import LoopState, solve
 from roilqr_dist.validation import non_negative, one_of, optional_int, positive_int
 

@@ -25,16 +25,15 @@ import pyarrow as pa
 
 from . import certificate
 from .certificate import Gradient
+from .closed_loop import closed_loop_candidates, reuse_candidate
 from .problems.base import Problem
 from .rollouts import (
     SIMULATOR,
     Gains,
     Nominal,
     PerturbSpec,
-    closed_loop_candidates,
     forward,
     perturbation_rollouts,
-    reuse_candidate,
 )
 
 

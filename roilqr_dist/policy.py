@@ -33,9 +33,10 @@ from typing import Any
 
 import numpy as np
 
+from .closed_loop import closed_loop, feedback_law
 from .errors import ConfigError
 from .limits import Limits
-from .rollouts import NOISE_STREAM, Nominal, closed_loop, feedback_law, stream
+from .rollouts import NOISE_STREAM, Nominal, stream
 
 POLICY_FORMAT = "roilqr-policy/1"
 
@@ -180,7 +181,7 @@ class FeedbackPolicy:
     def control(self, t: int, x: np.ndarray) -> np.ndarray:
         """u_t for states ``x`` [B, n_x] (or one state [n_x]); returns [B, n_u] (or [n_u]).
 
-        :func:`~roilqr_dist.rollouts.feedback_law`, as in the closed-loop rollouts.
+        :func:`~roilqr_dist.closed_loop.feedback_law`, as in the closed-loop rollouts.
         """
         x = np.asarray(x, dtype=float)
         single = x.ndim == 1

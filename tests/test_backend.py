@@ -3,7 +3,8 @@
 import numpy as np
 
 from roilqr_dist import SerialBackend, resolve
-from roilqr_dist.rollouts import Gains, Nominal, forward, reuse_candidate
+from roilqr_dist.closed_loop import reuse_candidate
+from roilqr_dist.rollouts import Gains, Nominal, forward
 from roilqr_dist.solver import initial_controls
 
 

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from roilqr_dist import rowwise
-from roilqr_dist.rollouts import Gains, Nominal, closed_loop_candidates, forward, project_rows
+from roilqr_dist.closed_loop import closed_loop_candidates
+from roilqr_dist.rollouts import Gains, Nominal, forward, project_rows
 
 EPS = np.finfo(float).eps
 

@@ -29,6 +29,7 @@ import pyarrow as pa
 import ray
 
 from roilqr_dist import certificate, horizon, ram
+from roilqr_dist.closed_loop import closed_loop_candidates, reuse_candidate
 from roilqr_dist.policy import evaluate_episodes
 from roilqr_dist.rollouts import (
     SIMULATOR,
@@ -36,10 +37,8 @@ from roilqr_dist.rollouts import (
     Gains,
     Nominal,
     PerturbSpec,
-    closed_loop_candidates,
     forward,
     perturbation_rollouts,
-    reuse_candidate,
 )
 
 

@@ -1,0 +1,125 @@
+"""The closed-loop rollout of the line search and of every saved policy: u_t = ubar_t + K_t Phi^T (x_t - xbar_t).
+
+One owner for the feedback law and the loop around it: the line search
+(:func:`closed_loop_candidates`, one row per step size), a policy's evaluation episodes
+and replays, and the receding-horizon plant steps all run :func:`closed_loop`.
+Rows never mix (the projections are row-wise in a fixed order, the
+simulators elementwise over the batch), so a row's trajectory is the same in
+any batch and on any worker.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .cost import trajectory_cost
+from .errors import SimulationError
+from .limits import Limits
+from .problems.base import Problem
+from .rollouts import Gains, Nominal, _rowwise, _step, project_rows
+
+__all__ = ["closed_loop", "closed_loop_candidates", "feedback_law", "reuse_candidate"]
+
+
+def feedback_law(
+    u_open: np.ndarray,
+    gain: np.ndarray | None,
+    Phi: np.ndarray | None,
+    x: np.ndarray,
+    x_bar: np.ndarray,
+    limits: Limits | None,
+) -> np.ndarray:
+    """The one feedback law: u = u_open + K_t Phi^T (x - x_bar_t) for rows x [B, n_x], clamped to ``limits``.
+
+    ``gain`` K_t [n_u, p] (None: the open loop u_open); ``Phi`` [n_x, p]
+    (None: the identity basis).  Row by row, so a row's control does not depend
+    on the batch it is in.  The line search, a saved policy's :meth:`control`
+    and its evaluation episodes all apply it.
+    """
+    u = u_open
+    if gain is not None:
+        alpha = project_rows(Phi, x, x_bar)
+        u = u + np.stack([gain @ alpha[i] for i in range(x.shape[0])])
+    return u if limits is None else limits.clip(u)
+
+
+def closed_loop(
+    problem: Problem,
+    nominal: Nominal,
+    feedback: np.ndarray | None,
+    offsets: np.ndarray,
+    noise: np.ndarray | None = None,
+    what: str = "a closed-loop rollout",
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The one closed-loop rollout: u_t = ubar_t + offsets[:, t] + K_t Phi^T (x_t - xbar_t), for a batch of E rows.
+
+    The line search passes offsets eps_e k_t (one row per step size); a saved
+    policy passes zero offsets, and ``feedback = None`` replays the open-loop
+    ubar.  ``noise`` [E, T, n_x] is added to the state after each step (process
+    noise of an evaluation).  Under actuator limits (``nominal.limits``) every
+    u_t is clamped to the box before it is applied, so no rollout of this
+    function, line search or replay, leaves it.  A row whose simulation blows up stops (its cost
+    is +inf) while the others go on.  Projections are row by row, so a row's
+    trajectory is the same in any batch and on any worker.
+
+    Returns costs [E], applied controls [E, T, n_u] and states [E, T+1, n_x].
+    """
+    e, horizon = offsets.shape[0], nominal.controls.shape[0]
+    x = np.repeat(np.asarray(problem.x0, dtype=float)[None, :], e, axis=0)
+    states = np.empty((e, horizon + 1, problem.n_x))
+    controls = np.empty((e, horizon, problem.n_u))
+    states[:, 0] = x
+    alive = np.ones(e, dtype=bool)
+    with np.errstate(all="ignore"):
+        for t in range(horizon):
+            gain = None if feedback is None else feedback[t]
+            u = feedback_law(
+                nominal.controls[t] + offsets[:, t], gain, nominal.Phi, x, nominal.states[t], nominal.limits
+            )
+            controls[:, t] = u
+            x = _step(problem, x, u, f"{what} at t = {t}")
+            if x.shape != (e, problem.n_x):
+                raise SimulationError(
+                    f"{problem.name}: step returned shape {x.shape} during {what} at t = {t}, expected "
+                    f"{(e, problem.n_x)}"
+                )
+            if noise is not None:
+                x = x + noise[:, t]
+            alive &= _rowwise().finite_rows(x) & np.all(np.isfinite(u), axis=1)
+            if not alive.all():
+                x = np.where(alive[:, None], x, problem.x0)  # a dead row stops; keep the others finite
+            states[:, t + 1] = x
+    costs = trajectory_cost(problem.cost, problem.goal, states, controls)
+    costs[~alive] = np.inf
+    return costs, controls, states
+
+
+def closed_loop_candidates(
+    problem: Problem, nominal: Nominal, gains: Gains, step_sizes: np.ndarray, return_states: bool = False
+):
+    """The line search: :func:`closed_loop` with offsets eps k_t, one row per step size eps.
+
+    Returns costs [E] (+inf where the simulation blew up) and the controls
+    actually applied [E, T, n_u] (and the states [E, T+1, n_x] if asked).
+    """
+    step_sizes = np.asarray(step_sizes, dtype=float)
+    offsets = step_sizes[:, None, None] * gains.feedforward[None, :, :]
+    costs, controls, states = closed_loop(problem, nominal, gains.feedback, offsets, what="the line search")
+    return (costs, controls, states) if return_states else (costs, controls)
+
+
+def reuse_candidate(last: tuple[np.ndarray, np.ndarray] | None, controls: np.ndarray) -> np.ndarray | None:
+    """States [T+1, n_x] of a line-search candidate simulated under exactly ``controls``, else None.
+
+    ``last`` is (applied controls [E, T, n_u], states [E, T+1, n_x]) of the last
+    closed_loop_candidates call.  The simulators are batch-invariant, so those
+    states are bit-identical to a fresh forward pass: the accepted candidate
+    need not be simulated twice.
+    """
+    if last is None:
+        return None
+    applied, states = last
+    for i in range(applied.shape[0]):
+        if np.array_equal(applied[i], controls) and np.all(np.isfinite(states[i])):
+            return states[i].copy()
+    return None
