@@ -18,7 +18,7 @@ from .limits import Limits
 from .problems.base import Problem
 from .rollouts import Gains, Nominal, _rowwise, _step, project_rows
 
-__all__ = ["closed_loop", "closed_loop_candidates", "feedback_law", "reuse_candidate"]
+__all__ = ["closed_loop", "closed_loop_candidates", "feedback_law", "reuse_candidate", "states_buffer"]
 
 
 def feedback_law(
@@ -50,6 +50,7 @@ def closed_loop(
     offsets: np.ndarray,
     noise: np.ndarray | None = None,
     what: str = "a closed-loop rollout",
+    out: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The one closed-loop rollout: u_t = ubar_t + offsets[:, t] + K_t Phi^T (x_t - xbar_t), for a batch of E rows.
 
@@ -62,11 +63,12 @@ def closed_loop(
     is +inf) while the others go on.  Projections are row by row, so a row's
     trajectory is the same in any batch and on any worker.
 
-    Returns costs [E], applied controls [E, T, n_u] and states [E, T+1, n_x].
+    Returns costs [E], applied controls [E, T, n_u] and states [E, T+1, n_x],
+    written into ``out`` when it is given (a backend's buffer, see :func:`states_buffer`).
     """
     e, horizon = offsets.shape[0], nominal.controls.shape[0]
     x = np.repeat(np.asarray(problem.x0, dtype=float)[None, :], e, axis=0)
-    states = np.empty((e, horizon + 1, problem.n_x))
+    states = np.empty((e, horizon + 1, problem.n_x)) if out is None else out
     controls = np.empty((e, horizon, problem.n_u))
     states[:, 0] = x
     alive = np.ones(e, dtype=bool)
@@ -95,26 +97,48 @@ def closed_loop(
 
 
 def closed_loop_candidates(
-    problem: Problem, nominal: Nominal, gains: Gains, step_sizes: np.ndarray, return_states: bool = False
+    problem: Problem,
+    nominal: Nominal,
+    gains: Gains,
+    step_sizes: np.ndarray,
+    return_states: bool = False,
+    out: np.ndarray | None = None,
 ):
     """The line search: :func:`closed_loop` with offsets eps k_t, one row per step size eps.
 
     Returns costs [E] (+inf where the simulation blew up) and the controls
-    actually applied [E, T, n_u] (and the states [E, T+1, n_x] if asked).
+    actually applied [E, T, n_u] (and the states [E, T+1, n_x] if asked, in ``out`` if given).
     """
     step_sizes = np.asarray(step_sizes, dtype=float)
     offsets = step_sizes[:, None, None] * gains.feedforward[None, :, :]
-    costs, controls, states = closed_loop(problem, nominal, gains.feedback, offsets, what="the line search")
+    costs, controls, states = closed_loop(problem, nominal, gains.feedback, offsets, what="the line search", out=out)
     return (costs, controls, states) if return_states else (costs, controls)
 
 
-def reuse_candidate(last: tuple[np.ndarray, np.ndarray] | None, controls: np.ndarray) -> np.ndarray | None:
+Candidates = tuple[np.ndarray, np.ndarray]  # a line search's applied controls [E, T, n_u] and states [E, T+1, n_x]
+
+
+def states_buffer(last: Candidates | None, rows: int, horizon: int, n_x: int) -> np.ndarray | None:
+    """The last line search's states array, to be written over by the next one if its shape fits, else None.
+
+    A backend keeps its candidates' states until the next line search (for
+    :func:`reuse_candidate`); writing the next ones into the same array spares
+    fresh pages: 286 MB a line search at 512² (13 step sizes, T = 10), whose
+    first touch cost as much again as the copy (median 0.9 against 0.45 s a
+    line search, measured here).  Only the backend that owns ``last`` may pass it.
+    """
+    if last is None or last[1].shape != (rows, horizon + 1, n_x):
+        return None
+    return last[1]
+
+
+def reuse_candidate(last: Candidates | None, controls: np.ndarray) -> np.ndarray | None:
     """States [T+1, n_x] of a line-search candidate simulated under exactly ``controls``, else None.
 
-    ``last`` is (applied controls [E, T, n_u], states [E, T+1, n_x]) of the last
-    closed_loop_candidates call.  The simulators are batch-invariant, so those
+    ``last`` is (applied controls [E, T, n_u], states [E, T+1, n_x]) of the
+    last closed_loop_candidates call.  The simulators are batch-invariant, so those
     states are bit-identical to a fresh forward pass: the accepted candidate
-    need not be simulated twice.
+    need not be simulated twice.  A copy: the states array is written over by the next line search.
     """
     if last is None:
         return None
