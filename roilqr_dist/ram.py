@@ -21,8 +21,8 @@ steps), the arrays of the loop alive at the same time, each counted once:
 * POD (not for the identity basis): the snapshot matrix (T + 2) n_x and three
   n_x x p arrays (modes, QR factor, QR workspace); the basis and that of the
   gains, 2 n_x p;
-* perturbation rollouts: one simulator call of G = min(T, max(1, C // (2 n n_x)))
-  steps (C = ``rollouts.MAX_BATCH_ENTRIES``), rows 2 G n: its inputs and
+* perturbation rollouts: one simulator call of P = min(T n, max(1, C // (2 n_x),
+  threads / 2)) pairs (C = ``rollouts.MAX_BATCH_ENTRIES``), rows 2 P: its inputs and
   outputs 2 rows n_x, the lifted and difference perturbations 2 n n_x;
 * line search: candidate states E (T + 1) n_x, twice (the cost's residuals,
   and the previous call's states kept for reuse), plus 4 E n_x of step work;
@@ -117,9 +117,8 @@ def estimate(
     if solver.max_modes:
         p = min(p, solver.max_modes)
     n = max(solver.pairs, p + n_u)
-    group = min(t, max(1, MAX_BATCH_ENTRIES // (2 * n * n_x)))
-    rows = 2 * group * n
     threads = threads or os.cpu_count() or 1
+    rows = 2 * min(t * n, max(1, MAX_BATCH_ENTRIES // (2 * n_x), -(-threads // 2)))  # rollouts.pairs_per_call
     parts = {
         "trajectories": 2 * (t + 1) * n_x,
         "pod": (t + 2) * n_x + 3 * n_x * p if pod and role == "driver" else 0,

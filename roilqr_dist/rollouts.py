@@ -46,8 +46,17 @@ class SimulatorClock:
 
 SIMULATOR = SimulatorClock()
 
-# Rows of one simulator call are capped at this many state entries (~256 MB).
-MAX_BATCH_ENTRIES = 1 << 25
+# The perturbation rollouts' simulator calls hold at most this many state entries a side (16 MB), or
+# one row a thread.  Measured at 512²: 8 rows a call ran the perturbation phase in 0.56 s, 128 rows
+# (256 MB a side, fresh pages every call, out of every cache) in 1.26 s (medians of 9).
+MAX_BATCH_ENTRIES = 1 << 21
+
+
+def pairs_per_call(n_x: int) -> int:
+    """Antithetic pairs per simulator call of the perturbation rollouts: 2 rows each (see MAX_BATCH_ENTRIES)."""
+    from .problems.kernels import get_num_threads  # numba: imported where rollouts run
+
+    return max(1, MAX_BATCH_ENTRIES // (2 * n_x), -(-get_num_threads() // 2))
 
 
 @dataclass(frozen=True)
@@ -186,9 +195,11 @@ def perturbation_rollouts(
     sides.  A model used with limits must accept such controls.
     """
     p, n_u = nominal.p, problem.n_u
-    per_call = max(1, MAX_BATCH_ENTRIES // (2 * problem.n_x))  # pairs per simulator call
+    per_call = pairs_per_call(problem.n_x)
     t_col, pair_col, da_col, du_col, dy_col = [], [], [], [], []
-    blocks = _blocks(time_steps, spec.n_pairs)
+    blocks = [  # each at most per_call pairs
+        (t, s, min(s + per_call, e)) for t, f, e in _blocks(time_steps, spec.n_pairs) for s in range(f, e, per_call)
+    ]
     start = 0
     while start < len(blocks):
         group, rows = [], 0
