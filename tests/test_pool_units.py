@@ -63,6 +63,26 @@ def test_any_split_below_a_time_step_gives_the_same_bits(overrides, modes, parts
     assert perturbation_rollouts(problem, nominal, spec, [(t, 0, 7) for t in range(problem.horizon)]).equals(whole)
 
 
+@pytest.mark.parametrize("entries", [1, 3 * 2 * 100, 1 << 30])
+def test_simulator_calls_of_any_size_give_the_same_snapshots(monkeypatch, entries):
+    """The rollouts cut their simulator calls at MAX_BATCH_ENTRIES a side (below a time step when it is
+    small): one pair a call, 3 pairs a call, and everything in one call give the same snapshots."""
+    import roilqr_dist.rollouts as rollouts
+
+    rc = resolve("allen_cahn", {"N": 10, "T": 5})
+    problem = rc.build_problem()
+    nominal = _nominal(problem, rc, 3)
+    spec = PerturbSpec(seed=1, iteration=0, n_pairs=7, sigma=1e-3)
+    whole = perturbation_rollouts(problem, nominal, spec, range(problem.horizon))
+    monkeypatch.setattr(rollouts, "MAX_BATCH_ENTRIES", entries)
+    monkeypatch.setattr("roilqr_dist.problems.kernels.get_num_threads", lambda: 1)
+    calls = rollouts.SIMULATOR.calls
+    got = perturbation_rollouts(problem, nominal, spec, range(problem.horizon))
+    # 100 states: 1 pair a call; 3 pairs a call (7 pairs a step: 3 + 3 + 1); all 35 pairs in one call.
+    assert rollouts.SIMULATOR.calls - calls == {1: 35, 3 * 2 * 100: 15, 1 << 30: 1}[entries]
+    assert got.equals(whole)
+
+
 def test_cost_model_bounds():
     model = CostModel(overhead_s=1e-3)
     # Unknown per-row time: a few units per worker, never more than the granules.
