@@ -47,7 +47,7 @@ from .blas import single_threaded
 from .cost import state_weights
 from .limits import Limits
 from .problems.base import Problem
-from .rollouts import _checked, _step
+from .rollouts import _checked, _step, pairs_per_call
 
 FD_STEP = 1e-6  # difference step on a control (the controls of the built-ins are O(1))
 
@@ -127,8 +127,10 @@ def tail_sums(
 ) -> np.ndarray:
     """S+ (and S-) [len(rows), len(stencil.signs)] of the difference rows (module docstring), as batched rollouts.
 
-    All rows advance together; a row at t joins the batch at step t from xbar_t.
-    Each row's numbers are the same in any batch, on any worker.
+    A row at t joins at step t from xbar_t; the rows go in batches of at most
+    the perturbation rollouts' rows a simulator call (:func:`pairs_per_call`), so
+    that at 512² a batch stays in cache and no step copies the whole set.  Each
+    row's numbers are the same in any batch, on any worker.
     """
     signs = np.asarray(stencil.signs)
     horizon, n_u = controls.shape
@@ -136,25 +138,36 @@ def tail_sums(
     rows = list(rows)
     starts = np.array([t for t, _ in rows], dtype=int)
     out = np.zeros((len(rows), signs.size))
-    x = np.empty((0, problem.n_x))
-    active = np.empty(0, dtype=int)  # row index of each batch row (two per row: + then -)
-    sign = np.empty(0)
+    cap = 2 * pairs_per_call(problem.n_x)
+    batches: list[list[np.ndarray]] = []  # [states, row index of each batch row, its sign]
     what = "the certificate's gradient rollouts"
     from .rowwise import squared_distances  # compiled (numba), imported where rollouts run
 
     for s in range(int(starts.min(initial=horizon)), horizon):
-        new = np.flatnonzero(starts == s)
-        if new.size:
-            x = np.vstack([x, np.repeat(states[s][None, :], signs.size * new.size, axis=0)])
-            active = np.concatenate([active, np.repeat(new, signs.size)])
-            sign = np.concatenate([sign, np.tile(signs, new.size)])
-        u = np.repeat(controls[s][None, :], active.size, axis=0)
-        joining = starts[active] == s
-        cols = np.array([rows[i][1] for i in active[joining]], dtype=int)
-        u[np.flatnonzero(joining), cols] += sign[joining] * stencil.step
-        x = _checked(problem, _step(problem, x, u, f"{what} at t = {s}"), f"{what} at t = {s}", active.size)
-        sq = weights[s + 1] * squared_distances(x, problem.goal)  # a lone row sums as in any batch
-        np.add.at(out, (active, (sign < 0).astype(int)), sq)
+        joined = np.flatnonzero(starts == s)
+        new, new_signs = np.repeat(joined, signs.size), np.tile(signs, joined.size)  # two per row: + then -
+        for first in range(0, new.size, cap):
+            index, sign = new[first : first + cap], new_signs[first : first + cap]
+            x = np.repeat(states[s][None, :], index.size, axis=0)
+            if batches and batches[-1][1].size + index.size <= cap:
+                last = batches[-1]
+                batches[-1] = [
+                    np.vstack([last[0], x]),
+                    np.concatenate([last[1], index]),
+                    np.concatenate([last[2], sign]),
+                ]
+            else:
+                batches.append([x, index, sign])
+        for batch in batches:
+            x, active, sign = batch
+            u = np.repeat(controls[s][None, :], active.size, axis=0)
+            joining = starts[active] == s
+            cols = np.array([rows[i][1] for i in active[joining]], dtype=int)
+            u[np.flatnonzero(joining), cols] += sign[joining] * stencil.step
+            step = f"{what} at t = {s}"
+            batch[0] = x = _checked(problem, _step(problem, x, u, step), step, active.size)
+            sq = weights[s + 1] * squared_distances(x, problem.goal)  # a lone row sums as in any batch
+            np.add.at(out, (active, (sign < 0).astype(int)), sq)
     return out
 
 

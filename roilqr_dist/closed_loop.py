@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cost import trajectory_cost
+from .cost import cost_of_distances
 from .errors import SimulationError
 from .limits import Limits
 from .problems.base import Problem
@@ -71,6 +71,8 @@ def closed_loop(
     states = np.empty((e, horizon + 1, problem.n_x)) if out is None else out
     controls = np.empty((e, horizon, problem.n_u))
     states[:, 0] = x
+    squared = np.empty((e, horizon + 1))  # |x_t - g|^2 of each row, taken while x_t is fresh in cache
+    squared[:, 0] = _rowwise().squared_distances(x, problem.goal)
     alive = np.ones(e, dtype=bool)
     with np.errstate(all="ignore"):
         for t in range(horizon):
@@ -91,7 +93,8 @@ def closed_loop(
             if not alive.all():
                 x = np.where(alive[:, None], x, problem.x0)  # a dead row stops; keep the others finite
             states[:, t + 1] = x
-    costs = trajectory_cost(problem.cost, problem.goal, states, controls)
+            squared[:, t + 1] = _rowwise().squared_distances(x, problem.goal)
+    costs = cost_of_distances(problem.cost, squared, controls)  # the bits of trajectory_cost(states)
     costs[~alive] = np.inf
     return costs, controls, states
 

@@ -16,6 +16,16 @@ def trajectory_cost(cost: QuadraticCost, goal: np.ndarray, states: np.ndarray, c
 
     with np.errstate(over="ignore", invalid="ignore"):
         sq = squared_distances(states, goal)  # [..., T+1], each row's bits the same in any batch
+    return cost_of_distances(cost, sq, controls)
+
+
+def cost_of_distances(cost: QuadraticCost, sq: np.ndarray, controls: np.ndarray) -> np.ndarray:
+    """J from the squared distances |x_t - g|^2 [..., T+1] (C-ordered) and ``controls`` [..., T, n_u]: shape [...].
+
+    The closed loop takes the distances step by step and costs them here: the same bits as
+    :func:`trajectory_cost` of its states.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
         running = cost.q * cost.cell_volume * sq[..., :-1].sum(-1)
         terminal = cost.q_terminal * cost.cell_volume * sq[..., -1]
         effort = cost.r * np.einsum("...ti,...ti->...", controls, controls)

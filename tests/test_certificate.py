@@ -71,6 +71,25 @@ def test_gradient_rows_have_the_same_bits_in_any_split(n):
     assert max(work) <= 1.5 * min(work)  # nearly equal work, although a row at t rolls T - t steps
 
 
+@pytest.mark.parametrize("entries", [1, 5 * 144])  # 2 rows a simulator call; 4 (batches filled across steps)
+def test_gradient_rows_have_the_same_bits_in_simulator_calls_of_any_size(monkeypatch, entries):
+    import roilqr_dist.rollouts as rollouts
+
+    problem = resolve("allen_cahn", {"N": 12, "T": 6}).build_problem()
+    controls = np.random.default_rng(4).standard_normal((problem.horizon, problem.n_u))
+    states = forward(problem, controls)
+    rows = certificate.gradient_rows(problem.horizon, problem.n_u)
+    whole = {
+        s: certificate.tail_sums(problem, states, controls, rows, s) for s in (certificate.CHECK, certificate.CENTRAL)
+    }
+    monkeypatch.setattr(rollouts, "MAX_BATCH_ENTRIES", entries)
+    monkeypatch.setattr("roilqr_dist.problems.kernels.get_num_threads", lambda: 1)
+    for stencil, expected in whole.items():
+        calls = rollouts.SIMULATOR.calls
+        assert np.array_equal(certificate.tail_sums(problem, states, controls, rows, stencil), expected)
+        assert rollouts.SIMULATOR.calls - calls > problem.horizon  # the rows did go in several batches a step
+
+
 def test_projected_gradient_zeroes_what_pushes_out_of_the_box():
     limits = Limits((-1.0, 0.0), (1.0, 2.0))
     controls = np.array([[-1.0, 0.5], [1.0, 2.0], [0.0, 0.0]])

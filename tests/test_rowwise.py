@@ -16,6 +16,7 @@ import pytest
 
 from roilqr_dist import rowwise
 from roilqr_dist.closed_loop import closed_loop_candidates
+from roilqr_dist.cost import trajectory_cost
 from roilqr_dist.rollouts import Gains, Nominal, forward, project_rows
 
 EPS = np.finfo(float).eps
@@ -81,6 +82,8 @@ def test_a_closed_loop_row_has_the_same_bits_alone_or_in_a_batch():
         )
         steps = np.array([1.0, 0.5, 0.25, 0.125, 0.0625])
         costs, applied, traj = closed_loop_candidates(problem, nominal, gains, steps, return_states=True)
+        # Costed step by step as the rollout goes: the bits of costing its states afterwards.
+        assert np.array_equal(costs, trajectory_cost(problem.cost, problem.goal, traj, applied))
         for e in range(steps.size):
             c, a, s = closed_loop_candidates(problem, nominal, gains, steps[e : e + 1], return_states=True)
             assert c[0] == costs[e] and np.array_equal(a[0], applied[e]) and np.array_equal(s[0], traj[e])
