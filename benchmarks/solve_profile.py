@@ -15,8 +15,9 @@ comes from the run's own ``summary.json``:
   wall time, which holds the workers' whole rows and the pool's calls;
 * **linear algebra** -- POD, identification and the Riccati sweep (pod,
   identification, backward);
-* **overhead** -- the solver's time in no phase: checkpoints, progress lines and
-  the first forward pass;
+* **overhead** -- the solver's time in no phase: checkpoints and progress lines
+  (the first forward pass counts in forward and simulator since 4e3b984: its
+  first step also loads the model's compiled kernels, about 0.5 s);
 * **outside** -- 1 - simulator / solver (serial): what the driver's own work costs;
 * **start + results** -- the process wall time less the solver's: imports,
   the cluster's start and stop, results and plots.
@@ -147,7 +148,8 @@ def markdown(data: dict[str, Any]) -> str:
             "2 workers: the workers', as a share of 2 x the solver's time). *rollout work*: the rollout phases less "
             "the simulator (serial: the per-row work around the kernel; 2 workers: the phases' wall time). "
             "*linear algebra*: POD, identification, Riccati. "
-            "*overhead*: checkpoints, progress, the first forward pass. "
+            "*overhead*: checkpoints, progress (the first forward pass, whose first step loads the compiled kernels, "
+            "is in the simulator and the rollout work). "
             "*outside*: 1 - simulator / solver. *start + results*: process wall less the solver's time. "
             "Percentages are of the solver's time unless said.",
             c.table(header, rows),

@@ -36,10 +36,13 @@ def versions() -> dict[str, str]:
 def phase_seconds(result: SolveResult) -> dict[str, float]:
     """Solver wall time split by phase, the driver's own time in the model's step taken out as "simulator"
     (all of the steps with the serial backend, none on a pool); "overhead" is what no phase accounts for
-    (checkpoints, progress, the initial forward pass)."""
+    (checkpoints, progress).  The initial forward pass, before the first record, counts in "forward"."""
     records = result.records
     simulator = {phase: sum(r.simulator_seconds.get(phase, 0.0) for r in records) for phase in PHASES}
     split = {phase: float(sum(r.seconds.get(phase, 0.0) for r in records) - simulator[phase]) for phase in PHASES}
+    wall, simulated = result.initial_forward
+    split["forward"] += wall - simulated
+    simulator["forward"] += simulated
     split["simulator"] = float(sum(simulator.values()))
     split["overhead"] = max(result.seconds - sum(split.values()), 0.0)
     return split

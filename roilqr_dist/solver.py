@@ -136,6 +136,8 @@ class SolveResult:
     rollout_calls: int = 0
     limits: Limits | None = None  # the actuator limits every control above respects
     certificate: Certificate | None = None  # the last full-order check (at the final controls when converged)
+    # (wall, in-process simulator) seconds of this call's initial forward pass, which no record holds
+    initial_forward: tuple[float, float] = (0.0, 0.0)
 
     @property
     def iterations(self) -> int:
@@ -362,7 +364,9 @@ def solve(
     )
     work = resume or LoopState(0, initial_controls(problem, cfg), cfg.mu_init, float("nan"))
     elapsed_before = work.seconds
+    clock = _Clock()
     states, cost = forward_pass(run, work.controls, work)
+    clock.lap("forward")
     if resume is None:
         work.initial_cost = cost
     stop = resumed_stop(work, cfg) if resume is not None else None
@@ -390,4 +394,5 @@ def solve(
         rollout_calls=work.rollout_calls,
         limits=limits,
         certificate=work.certificate,
+        initial_forward=(clock.seconds["forward"], clock.simulator["forward"]),
     )

@@ -278,6 +278,8 @@ def test_the_simulator_time_is_split_out_of_the_phases_and_matches_the_models_ow
         assert all(0.0 <= r.simulator_seconds[p] <= r.seconds[p] + 1e-9 for p in PHASES)
         assert r.simulator_seconds["pod"] == r.simulator_seconds["backward"] == 0.0  # linear algebra only
     split = phase_seconds(result)
-    assert split["simulator"] == pytest.approx(in_records, rel=1e-12)
+    wall, initial = result.initial_forward  # the steps before the first iteration: its forward pass
+    assert 0.0 < initial <= wall and in_records + initial == pytest.approx(total, rel=1e-9)
+    assert split["simulator"] == pytest.approx(total, rel=1e-9)  # every step of the solve, that one included
     assert sum(split.values()) == pytest.approx(result.seconds, rel=1e-9)  # a partition of the solver's time
     assert min(split.values()) >= 0.0
