@@ -24,8 +24,9 @@ steps), the arrays of the loop alive at the same time, each counted once:
 * perturbation rollouts: one simulator call of P = min(T n, max(1, C // (2 n_x),
   threads / 2)) pairs (C = ``rollouts.MAX_BATCH_ENTRIES``), rows 2 P: its inputs and
   outputs 2 rows n_x, the lifted and difference perturbations 2 n n_x;
-* line search: candidate states E (T + 1) n_x, twice (the cost's residuals,
-  and the previous call's states kept for reuse), plus 4 E n_x of step work;
+* line search: candidate states E (T + 1) n_x, twice (a line search writes over
+  the previous one's states, but a worker given a unit of another size keeps
+  them while it fills a new array), plus 4 E n_x of step work;
 * identification and gains: T (p + n_u)^2 for the least squares and the
   Riccati matrices, times 4;
 * the compiled kernels: two grids per row on each thread, 2 threads n_x.
