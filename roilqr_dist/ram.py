@@ -110,7 +110,7 @@ def estimate(
 ) -> Estimate:
     """Peak bytes of a solve with these sizes and solver settings (see the module docstring)."""
     # imported here: rollouts imports pyarrow, and this module is imported early by config
-    from .rollouts import MAX_BATCH_ENTRIES
+    from .rollouts import pairs_per_call
 
     t, e = horizon, len(solver.steps)
     pod = solver.basis != "identity"
@@ -119,7 +119,7 @@ def estimate(
         p = min(p, solver.max_modes)
     n = max(solver.pairs, p + n_u)
     threads = threads or os.cpu_count() or 1
-    rows = 2 * min(t * n, max(1, MAX_BATCH_ENTRIES // (2 * n_x), -(-threads // 2)))  # rollouts.pairs_per_call
+    rows = 2 * min(t * n, pairs_per_call(n_x, threads))
     parts = {
         "trajectories": 2 * (t + 1) * n_x,
         "pod": (t + 2) * n_x + 3 * n_x * p if pod and role == "driver" else 0,

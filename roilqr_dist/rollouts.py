@@ -1,8 +1,8 @@
 """The loop's open-loop rollouts (forward pass, perturbation rollouts), as pure functions of a problem.
 
 The closed-loop rollout (line search, policies) is :mod:`.closed_loop`, on the
-same step and row-wise kernels.  Every backend (in-process, Ray pool) calls exactly these functions, on all of
-the work or on a chunk of it.  They are written so that a row's result does
+same step and row-wise kernels.  Every backend (in-process, Ray pool) calls
+exactly these functions, on all of the work or on a chunk of it.  They are written so that a row's result does
 not depend on which chunk or batch it travels in: the simulators are
 elementwise over the batch, random draws are keyed by (seed, iteration, t),
 and every projection onto the basis, lift and squared norm is computed row by
@@ -52,11 +52,16 @@ SIMULATOR = SimulatorClock()
 MAX_BATCH_ENTRIES = 1 << 21
 
 
-def pairs_per_call(n_x: int) -> int:
-    """Antithetic pairs per simulator call of the perturbation rollouts: 2 rows each (see MAX_BATCH_ENTRIES)."""
-    from .problems.kernels import get_num_threads  # numba: imported where rollouts run
+def pairs_per_call(n_x: int, threads: int | None = None) -> int:
+    """Antithetic pairs per simulator call of the perturbation rollouts: 2 rows each (see MAX_BATCH_ENTRIES).
 
-    return max(1, MAX_BATCH_ENTRIES // (2 * n_x), -(-get_num_threads() // 2))
+    ``threads``: the simulator's thread count (None: this process's, which imports numba).
+    """
+    if threads is None:
+        from .problems.kernels import get_num_threads  # numba: imported where rollouts run
+
+        threads = get_num_threads()
+    return max(1, MAX_BATCH_ENTRIES // (2 * n_x), -(-threads // 2))
 
 
 @dataclass(frozen=True)
