@@ -25,7 +25,7 @@ import pyarrow as pa
 
 from . import certificate
 from .certificate import Gradient
-from .closed_loop import closed_loop_candidates, reuse_candidate, states_buffer
+from .closed_loop import kept_line_search, reuse_candidate
 from .problems.base import Problem
 from .rollouts import (
     SIMULATOR,
@@ -125,12 +125,9 @@ class SerialBackend(RolloutBackend):
         return perturbation_rollouts(self.problem, self._require(), spec, range(self.problem.horizon))
 
     def candidates(self, gains: Gains, step_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        nominal, step_sizes = self._require(), np.asarray(step_sizes, dtype=float)
-        out = states_buffer(self._last_candidates, step_sizes.size, self.problem.horizon, self.problem.n_x)
-        costs, controls, states = closed_loop_candidates(
-            self.problem, nominal, gains, step_sizes, return_states=True, out=out
+        costs, controls, self._last_candidates = kept_line_search(
+            self.problem, self._require(), gains, step_sizes, self._last_candidates
         )
-        self._last_candidates = (controls, states)
         return costs, controls
 
     def _require(self) -> Nominal:

@@ -18,7 +18,14 @@ from .limits import Limits
 from .problems.base import Problem
 from .rollouts import Gains, Nominal, _rowwise, _step, project_rows
 
-__all__ = ["closed_loop", "closed_loop_candidates", "feedback_law", "reuse_candidate", "states_buffer"]
+__all__ = [
+    "closed_loop",
+    "closed_loop_candidates",
+    "feedback_law",
+    "kept_line_search",
+    "reuse_candidate",
+    "states_buffer",
+]
 
 
 def feedback_law(
@@ -133,6 +140,17 @@ def states_buffer(last: Candidates | None, rows: int, horizon: int, n_x: int) ->
     if last is None or last[1].shape != (rows, horizon + 1, n_x):
         return None
     return last[1]
+
+
+def kept_line_search(
+    problem: Problem, nominal: Nominal, gains: Gains, step_sizes: np.ndarray, last: Candidates | None
+) -> tuple[np.ndarray, np.ndarray, Candidates]:
+    """A backend's line search: costs [E], applied controls [E, T, n_u], and the candidates to keep for
+    :func:`reuse_candidate`, their states written over ``last``'s where the shape fits (:func:`states_buffer`)."""
+    step_sizes = np.asarray(step_sizes, dtype=float)
+    out = states_buffer(last, step_sizes.size, problem.horizon, problem.n_x)
+    costs, controls, states = closed_loop_candidates(problem, nominal, gains, step_sizes, return_states=True, out=out)
+    return costs, controls, (controls, states)
 
 
 def reuse_candidate(last: Candidates | None, controls: np.ndarray) -> np.ndarray | None:

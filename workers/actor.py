@@ -29,7 +29,7 @@ import pyarrow as pa
 import ray
 
 from roilqr_dist import certificate, horizon, ram
-from roilqr_dist.closed_loop import closed_loop_candidates, reuse_candidate, states_buffer
+from roilqr_dist.closed_loop import kept_line_search, reuse_candidate
 from roilqr_dist.policy import evaluate_episodes
 from roilqr_dist.rollouts import (
     SIMULATOR,
@@ -97,12 +97,9 @@ class RolloutWorkerImpl:
 
     def candidates(self, nominal: Nominal, gains: Gains, step_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closed-loop costs [E] and applied controls [E, T, n_u] for the line-search step sizes ``step_sizes``."""
-        step_sizes = np.asarray(step_sizes, dtype=float)
-        out = states_buffer(self._last_candidates, step_sizes.size, self.problem.horizon, self.problem.n_x)
-        costs, controls, states = closed_loop_candidates(
-            self.problem, nominal, gains, step_sizes, return_states=True, out=out
+        costs, controls, self._last_candidates = kept_line_search(
+            self.problem, nominal, gains, step_sizes, self._last_candidates
         )
-        self._last_candidates = (controls, states)
         return costs, controls
 
     def gradient(self, nominal: Nominal, rows: Sequence[tuple[int, int]], stencil: certificate.Stencil) -> np.ndarray:
