@@ -165,8 +165,11 @@ def tail_sums(
             cols = np.array([rows[i][1] for i in active[joining]], dtype=int)
             u[np.flatnonzero(joining), cols] += sign[joining] * stencil.step
             step = f"{what} at t = {s}"
-            batch[0] = x = _checked(problem, _step(problem, x, u, step), step, active.size)
-            sq = weights[s + 1] * squared_distances(x, problem.goal)  # a lone row sums as in any batch
+            batch[0] = x = _checked(problem, _step(problem, x, u, step), step, active.size, finite=False)
+            distances = squared_distances(x, problem.goal)  # a lone row sums as in any batch
+            if not np.isfinite(distances).all():  # a NaN or inf entry makes its sum one; else an overflow
+                _checked(problem, x, step, active.size)
+            sq = weights[s + 1] * distances
             np.add.at(out, (active, (sign < 0).astype(int)), sq)
     return out
 

@@ -96,14 +96,25 @@ def closed_loop(
                 )
             if noise is not None:
                 x = x + noise[:, t]
-            alive &= _rowwise().finite_rows(x) & np.all(np.isfinite(u), axis=1)
+            squared[:, t + 1] = _rowwise().squared_distances(x, problem.goal)
+            alive &= _finite_rows(x, squared[:, t + 1]) & np.all(np.isfinite(u), axis=1)
             if not alive.all():
                 x = np.where(alive[:, None], x, problem.x0)  # a dead row stops; keep the others finite
+                squared[:, t + 1] = _rowwise().squared_distances(x, problem.goal)
             states[:, t + 1] = x
-            squared[:, t + 1] = _rowwise().squared_distances(x, problem.goal)
     costs = cost_of_distances(problem.cost, squared, controls)  # the bits of trajectory_cost(states)
     costs[~alive] = np.inf
     return costs, controls, states
+
+
+def _finite_rows(x: np.ndarray, squared: np.ndarray) -> np.ndarray:
+    """Whether each row of x is all finite, from its |x - g|^2 where that is finite (then so is every entry:
+    a NaN or inf entry makes the sum NaN or inf); only rows whose sum is not finite (overflow) are read again."""
+    finite = np.isfinite(squared)
+    if not finite.all():
+        suspect = np.flatnonzero(~finite)
+        finite[suspect] = _rowwise().finite_rows(x[suspect])
+    return finite
 
 
 def closed_loop_candidates(

@@ -142,12 +142,17 @@ def draw_perturbations(
     return draws[:, :p], draws[:, p:]
 
 
-def _checked(problem: Problem, states: np.ndarray, what: str, expected_rows: int) -> np.ndarray:
+def _checked(problem: Problem, states: np.ndarray, what: str, expected_rows: int, finite: bool = True) -> np.ndarray:
+    """``states`` if their shape is right and (``finite``) every entry is finite, else a SimulationError naming ``what``.
+
+    ``finite = False`` leaves the entries to a caller that checks a reduction of them (a NaN or inf entry
+    makes every sum over it NaN or inf) and calls again with ``finite = True`` where that is not finite.
+    """
     if states.shape != (expected_rows, problem.n_x):
         raise SimulationError(
             f"{problem.name}: step returned shape {states.shape} during {what}, expected {(expected_rows, problem.n_x)}"
         )
-    if not _rowwise().finite_rows(states).all():
+    if finite and not _rowwise().finite_rows(states).all():
         raise SimulationError(f"{problem.name}: non-finite state (NaN or inf) during {what}")
     return states
 
@@ -234,11 +239,14 @@ def perturbation_rollouts(
             _rowwise().antithetic_states(nominal.Phi, nominal.states, rows_t, d_alpha, x_in[0], x_in[1])
         what = f"perturbation rollouts at t = {group[0][0]}..{group[-1][0]}"
         out = _step(problem, x_in.reshape(2 * rows, -1), u_in.reshape(2 * rows, n_u), what)
-        out = _checked(problem, out, what, 2 * rows).reshape(2, rows, problem.n_x)
+        out = _checked(problem, out, what, 2 * rows, finite=False).reshape(2, rows, problem.n_x)
         if nominal.Phi is None:
-            dy_col.append((out[0] - out[1]) * 0.5)
+            dy = (out[0] - out[1]) * 0.5
         else:  # Phi^T (x+ - x-) / 2 in one pass (the bits of project_rows of the half difference)
-            dy_col.append(_rowwise().project_half_difference(nominal.Phi, out[0], out[1]))
+            dy = _rowwise().project_half_difference(nominal.Phi, out[0], out[1])
+        if not np.isfinite(dy).all():  # a NaN or inf state makes its projection one; else an overflow: read it all
+            _checked(problem, out.reshape(2 * rows, -1), what, 2 * rows)
+        dy_col.append(dy)
     return snapshots_to_arrow(p, n_u, t_col, pair_col, da_col, du_col, dy_col)
 
 

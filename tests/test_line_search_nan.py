@@ -146,3 +146,69 @@ def test_wrong_shape_in_perturbation_rollouts_and_line_search():
     gains = Gains(np.zeros((bad.horizon, bad.n_u)), np.zeros((bad.horizon, bad.n_u, bad.n_x)))
     with pytest.raises(SimulationError, match="bad_shape.*line search"):
         backend.candidates(gains, np.array([1.0, 0.5]))
+
+
+class Poisoned(Linear):
+    """Writes ``value`` into entry 0 of batch row ``row`` of every step's result (``value_b`` into row ``row_b``)."""
+
+    name = "poisoned"
+
+    def __init__(self, row, value, row_b=None, value_b=None):
+        super().__init__()
+        self.row, self.value, self.row_b, self.value_b = row, value, row_b, value_b
+
+    def step(self, states, controls):
+        out = super().step(states, controls)
+        if out.shape[0] > self.row:
+            out[self.row, 0] = self.value
+        if self.row_b is not None and out.shape[0] > self.row_b:
+            out[self.row_b, 0] = self.value_b
+        return out
+
+
+def _nominal(problem):
+    u = np.zeros((problem.horizon, problem.n_u))
+    return Nominal(SerialBackend(Linear()).forward(u), u, None)
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_non_finite_perturbation_rollout_or_certificate_row_is_an_error(value):
+    # the check reads a sum over each row first (a NaN or inf entry makes it NaN or inf): still an error
+    from roilqr_dist.certificate import gradient_rows, tail_sums
+
+    prob = Poisoned(row=1, value=value)
+    backend = SerialBackend(prob)
+    nominal = _nominal(prob)
+    backend.set_nominal(nominal)
+    with pytest.raises(SimulationError, match="poisoned.*non-finite.*perturbation rollouts"):
+        backend.perturb(PerturbSpec(0, 0, 3, 1e-4))
+    with pytest.raises(SimulationError, match="poisoned.*non-finite.*certificate"):
+        tail_sums(prob, nominal.states, nominal.controls, gradient_rows(prob.horizon, prob.n_u))
+
+
+def test_finite_states_whose_sums_overflow_are_no_error():
+    # x+ = 1e308, x- = -1e308: their half difference overflows to inf, |x - g|^2 too, yet every state is finite
+    from roilqr_dist.certificate import gradient_rows, tail_sums
+
+    prob = Poisoned(row=0, value=1e308, row_b=18, value_b=-1e308)  # 6 steps x 3 pairs: row 18 is the first minus
+    backend = SerialBackend(prob)
+    nominal = _nominal(prob)
+    backend.set_nominal(nominal)
+    batch = backend.perturb(PerturbSpec(0, 0, 3, 1e-4))
+    dy = np.asarray(batch.column("d_alpha_next").flatten()).reshape(batch.num_rows, -1)
+    assert np.isinf(dy).any() and np.isfinite(dy[1:]).all()
+    sums = tail_sums(prob, nominal.states, nominal.controls, gradient_rows(prob.horizon, prob.n_u))
+    assert np.isinf(sums).any()
+
+
+def test_a_line_search_row_dies_on_a_non_finite_entry_not_on_an_overflowing_cost():
+    from roilqr_dist.closed_loop import closed_loop
+
+    prob = Poisoned(row=0, value=1e200, row_b=1, value_b=np.inf)
+    nominal = _nominal(prob)
+    costs, _, states = closed_loop(prob, nominal, None, np.zeros((3, prob.horizon, prob.n_u)))
+    assert np.isinf(costs[:2]).all() and np.isfinite(costs[2])
+    truth_finite = np.isfinite(prob.step(states[:, 0], np.zeros((3, prob.n_u)))).all(axis=1)  # brute force
+    assert list(truth_finite) == [True, False, True]
+    assert np.all(states[0, 1:, 0] == 1e200)  # alive: its states are the model's, 1e200 each step
+    assert np.array_equal(states[1, 1], prob.x0) and np.array_equal(states[1, -1], prob.x0)  # dead: held at x0
