@@ -143,7 +143,7 @@ def draw_perturbations(
 
 
 def _checked(problem: Problem, states: np.ndarray, what: str, expected_rows: int, finite: bool = True) -> np.ndarray:
-    """``states`` if their shape is right and (``finite``) every entry is finite, else a SimulationError naming ``what``.
+    """``states`` if their shape is right and (``finite``) all entries are finite, else a SimulationError naming it.
 
     ``finite = False`` leaves the entries to a caller that checks a reduction of them (a NaN or inf entry
     makes every sum over it NaN or inf) and calls again with ``finite = True`` where that is not finite.
