@@ -243,8 +243,17 @@ def roofline(data: dict[str, Any]) -> str:
             f"{r['ratio_to_peak_bound']:.2f}",
             f"**{r['ratio_to_roofline']:.2f}** ({r['bound_by']})",
         ]
+        + (
+            [
+                f"{r['formula_cell_updates_per_s'] / 1e6:.0f} ({r['formula_ratio_to_peak_bound']:.2f})",
+                f"{r['ratio_to_formula']:.2f}",
+            ]
+            if "formula_cell_updates_per_s" in r
+            else []
+        )
         for r in data["results"]
     ]
+    formula = all("formula_cell_updates_per_s" in r for r in data["results"])
     header = [
         "problem",
         "B",
@@ -258,7 +267,7 @@ def roofline(data: dict[str, Any]) -> str:
         "/ bandwidth bound",
         "/ peak bound",
         "/ roofline",
-    ]
+    ] + (["formula in L1: Mcell/s (/ peak bound)", "/ formula in L1"] if formula else [])
     llc = data.get("llc_bytes")
     scratch = max(r["scratch_bytes_per_thread"] for r in data["results"])
     key = (
@@ -268,7 +277,14 @@ def roofline(data: dict[str, Any]) -> str:
         "(16 B / K) per cell and substep: the batch's state in and out, a row's K substeps running in two scratch "
         f"grids ({scratch / 2**20:.0f} MiB a thread"
         + (f", against a {llc / 2**20:.1f} MiB last-level cache" if llc else "")
-        + "); peak bound = peak / flops per cell and substep; roofline = the smaller. Best of "
-        f"{data['settings']['repeats']} samples; the counts are in benchmarks/roofline.py."
+        + "); peak bound = peak / flops per cell and substep; roofline = the smaller. "
+        + (
+            "Formula in L1 = the kernel's own per-cell functions over 1024 cells a thread held in the L1 cache "
+            "(the same loads, selects and operations; neighbours at ±1, ±64, ±128), timed in the same rounds: "
+            "the most its instruction mix reaches with no memory traffic at all. "
+            if formula
+            else ""
+        )
+        + f"Best of {data['settings']['repeats']} samples; the counts are in benchmarks/roofline.py."
     )
     return c.table(header, rows) + "\n\n" + key

@@ -14,6 +14,14 @@ probed beside the kernels, with the kernels' own thread count:
   multiply and an add, never fused), so it is the peak of the operations the
   kernels may use.  Two operations per element per pass.
 
+A third probe bounds what the limits cannot see, the instruction mix: **the formula
+in L1** runs a kernel's own per-cell functions (``kernels._lap``, ``kernels._cell``:
+the same loads, selects and operations in the same order) over 1024 cells whose
+operands all sit in the L1 cache, neighbours at +-1 (unaligned), +-64 and +-128
+(3-D) as the kernels' are, on every thread.  No kernel that streams its grids can
+beat it; against the peak bound it tells how much of the peak that mix of loads,
+selects and dependent operations can reach at all.
+
 Each kernel's floating-point cost per cell and substep is counted from its formulas
 (:mod:`roilqr_dist.problems.kernels`; the region's -2T and -h are selected, not computed):
 
@@ -51,6 +59,7 @@ from numba import njit, prange
 import _common as c  # noqa: E402  (puts the project root on sys.path)
 from roilqr_dist.config import resolve
 from roilqr_dist.problems import kernels
+from roilqr_dist.problems.kernels import _cell, _lap
 
 #: Flops per cell and substep by (problem, dimension), counted from the kernels' formulas (module docstring).
 FLOPS = {("allen_cahn", 2): 14, ("allen_cahn", 3): 16, ("cahn_hilliard", 2): 19, ("cahn_hilliard", 3): 23}
@@ -64,6 +73,8 @@ PROBLEMS = [
 SMOKE_PROBLEMS = [("allen_cahn", {"N": 16}), ("cahn_hilliard", {"dim": 3, "N": 8})]
 PEAK_TILE = 64  # doubles per thread of the peak probe: 16 AVX2 registers, no memory traffic in the loop
 PEAK_PASSES = 200_000
+FORMULA_CELLS = 1024  # cells per thread of the in-L1 probe: its two grids and mask take 20 KiB
+FORMULA_PASSES = 20_000
 
 
 @njit(cache=True, parallel=True)
@@ -89,6 +100,41 @@ def _peak(a, b, passes, threads):
     out = np.empty(threads)
     for t in prange(threads):
         out[t] = _peak_tile(a, b, passes)
+    return out
+
+
+@njit(cache=True)
+def _formula_tile(three, cahn_hilliard, cells, passes):
+    """``passes`` substeps of a kernel's per-cell formula over ``cells`` cells held in L1 (a fixed halo around them)."""
+    s1, s2 = 64, (128 if three else 0)
+    h = 2 * s1 + s2
+    f, g = np.full(cells + 2 * h, 0.25), np.full(cells + 2 * h, 0.25)
+    m = np.empty(cells, dtype=np.uint8)
+    for q in range(cells):
+        m[q] = 1 if q % 3 == 0 else 0
+    ta, ha, tb, hb, gamma = -1.0, 0.2, -0.8, -0.1, 0.1  # the state stays near 0.1: no overflow, no subnormals
+    for _ in range(passes):
+        c_, o_, xm_, xp_ = f[h : h + cells], g[h : h + cells], f[h - s2 : h - s2 + cells], f[h + s2 : h + s2 + cells]
+        ym_, yp_, km_, kp_ = f[h - s1 : h - s1 + cells], f[h + s1 : h + s1 + cells], f[h - 1 :], f[h + 1 :]
+        mode, rate = (1, 0.0) if cahn_hilliard else (0, 1e-3)
+        for q in range(cells):
+            lap = _lap(c_[q], xm_[q], xp_[q], ym_[q], yp_[q], km_[q], kp_[q], three)
+            o_[q] = _cell(c_[q], lap, m[q], ta, ha, tb, hb, gamma, rate, mode)
+        if cahn_hilliard:  # the second sweep: phi += lap(-mu) rate
+            gc, gxm, gxp = g[h : h + cells], g[h - s2 : h - s2 + cells], g[h + s2 : h + s2 + cells]
+            gym, gyp, gkm, gkp = g[h - s1 : h - s1 + cells], g[h + s1 : h + s1 + cells], g[h - 1 :], g[h + 1 :]
+            for q in range(cells):
+                c_[q] = c_[q] + _lap(gc[q], gxm[q], gxp[q], gym[q], gyp[q], gkm[q], gkp[q], three) * -1e-4
+        else:
+            f, g = g, f
+    return f[h]
+
+
+@njit(cache=True, parallel=True)
+def _formula(three, cahn_hilliard, cells, passes, threads):
+    out = np.empty(threads)
+    for t in prange(threads):
+        out[t] = _formula_tile(three, cahn_hilliard, cells, passes)
     return out
 
 
@@ -125,18 +171,30 @@ class Probes:
 
 
 def kernel_row(
-    name: str, overrides: dict[str, Any], batch: int, probes: Probes, min_seconds: float, repeats: int
+    name: str,
+    overrides: dict[str, Any],
+    batch: int,
+    probes: Probes,
+    min_seconds: float,
+    repeats: int,
+    formula_passes: int = FORMULA_PASSES,
 ) -> dict:
-    """One kernel's rate, timed interleaved with both probes (so a burst of other load hits all three)."""
+    """One kernel's rate, timed interleaved with the probes (so a burst of other load hits them all)."""
     problem = resolve(name, overrides).build_problem()
     rng = np.random.default_rng(0)
     states = problem.x0[None, :] + 0.05 * rng.standard_normal((batch, problem.n_x))
     controls = 0.1 * rng.standard_normal((batch, problem.n_u))
     problem.step(states[:1], controls[:1])  # compile (or load) first
-    times = c.best_times({"step": partial(problem.step, states, controls), **probes.calls()}, min_seconds, repeats)
+    dim = int(getattr(problem.config, "dim", 2))
+    formula = partial(_formula, dim == 3, name == "cahn_hilliard", FORMULA_CELLS, formula_passes, probes.threads)
+    if not np.all(np.isfinite(formula())):
+        raise RuntimeError("the in-L1 formula probe left the finite range: its rate would mean nothing")
+    calls = {"step": partial(problem.step, states, controls), "formula": formula, **probes.calls()}
+    times = c.best_times(calls, min_seconds, repeats)
     best = {key: t["best"] for key, t in times.items()}
     limits = probes.rates(best)
-    flops = FLOPS[(name, int(getattr(problem.config, "dim", 2)))]
+    flops = FLOPS[(name, dim)]
+    formula_rate = probes.threads * FORMULA_CELLS * formula_passes / best["formula"]
     nbytes = STATE_BYTES / problem.config.K
     rate = batch * problem.n_x * problem.config.K / best["step"]
     bandwidth_bound = limits["stream_bytes_per_s"] / nbytes
@@ -163,11 +221,16 @@ def kernel_row(
         "ratio_to_bandwidth_bound": rate / bandwidth_bound,
         "ratio_to_peak_bound": rate / peak_bound,
         "ratio_to_roofline": rate / roof,
+        "formula_cell_updates_per_s": formula_rate,  # the kernel's per-cell formula with its operands in L1
+        "formula_ratio_to_peak_bound": formula_rate / peak_bound,
+        "ratio_to_formula": rate / formula_rate,
     }
     print(
         f"{batch} x {name} {overrides}: {rate / 1e6:.0f} Mcell/s, {row['gflops_per_s']:.1f} GFlop/s; "
         f"{row['ratio_to_peak_bound']:.2f} of the peak bound ({limits['peak_flops_per_s'] / 1e9:.1f} GFlop/s), "
-        f"{row['ratio_to_bandwidth_bound']:.2f} of the bandwidth bound ({limits['stream_bytes_per_s'] / 1e9:.1f} GB/s)",
+        f"{row['ratio_to_bandwidth_bound']:.2f} of the bandwidth bound "
+        f"({limits['stream_bytes_per_s'] / 1e9:.1f} GB/s); its formula in L1 {formula_rate / 1e6:.0f} Mcell/s, "
+        f"{row['formula_ratio_to_peak_bound']:.2f} of the peak bound",
         flush=True,
     )
     return row
@@ -187,8 +250,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--smoke", action="store_true", help="tiny grids and probes, for the smoke test")
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
-    problems, batch, mib, min_seconds = (
-        (SMOKE_PROBLEMS, 2, 4, 0.01) if args.smoke else (PROBLEMS, args.batch, args.stream_mib, 3.0)
+    problems, batch, mib, min_seconds, passes = (
+        (SMOKE_PROBLEMS, 2, 4, 0.01, 50) if args.smoke else (PROBLEMS, args.batch, args.stream_mib, 3.0, FORMULA_PASSES)
     )
     data: dict[str, Any] = {
         "benchmark": "roofline",
@@ -197,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     probes = Probes(mib)
     data["threads"], data["stream_bytes"], data["llc_bytes"] = probes.threads, probes.stream_bytes, _llc_bytes()
-    data["results"] = [kernel_row(name, ov, batch, probes, min_seconds, args.repeats) for name, ov in problems]
+    data["results"] = [kernel_row(name, ov, batch, probes, min_seconds, args.repeats, passes) for name, ov in problems]
     paths = c.write_results(args.out, "roofline", data, markdown(data), quick=args.smoke)
     print(f"wrote {paths[0]} and {paths[1]}")
     return 0

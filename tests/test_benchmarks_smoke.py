@@ -234,6 +234,9 @@ def test_roofline_smoke(tmp_path):
         assert r["roofline"] == min(r["bandwidth_bound"], r["peak_bound"])
         assert r["ratio_to_roofline"] == pytest.approx(r["cell_updates_per_s"] / r["roofline"])
         assert r["bytes_per_cell"] == 16 / r["K"]  # the state in and out once per control step
+        assert r["formula_cell_updates_per_s"] > 0  # the in-L1 probe of the kernel's formula, and its ratios
+        assert r["formula_ratio_to_peak_bound"] == pytest.approx(r["formula_cell_updates_per_s"] / r["peak_bound"])
+        assert r["ratio_to_formula"] == pytest.approx(r["cell_updates_per_s"] / r["formula_cell_updates_per_s"])
         # Not asserted here: ratio_to_peak_bound <= 1. It is a timing, and at smoke sizes on a 2-core machine it
         # read 1.5-1.6 (speed is reported by the full benchmark, never asserted; results/roofline.md).
         assert r["ratio_to_peak_bound"] > 0
