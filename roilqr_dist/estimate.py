@@ -195,9 +195,14 @@ def fit_fields(
     if not r0.any():  # the model explains every transition: nothing to fit (plant = model, no noise)
         return _pairs(names, theta0), simulations
     penalty = np.full_like(r0, 1e3 * (1.0 + np.abs(r0).max()))
+
+    def residual_known_at_theta0(theta: np.ndarray) -> np.ndarray:
+        """least_squares starts by evaluating theta0, whose residual r0 is known: not simulated twice."""
+        return r0.copy() if np.array_equal(theta, theta0) else residual(theta)
+
     fit = least_squares(
-        residual, theta0, bounds=_bounds(run_config, names, theta0), x_scale=np.abs(theta0), diff_step=1e-6,
-        xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=100,
+        residual_known_at_theta0, theta0, bounds=_bounds(run_config, names, theta0), x_scale=np.abs(theta0),
+        diff_step=1e-6, xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=100,
     )  # fmt: skip
     theta = fit.x if fit.cost < 0.5 * float(r0 @ r0) else theta0
     return _pairs(names, theta), simulations

@@ -53,3 +53,21 @@ class DriftingBurgers(Burgers):
 
     def step(self, states, controls):
         return super().step(states, controls) + self.config.drift
+
+
+@dataclass(frozen=True)
+class RecordingConfig(BurgersConfig):
+    def build(self):
+        return RecordingBurgers(self)
+
+
+class RecordingBurgers(Burgers):
+    """Burgers that records the viscosity of every step it takes (class-wide: a fit builds one model per trial)."""
+
+    Config = RecordingConfig
+    name = "recording_burgers"
+    stepped_nu: list[float] = []
+
+    def step(self, states, controls):
+        RecordingBurgers.stepped_nu.append(float(self.config.nu))
+        return super().step(states, controls)

@@ -124,3 +124,17 @@ def test_a_negative_field_of_a_users_model_is_fitted_on_its_side_of_zero(monkeyp
     states, controls = _trajectory("control_plants:DriftingBurgers", {**sets, "drift": -0.03, "nu": 0.055})
     fields, _ = est.fit_fields(model, ["drift", "nu"], states, controls)
     assert dict(fields) == pytest.approx({"drift": -0.03, "nu": 0.055}, rel=1e-7)
+
+
+def test_the_fit_simulates_each_trial_once_and_counts_every_step():
+    """The first trial, the model's own value, is not simulated twice (least_squares starts by evaluating it)."""
+    from control_plants import RecordingBurgers
+
+    model = resolve("control_plants:RecordingBurgers", SMALL)
+    states, controls = _trajectory("burgers", {**SMALL, "nu": 0.06})
+    RecordingBurgers.stepped_nu.clear()
+    fields, simulations = est.fit_fields(model, ["nu"], states, controls)
+    trials = RecordingBurgers.stepped_nu
+    assert fields[0][1] == pytest.approx(0.06, rel=1e-8)
+    assert simulations == len(trials) * SMALL["T"]  # one batched step of the T transitions per trial
+    assert trials.count(0.05) == 1 and trials[0] == 0.05  # theta0 once, first
