@@ -60,20 +60,62 @@ _TILE = 512  # states per tile of the lift (its transposed basis tile and sums s
 # ---------------------------------------------------------------- one block of rows [first, last)
 
 
+@njit(cache=True, inline="always")
+def _value(x, y, mode, r, j):
+    """Entry j of row r as projected: x (mode 0), (x[r] - y[r]) * 0.5 (1), or x[r] - y[0] (2; y one row)."""
+    if mode == 0:
+        return x[r, j]
+    if mode == 1:
+        return (x[r, j] - y[r, j]) * 0.5
+    return x[r, j] - y[0, j]
+
+
+@njit(cache=True)
+def _project_4(x, y, mode, phi, out, first, w):
+    """out[first .. first+3, :w] for a basis of w = 2, 3 or 4 modes, its 16 sums in registers, each over j in order.
+
+    The same operations in the same order as :func:`_project_block`'s loop, so the same bits; that loop
+    keeps its sums in memory, a load and a store each.  Columns past w repeat the last one (read, never
+    stored), so that one body serves w = 2, 3, 4.
+    """
+    n = phi.shape[0]
+    c1, c2, c3 = min(1, w - 1), min(2, w - 1), min(3, w - 1)
+    a00 = a01 = a02 = a03 = a10 = a11 = a12 = a13 = 0.0
+    a20 = a21 = a22 = a23 = a30 = a31 = a32 = a33 = 0.0
+    for j in range(n):
+        p0, p1, p2, p3 = phi[j, 0], phi[j, c1], phi[j, c2], phi[j, c3]
+        v = _value(x, y, mode, first, j)
+        a00, a01, a02, a03 = a00 + v * p0, a01 + v * p1, a02 + v * p2, a03 + v * p3
+        v = _value(x, y, mode, first + 1, j)
+        a10, a11, a12, a13 = a10 + v * p0, a11 + v * p1, a12 + v * p2, a13 + v * p3
+        v = _value(x, y, mode, first + 2, j)
+        a20, a21, a22, a23 = a20 + v * p0, a21 + v * p1, a22 + v * p2, a23 + v * p3
+        v = _value(x, y, mode, first + 3, j)
+        a30, a31, a32, a33 = a30 + v * p0, a31 + v * p1, a32 + v * p2, a33 + v * p3
+    sums = ((a00, a01, a02, a03), (a10, a11, a12, a13), (a20, a21, a22, a23), (a30, a31, a32, a33))
+    for r in range(4):
+        row = sums[r]
+        for c in range(w):
+            out[first + r, c] = row[c]
+
+
 @njit(cache=True)
 def _project_block(x, y, mode, phi, out, first, last):
-    """out[r] = Phi^T v[r]: v = x (mode 0), (x[r] - y[r]) * 0.5 (1), or x[r] - y[0] (2; y one row)."""
+    """out[r] = Phi^T v[r] (v: :func:`_value`), each sum from 0.0 over j = 0, 1, ... in order.
+
+    A block of 4 rows on 2-4 modes keeps its sums in registers (:func:`_project_4`: 2-4x faster, measured
+    interleaved at 262 144 states); more modes would need more passes over the rows, which cost more
+    than the loop below saves, so other blocks keep their sums in memory, here.
+    """
     n, p = phi.shape
     rows = last - first
+    if rows == 4 and 2 <= p <= 4:
+        _project_4(x, y, mode, phi, out, first, p)
+        return
     acc = np.zeros((rows, p))
     for j in range(n):
         for r in range(rows):
-            if mode == 0:
-                v = x[first + r, j]
-            elif mode == 1:
-                v = (x[first + r, j] - y[first + r, j]) * 0.5
-            else:
-                v = x[first + r, j] - y[0, j]
+            v = _value(x, y, mode, first + r, j)
             for k in range(p):
                 acc[r, k] = acc[r, k] + v * phi[j, k]
     out[first:last, :] = acc

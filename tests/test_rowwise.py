@@ -35,7 +35,7 @@ def _threaded(fn, *args):
         rowwise.PARALLEL_MIN_WORK = saved
 
 
-@pytest.mark.parametrize("n,p", [(7, 1), (300, 3), (8193, 1), (20000, 2), (20000, 9)])
+@pytest.mark.parametrize("n,p", [(7, 1), (300, 3), (300, 4), (8193, 1), (20000, 2), (20000, 9)])
 def test_project_lift_and_norms_match_exact_sums_and_any_batch(n, p):
     rng = np.random.default_rng(n + p)
     phi = rng.standard_normal((n, p))
@@ -91,7 +91,7 @@ def test_a_closed_loop_row_has_the_same_bits_alone_or_in_a_batch():
         assert np.array_equal(rowwise.lift(phi, np.ones((1, p))), rowwise.lift(phi, np.ones((4, p)))[:1])
 
 
-@pytest.mark.parametrize("n,p", [(9, 2), (8193, 1), (20000, 5)])
+@pytest.mark.parametrize("n,p", [(9, 2), (8193, 1), (300, 4), (20000, 5)])
 def test_the_fused_perturbation_passes_equal_the_unfused_ones_bit_for_bit(n, p):
     """xbar +/- Phi alpha and Phi^T (x+ - x-) / 2 in one pass: the bits of lift-then-add and of project."""
     rng = np.random.default_rng(p)
@@ -112,7 +112,7 @@ def test_the_fused_perturbation_passes_equal_the_unfused_ones_bit_for_bit(n, p):
         assert np.array_equal(np.concatenate([rowwise.project_half_difference(phi, a[s], b[s]) for s in parts]), got)
 
 
-@pytest.mark.parametrize("n,p", [(9, 2), (8193, 1), (20000, 5)])
+@pytest.mark.parametrize("n,p", [(9, 2), (8193, 1), (300, 4), (20000, 5)])
 def test_the_closed_loops_projection_and_finite_check_equal_their_numpy_forms(n, p):
     """Phi^T (x - x_bar) without forming x - x_bar, and a one-pass finite check of each row."""
     rng = np.random.default_rng(n)
