@@ -71,29 +71,30 @@ def _value(x, y, mode, r, j):
 
 
 @njit(cache=True)
-def _project_4(x, y, mode, phi, out, first, w):
-    """out[first .. first+3, :w] for a basis of w = 2, 3 or 4 modes, its 16 sums in registers, each over j in order.
+def _project_4(x, y, mode, phi, out, first, rows, w):
+    """out[first .. first+rows-1, :w] for 2-4 rows on w = 2-4 modes, its 16 sums in registers, each over j in order.
 
     The same operations in the same order as :func:`_project_block`'s loop, so the same bits; that loop
-    keeps its sums in memory, a load and a store each.  Columns past w repeat the last one (read, never
-    stored), so that one body serves w = 2, 3, 4.
+    keeps its sums in memory, a load and a store each.  Rows past ``rows`` and columns past w repeat
+    the last one (read, never stored), so that one body serves every such block.
     """
     n = phi.shape[0]
     c1, c2, c3 = min(1, w - 1), min(2, w - 1), min(3, w - 1)
+    r1, r2, r3 = first + min(1, rows - 1), first + min(2, rows - 1), first + min(3, rows - 1)
     a00 = a01 = a02 = a03 = a10 = a11 = a12 = a13 = 0.0
     a20 = a21 = a22 = a23 = a30 = a31 = a32 = a33 = 0.0
     for j in range(n):
         p0, p1, p2, p3 = phi[j, 0], phi[j, c1], phi[j, c2], phi[j, c3]
         v = _value(x, y, mode, first, j)
         a00, a01, a02, a03 = a00 + v * p0, a01 + v * p1, a02 + v * p2, a03 + v * p3
-        v = _value(x, y, mode, first + 1, j)
+        v = _value(x, y, mode, r1, j)
         a10, a11, a12, a13 = a10 + v * p0, a11 + v * p1, a12 + v * p2, a13 + v * p3
-        v = _value(x, y, mode, first + 2, j)
+        v = _value(x, y, mode, r2, j)
         a20, a21, a22, a23 = a20 + v * p0, a21 + v * p1, a22 + v * p2, a23 + v * p3
-        v = _value(x, y, mode, first + 3, j)
+        v = _value(x, y, mode, r3, j)
         a30, a31, a32, a33 = a30 + v * p0, a31 + v * p1, a32 + v * p2, a33 + v * p3
     sums = ((a00, a01, a02, a03), (a10, a11, a12, a13), (a20, a21, a22, a23), (a30, a31, a32, a33))
-    for r in range(4):
+    for r in range(rows):
         row = sums[r]
         for c in range(w):
             out[first + r, c] = row[c]
@@ -103,14 +104,14 @@ def _project_4(x, y, mode, phi, out, first, w):
 def _project_block(x, y, mode, phi, out, first, last):
     """out[r] = Phi^T v[r] (v: :func:`_value`), each sum from 0.0 over j = 0, 1, ... in order.
 
-    A block of 4 rows on 2-4 modes keeps its sums in registers (:func:`_project_4`: 2-4x faster, measured
-    interleaved at 262 144 states); more modes would need more passes over the rows, which cost more
-    than the loop below saves, so other blocks keep their sums in memory, here.
+    A block of 2-4 rows on 2-4 modes keeps its sums in registers (:func:`_project_4`: 1.3-3.7x faster,
+    measured interleaved at 262 144 states); more modes would need more passes over the rows, which cost
+    more than the loop below saves, so other blocks keep their sums in memory, here.
     """
     n, p = phi.shape
     rows = last - first
-    if rows == 4 and 2 <= p <= 4:
-        _project_4(x, y, mode, phi, out, first, p)
+    if 2 <= rows <= 4 and 2 <= p <= 4:
+        _project_4(x, y, mode, phi, out, first, rows, p)
         return
     acc = np.zeros((rows, p))
     for j in range(n):
