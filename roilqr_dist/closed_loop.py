@@ -23,6 +23,7 @@ __all__ = [
     "closed_loop_candidates",
     "feedback_law",
     "kept_line_search",
+    "kept_rows",
     "reuse_candidate",
     "states_buffer",
 ]
@@ -58,6 +59,7 @@ def closed_loop(
     noise: np.ndarray | None = None,
     what: str = "a closed-loop rollout",
     out: np.ndarray | None = None,
+    keep: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The one closed-loop rollout: u_t = ubar_t + offsets[:, t] + K_t Phi^T (x_t - xbar_t), for a batch of E rows.
 
@@ -70,14 +72,15 @@ def closed_loop(
     is +inf) while the others go on.  Projections are row by row, so a row's
     trajectory is the same in any batch and on any worker.
 
-    Returns costs [E], applied controls [E, T, n_u] and states [E, T+1, n_x],
-    written into ``out`` when it is given (a backend's buffer, see :func:`states_buffer`).
+    Returns costs [E], applied controls [E, T, n_u] and states [E, T+1, n_x] (only of the rows ``keep``,
+    in that order, when it is given), written into ``out`` when it is given (see :func:`states_buffer`).
     """
     e, horizon = offsets.shape[0], nominal.controls.shape[0]
     x = np.repeat(np.asarray(problem.x0, dtype=float)[None, :], e, axis=0)
-    states = np.empty((e, horizon + 1, problem.n_x)) if out is None else out
+    kept = e if keep is None else len(keep)
+    states = np.empty((kept, horizon + 1, problem.n_x)) if out is None else out
     controls = np.empty((e, horizon, problem.n_u))
-    states[:, 0] = x
+    states[:, 0] = x if keep is None else x[keep]
     squared = np.empty((e, horizon + 1))  # |x_t - g|^2 of each row, taken while x_t is fresh in cache
     squared[:, 0] = _rowwise().squared_distances(x, problem.goal)
     alive = np.ones(e, dtype=bool)
@@ -101,7 +104,10 @@ def closed_loop(
             if not alive.all():
                 x = np.where(alive[:, None], x, problem.x0)  # a dead row stops; keep the others finite
                 squared[:, t + 1] = _rowwise().squared_distances(x, problem.goal)
-            states[:, t + 1] = x
+            if keep is None:
+                states[:, t + 1] = x
+            else:
+                states[:, t + 1] = x[keep]
     costs = cost_of_distances(problem.cost, squared, controls)  # the bits of trajectory_cost(states)
     costs[~alive] = np.inf
     return costs, controls, states
@@ -124,6 +130,7 @@ def closed_loop_candidates(
     step_sizes: np.ndarray,
     return_states: bool = False,
     out: np.ndarray | None = None,
+    keep: np.ndarray | None = None,
 ):
     """The line search: :func:`closed_loop` with offsets eps k_t, one row per step size eps.
 
@@ -132,11 +139,39 @@ def closed_loop_candidates(
     """
     step_sizes = np.asarray(step_sizes, dtype=float)
     offsets = step_sizes[:, None, None] * gains.feedforward[None, :, :]
-    costs, controls, states = closed_loop(problem, nominal, gains.feedback, offsets, what="the line search", out=out)
+    costs, controls, states = closed_loop(
+        problem, nominal, gains.feedback, offsets, what="the line search", out=out, keep=keep
+    )
     return (costs, controls, states) if return_states else (costs, controls)
 
 
-Candidates = tuple[np.ndarray, np.ndarray]  # a line search's applied controls [E, T, n_u] and states [E, T+1, n_x]
+Candidates = tuple[np.ndarray, np.ndarray]  # applied controls [K, T, n_u] and states [K, T+1, n_x] of the kept rows
+
+#: A line search keeps every candidate's states up to this many bytes (64 MiB), else :data:`KEPT_NEAREST` of them.
+KEEP_ALL_BYTES = 1 << 26
+KEPT_NEAREST = 4
+
+
+def kept_rows(step_sizes: np.ndarray, horizon: int, n_x: int) -> np.ndarray:
+    """Which candidates of a line search keep their states, so that the accepted one costs no simulation.
+
+    All of them while that is at most :data:`KEEP_ALL_BYTES`; beyond, the :data:`KEPT_NEAREST` step sizes
+    nearest eps = 1 (in log scale, the earlier first on a tie), where the accepted step nearly always is.
+    An accepted candidate that was not kept is simulated again, T one-step simulations of one row, with
+    the same bits.  At 512² all 13 candidates' states were 286 MB a line search, whose first touch took
+    0.75 s on this project's test VM.  The rule depends on the step sizes and shapes only, so a pool
+    passes it to its workers and the counts do not depend on the split.
+    """
+    step_sizes = np.asarray(step_sizes, dtype=float)
+    count = kept_count(step_sizes.size, horizon, n_x)
+    if count == step_sizes.size:
+        return np.arange(count)
+    return np.sort(np.argsort(np.abs(np.log(step_sizes)), kind="stable")[:count])
+
+
+def kept_count(rows: int, horizon: int, n_x: int) -> int:
+    """How many of a line search's ``rows`` candidates keep their states (:func:`kept_rows`)."""
+    return rows if rows * (horizon + 1) * n_x * 8 <= KEEP_ALL_BYTES else min(rows, KEPT_NEAREST)
 
 
 def states_buffer(last: Candidates | None, rows: int, horizon: int, n_x: int) -> np.ndarray | None:
@@ -154,14 +189,28 @@ def states_buffer(last: Candidates | None, rows: int, horizon: int, n_x: int) ->
 
 
 def kept_line_search(
-    problem: Problem, nominal: Nominal, gains: Gains, step_sizes: np.ndarray, last: Candidates | None
+    problem: Problem,
+    nominal: Nominal,
+    gains: Gains,
+    step_sizes: np.ndarray,
+    last: Candidates | None,
+    keep: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, Candidates]:
     """A backend's line search: costs [E], applied controls [E, T, n_u], and the candidates to keep for
-    :func:`reuse_candidate`, their states written over ``last``'s where the shape fits (:func:`states_buffer`)."""
+    :func:`reuse_candidate`, their states written over ``last``'s where the shape fits (:func:`states_buffer`).
+
+    ``keep``: the rows whose states to keep (None: :func:`kept_rows` of these step sizes; a pool passes
+    each worker its share of the whole line search's).
+    """
     step_sizes = np.asarray(step_sizes, dtype=float)
-    out = states_buffer(last, step_sizes.size, problem.horizon, problem.n_x)
-    costs, controls, states = closed_loop_candidates(problem, nominal, gains, step_sizes, return_states=True, out=out)
-    return costs, controls, (controls, states)
+    if keep is None:
+        keep = kept_rows(step_sizes, problem.horizon, problem.n_x)
+    keep = np.asarray(keep, dtype=int)
+    out = states_buffer(last, keep.size, problem.horizon, problem.n_x)
+    costs, controls, states = closed_loop_candidates(
+        problem, nominal, gains, step_sizes, return_states=True, out=out, keep=keep
+    )
+    return costs, controls, (controls[keep], states)
 
 
 def reuse_candidate(last: Candidates | None, controls: np.ndarray) -> np.ndarray | None:

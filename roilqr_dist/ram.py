@@ -24,9 +24,10 @@ steps), the arrays of the loop alive at the same time, each counted once:
 * perturbation rollouts: one simulator call of P = min(T n, max(1, C // (2 n_x),
   threads / 2)) pairs (C = ``rollouts.MAX_BATCH_ENTRIES``), rows 2 P: its inputs and
   outputs 2 rows n_x, the lifted and difference perturbations 2 n n_x;
-* line search: candidate states E (T + 1) n_x, twice (a line search writes over
-  the previous one's states, but a worker given a unit of another size keeps
-  them while it fills a new array), plus 4 E n_x of step work;
+* line search: the kept candidates' states K (T + 1) n_x (K = E up to
+  ``closed_loop.KEEP_ALL_BYTES``, else ``KEPT_NEAREST``: :func:`~roilqr_dist.closed_loop.kept_count`),
+  twice (a line search writes over the previous one's states, but a worker given
+  a unit of another size keeps them while it fills a new array), plus 4 E n_x of step work;
 * identification and gains: T (p + n_u)^2 for the least squares and the
   Riccati matrices, times 4;
 * the compiled kernels: two grids per row on each thread, 2 threads n_x.
@@ -110,6 +111,7 @@ def estimate(
 ) -> Estimate:
     """Peak bytes of a solve with these sizes and solver settings (see the module docstring)."""
     # imported here: rollouts imports pyarrow, and this module is imported early by config
+    from .closed_loop import kept_count
     from .rollouts import pairs_per_call
 
     t, e = horizon, len(solver.steps)
@@ -125,7 +127,7 @@ def estimate(
         "pod": (t + 2) * n_x + 3 * n_x * p if pod and role == "driver" else 0,
         "basis": 2 * n_x * p if pod else 0,
         "perturbation call": 2 * rows * n_x + 2 * n * n_x,
-        "line search": 2 * e * (t + 1) * n_x + 4 * e * n_x,
+        "line search": 2 * kept_count(e, t, n_x) * (t + 1) * n_x + 4 * e * n_x,
         "identification and gains": 4 * t * (p + n_u) ** 2 if role == "driver" else 0,
         "kernels": 2 * threads * n_x,
     }

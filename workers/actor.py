@@ -95,10 +95,16 @@ class RolloutWorkerImpl:
         """Reduced snapshots of the antithetic rollouts at time steps t or blocks (t, first pair, end pair)."""
         return perturbation_rollouts(self.problem, nominal, spec, list(blocks))
 
-    def candidates(self, nominal: Nominal, gains: Gains, step_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Closed-loop costs [E] and applied controls [E, T, n_u] for the line-search step sizes ``step_sizes``."""
+    def candidates(
+        self, nominal: Nominal, gains: Gains, step_sizes: np.ndarray, keep: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Closed-loop costs [E] and applied controls [E, T, n_u] for the line-search step sizes ``step_sizes``.
+
+        ``keep``: the rows whose states :meth:`forward` may answer from (the pool's share of the whole line
+        search's :func:`~roilqr_dist.closed_loop.kept_rows`; None: this share's own).
+        """
         costs, controls, self._last_candidates = kept_line_search(
-            self.problem, nominal, gains, step_sizes, self._last_candidates
+            self.problem, nominal, gains, step_sizes, self._last_candidates, keep
         )
         return costs, controls
 

@@ -38,6 +38,7 @@ from ray.exceptions import ObjectLostError
 
 from roilqr_dist import certificate, horizon
 from roilqr_dist.backend import RolloutBackend
+from roilqr_dist.closed_loop import kept_rows
 from roilqr_dist.rollouts import Gains, Nominal, PerturbSpec
 from roilqr_dist.validation import is_int
 
@@ -71,6 +72,11 @@ def pair_blocks(rows: range, n_pairs: int) -> list[tuple[int, int, int]]:
         blocks.append((t, first, end))
         r += end - first
     return blocks
+
+
+def _share(keep: np.ndarray, rows: range) -> np.ndarray:
+    """The rows of ``keep`` (indices into the whole line search) that fall in a unit's ``rows``, as its own indices."""
+    return np.array([i - rows.start for i in keep if rows.start <= i < rows.stop], dtype=int)
 
 
 class WorkerPool(RolloutBackend):
@@ -153,6 +159,7 @@ class WorkerPool(RolloutBackend):
         self._candidate_owners: list[
             tuple[np.ndarray, int]
         ] = []  # (applied controls, worker id) of the last line search
+        self._kept_controls: np.ndarray | None = None  # of its candidates whose states the workers kept
         self._stats: dict[str, list[PhaseStats]] = {}
         try:
             self.slots.start()
@@ -204,7 +211,8 @@ class WorkerPool(RolloutBackend):
         """Sent to the worker that simulated the candidate, which answers from its cache (0 simulations)."""
         controls = np.asarray(controls, dtype=float)
         owner = next((wid for applied, wid in self._candidate_owners if np.array_equal(applied, controls)), None)
-        return self._forward(controls, owner), 0
+        kept = self._kept_controls is not None and any(np.array_equal(u, controls) for u in self._kept_controls)
+        return self._forward(controls, owner), 0 if kept else int(controls.shape[0])
 
     def _forward(self, controls: np.ndarray, owner: int | None) -> np.ndarray:
         (states,), _ = self._run("forward", [Unit("forward", (controls,), rows=controls.shape[0], prefer=owner)])
@@ -254,12 +262,15 @@ class WorkerPool(RolloutBackend):
         parts = self.model.units(
             "candidates", e, len(self.slots.live), e, self._row_s("candidates", float(self.problem.horizon))
         )
+        keep = kept_rows(step_sizes, self.problem.horizon, self.problem.n_x)  # of the whole line search
         units = [
-            Unit("candidates", (_NOMINAL, gains, step_sizes[r.start : r.stop]), rows=len(r)) for r in split(e, parts)
+            Unit("candidates", (_NOMINAL, gains, step_sizes[r.start : r.stop], _share(keep, r)), rows=len(r))
+            for r in split(e, parts)
         ]
         parts_out, owners = self._run("candidates", units)
         costs = np.concatenate([np.asarray(c) for c, _ in parts_out])
         controls = np.concatenate([np.asarray(u) for _, u in parts_out])
+        self._kept_controls = controls[keep]
         self._candidate_owners = [
             (u, wid) for (_, chunk), wid in zip(parts_out, owners, strict=True) for u in np.asarray(chunk)
         ]
