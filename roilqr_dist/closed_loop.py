@@ -177,10 +177,10 @@ def kept_count(rows: int, horizon: int, n_x: int) -> int:
 def states_buffer(last: Candidates | None, rows: int, horizon: int, n_x: int) -> np.ndarray | None:
     """The last line search's states array, to be written over by the next one if its shape fits, else None.
 
-    A backend keeps its candidates' states until the next line search (for
+    A backend keeps its kept candidates' states until the next line search (for
     :func:`reuse_candidate`); writing the next ones into the same array spares
-    fresh pages: 286 MB a line search at 512² (13 step sizes, T = 10), whose
-    first touch cost as much again as the copy (median 0.9 against 0.45 s a
+    fresh pages: with all 13 step sizes kept, 286 MB a line search at 512² (T = 10),
+    whose first touch cost as much again as the copy (median 0.9 against 0.45 s a
     line search, measured here).  Only the backend that owns ``last`` may pass it.
     """
     if last is None or last[1].shape != (rows, horizon + 1, n_x):
