@@ -207,8 +207,9 @@ def kept_line_search(
         keep = kept_rows(step_sizes, problem.horizon, problem.n_x)
     keep = np.asarray(keep, dtype=int)
     out = states_buffer(last, keep.size, problem.horizon, problem.n_x)
+    every = keep.size == step_sizes.size  # keep is sorted and unique: all rows, in order (no copy of x[keep])
     costs, controls, states = closed_loop_candidates(
-        problem, nominal, gains, step_sizes, return_states=True, out=out, keep=keep
+        problem, nominal, gains, step_sizes, return_states=True, out=out, keep=None if every else keep
     )
     return costs, controls, (controls[keep], states)
 

@@ -189,6 +189,7 @@ class WorkerPool(RolloutBackend):
         self._run_config[horizon.VIEW_KEY] = data  # the factory's dict: replacements start on the view
         self.problem = horizon.build_problem(self._run_config)
         self._nominal, self._nominal_ref, self._candidate_owners = None, None, []
+        self._kept_controls = None
         calls = [(slot, slot.actor.set_view.remote(data)) for slot in list(self.slots.live)]
         for slot, ref in calls:
             if not fetch(ref).ok:
@@ -208,7 +209,8 @@ class WorkerPool(RolloutBackend):
         return self._forward(np.asarray(controls, dtype=float), None)
 
     def accepted_states(self, controls: np.ndarray) -> tuple[np.ndarray, int]:
-        """Sent to the worker that simulated the candidate, which answers from its cache (0 simulations)."""
+        """Sent to the worker that simulated the candidate, which answers from its cache (0 simulations) where
+        the line search kept its states (:func:`~roilqr_dist.closed_loop.kept_rows`), else by a forward pass (T)."""
         controls = np.asarray(controls, dtype=float)
         owner = next((wid for applied, wid in self._candidate_owners if np.array_equal(applied, controls)), None)
         kept = self._kept_controls is not None and any(np.array_equal(u, controls) for u in self._kept_controls)
