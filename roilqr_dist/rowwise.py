@@ -12,13 +12,16 @@ blocking, and the driver and a Ray worker run different thread counts.
 Here the order is the definition: alpha[i, k] accumulates x[i, j] Phi[j, k]
 over j = 0, 1, ..., n-1, and x[i, j] accumulates alpha[i, k] Phi[j, k] over
 k = 0, ..., p-1, each from 0.0, with ``fastmath`` off (no reassociation, no
-contraction into FMA).  Rows go through in blocks of at most ``_ROWS`` that share
-each load of Phi (one pass over the basis per block, not per row); a block's rows
-never mix, so a row's result is the same in any batch, any block size or
-position and on any thread.  Threads split the blocks (``prange``, blocks made
-small enough that every thread gets one) once a batch holds PARALLEL_MIN_WORK
-multiply-adds, as the simulator kernels do (:mod:`roilqr_dist.problems.kernels`,
-whose thread count this shares).
+contraction into FMA).  Projections take rows in blocks of at most ``_ROWS``
+that share each load of Phi (one pass over the basis per block, not per row); a
+block's rows never mix, so a row's result is the same in any batch, any block
+size or position and on any thread.  Threads split the blocks (``prange``,
+blocks made small enough that every thread gets one) once a batch holds
+PARALLEL_MIN_WORK multiply-adds, as the simulator kernels do
+(:mod:`roilqr_dist.problems.kernels`, whose thread count this shares).  A lift's
+sums run over modes, not states, so threads split its states instead: each
+tile of Phi is read once a call for all the rows (a perturbation call at 512²
+holds 4 rows, and per-block passes read the basis twice as often as the rows).
 
 The perturbation rollouts' passes are fused (:func:`antithetic_states`,
 :func:`project_half_difference`), and the costs' norms take the goal off on
@@ -123,20 +126,23 @@ def _project_block(x, y, mode, phi, out, first, last):
 
 
 @njit(cache=True)
-def _lift_block(rows_t, base, alpha, phi, plus, minus, antithetic, first, last):
-    """plus[r] = Phi alpha[r], or base[t_r] + Phi alpha[r] and minus[r] = base[t_r] - Phi alpha[r].
+def _lift_tiles(rows_t, base, alpha, phi, plus, minus, antithetic, first, last):
+    """plus[r] = Phi alpha[r], or base[t_r] + Phi alpha[r] and minus[r] = base[t_r] - Phi alpha[r], every row r,
+    on the states of tiles [first, last) of _TILE states.
 
-    In tiles of _TILE states: the tile of Phi is transposed once for the block's rows, so that each
-    row's sums run over the tile's states as vectors (entry j still sums its modes k = 0, 1, ...).
+    Each tile of Phi is transposed once for all the rows, so that a row's sums run over the tile's
+    states as vectors (entry j still sums its modes k = 0, 1, ...) and the basis is read from memory
+    once a call, however many rows: a split by states, not rows, so threads share no tile.
     """
     n, p = phi.shape
     pt, s = np.empty((p, _TILE)), np.empty(_TILE)
-    for j0 in range(0, n, _TILE):
+    for tile in range(first, last):
+        j0 = tile * _TILE
         w = min(_TILE, n - j0)
         for k in range(p):
             for j in range(w):
                 pt[k, j] = phi[j0 + j, k]
-        for r in range(first, last):
+        for r in range(alpha.shape[0]):
             for j in range(w):
                 s[j] = 0.0
             for k in range(p):
@@ -169,16 +175,21 @@ def _project_par(x, y, mode, phi, out, size):
         _project_block(x, y, mode, phi, out, b * size, min(b * size + size, x.shape[0]))
 
 
-@njit(cache=True)
-def _lift_ser(rows_t, base, alpha, phi, plus, minus, antithetic, size):
-    for first in range(0, alpha.shape[0], size):
-        _lift_block(rows_t, base, alpha, phi, plus, minus, antithetic, first, min(first + size, alpha.shape[0]))
-
-
 @njit(cache=True, parallel=True)
-def _lift_par(rows_t, base, alpha, phi, plus, minus, antithetic, size):
-    for b in prange((alpha.shape[0] + size - 1) // size):
-        _lift_block(rows_t, base, alpha, phi, plus, minus, antithetic, b * size, min(b * size + size, alpha.shape[0]))
+def _lift_par(rows_t, base, alpha, phi, plus, minus, antithetic, chunks):
+    tiles = (phi.shape[0] + _TILE - 1) // _TILE
+    for c in prange(chunks):
+        _lift_tiles(rows_t, base, alpha, phi, plus, minus, antithetic, c * tiles // chunks, (c + 1) * tiles // chunks)
+
+
+def _lifted(rows_t, base, alpha, phi, plus, minus, antithetic) -> None:
+    """The lift on the calling thread, or on every thread (a share of the tiles each) once worth waking them."""
+    n, p = phi.shape
+    threads = get_num_threads()
+    if alpha.shape[0] * n * max(p, 1) < PARALLEL_MIN_WORK or threads < 2 or n <= _TILE:
+        _lift_tiles(rows_t, base, alpha, phi, plus, minus, antithetic, 0, (n + _TILE - 1) // _TILE)
+    else:
+        _lift_par(rows_t, base, alpha, phi, plus, minus, antithetic, min(threads, (n + _TILE - 1) // _TILE))
 
 
 def _plan(rows: int, n: int, p: int) -> tuple[bool, int]:
@@ -256,8 +267,7 @@ def lift(phi: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     alpha, phi = _c(alpha), _c(phi)
     out = np.empty((alpha.shape[0], phi.shape[0]))
     if alpha.shape[0]:
-        threaded, size = _plan(alpha.shape[0], *phi.shape)
-        (_lift_par if threaded else _lift_ser)(_NO_ROWS, _NO_BASE, alpha, phi, out, out, False, size)
+        _lifted(_NO_ROWS, _NO_BASE, alpha, phi, out, out, False)
     return out
 
 
@@ -267,9 +277,7 @@ def antithetic_states(
     """plus[r] = states[t_r] + Phi alpha[r] and minus[r] = states[t_r] - Phi alpha[r], into C-ordered [B, n]."""
     alpha, phi = _c(alpha), _c(phi)
     if alpha.shape[0]:
-        threaded, size = _plan(alpha.shape[0], *phi.shape)
-        kernel = _lift_par if threaded else _lift_ser
-        kernel(_c(rows_t, np.int64), _c(states), alpha, phi, plus, minus, True, size)
+        _lifted(_c(rows_t, np.int64), _c(states), alpha, phi, plus, minus, True)
 
 
 @njit(cache=True)
