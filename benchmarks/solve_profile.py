@@ -22,6 +22,12 @@ comes from the run's own ``summary.json``:
 * **start + results** -- the process wall time less the solver's: imports,
   the cluster's start and stop, results and plots.
 
+Before the timed runs, one untimed serial iteration of each problem and
+dimension's first case fills numba's cache, as a user's second run finds it
+(a grid that large, so that the threaded variants compile too): in a fresh clone
+the first case otherwise compiles the row-wise kernels inside its rollouts
+(allen_cahn 256² read 82 % rollout work so).
+
     python benchmarks/solve_profile.py            # allen_cahn 256², 512², 64³ and cahn_hilliard 64³ (about 10 min here)
     python benchmarks/solve_profile.py --quick    # allen_cahn 64² and 16³, into benchmarks/results/quick/
     python benchmarks/solve_profile.py --smoke --out /tmp/x
@@ -96,9 +102,19 @@ def run_case(problem: str, overrides: dict[str, Any], flags: list[str], tmp: str
     }
 
 
+def warm_up(cases: list[tuple[str, dict[str, Any]]], tmp: str) -> None:
+    """One untimed serial iteration per (problem, dimension): numba's cache compiled, as for a user."""
+    seen = set()
+    for problem, overrides in cases:
+        if (problem, overrides.get("dim", 2)) not in seen:
+            seen.add((problem, overrides.get("dim", 2)))
+            run_case(problem, {**overrides, "max_iter": 1}, ["--backend", "serial"], tmp)
+
+
 def measure(cases: list[tuple[str, dict[str, Any]]]) -> list[dict[str, Any]]:
     rows = []
     with tempfile.TemporaryDirectory(prefix="rqp-", dir="/tmp") as tmp:
+        warm_up(cases, tmp)
         for problem, overrides in cases:
             for name, flags in BACKENDS:
                 row = {"case": label(problem, overrides), "backend": name}
