@@ -46,10 +46,40 @@ class BasisState:
     memory: tuple[np.ndarray, ...] = ()  # remembered trajectories [T+1, n_x], oldest first
     level: int = POD
 
-    def snapshots(self, states: np.ndarray, goal: np.ndarray | None) -> np.ndarray:
-        """Snapshot matrix [n_x, m]: the nominal trajectory, the goal (if given) and the memory."""
-        cols = [states.T] + ([goal[:, None]] if goal is not None else []) + [m.T for m in self.memory]
-        return np.hstack(cols)
+    def snapshots(
+        self, states: np.ndarray, goal: np.ndarray | None, buffer: SnapshotBuffer | None = None
+    ) -> np.ndarray:
+        """Snapshot matrix [n_x, m]: the nominal trajectory, the goal (if given) and the memory.
+
+        Its columns are contiguous (the transpose of the rows stacked), the layout ``np.hstack``
+        of the transposes gives, so BLAS sees the same operands: ``buffer`` keeps its memory.
+        """
+        rows = [states] + ([goal[None, :]] if goal is not None else []) + list(self.memory)
+        out = (buffer or SnapshotBuffer()).rows(sum(r.shape[0] for r in rows), states.shape[1])
+        at = 0
+        for r in rows:
+            out[at : at + r.shape[0]] = r
+            at += r.shape[0]
+        return out.T
+
+
+class SnapshotBuffer:
+    """The snapshot matrix's memory, kept from one iteration to the next of a solve.
+
+    Why: with two remembered trajectories the matrix is 71 MB at 512², above what
+    the allocator reuses, and memory a process touches for the first time is slow
+    (docs/performance.md, *Fresh pages*): filling a fresh one took 39 ms an iteration.
+    """
+
+    def __init__(self) -> None:
+        self._rows = np.empty((0, 0))
+
+    def rows(self, m: int, n: int) -> np.ndarray:
+        """A C-ordered [m, n] array to write over (grown, never shrunk, as the memory grows)."""
+        if self._rows.shape[1] != n or self._rows.shape[0] < m:
+            self._rows = np.empty((0, 0))  # let the old one go before the new one is touched
+            self._rows = np.empty((m, n))
+        return self._rows[:m]
 
 
 def unit_step_index(step_sizes: np.ndarray) -> int:

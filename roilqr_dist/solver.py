@@ -170,6 +170,7 @@ class _Run:
     box: Limits | None  # None: the unconstrained code path, bit for bit
     step_sizes: np.ndarray
     adapting: bool
+    snapshots: adaptive.SnapshotBuffer = field(default_factory=adaptive.SnapshotBuffer)
 
 
 class _Clock:
@@ -193,7 +194,7 @@ def pod_step(run: _Run, states: np.ndarray, basis: adaptive.BasisState) -> tuple
     cfg, problem = run.cfg, run.problem
     if cfg.basis == "identity" or basis.level == adaptive.FULL_ORDER:
         return None, problem.n_x, 1.0
-    snapshots = basis.snapshots(states, problem.goal if cfg.snapshots_include_goal else None)
+    snapshots = basis.snapshots(states, problem.goal if cfg.snapshots_include_goal else None, run.snapshots)
     energy = 1.0 if basis.level == adaptive.ALL_MODES else cfg.energy
     pod = pod_basis(snapshots, energy, cfg.max_modes or None)
     return pod.modes, pod.p, pod.captured

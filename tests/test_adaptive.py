@@ -122,3 +122,28 @@ def test_resume_with_remembered_trajectories_is_bit_identical(tmp_path):
         straight = solve(prob, longer, backend)
     np.testing.assert_array_equal(resumed.controls, straight.controls)
     assert [r.modes for r in resumed.records] == [r.modes for r in straight.records]
+
+
+def test_the_kept_snapshot_buffer_gives_the_stacked_matrix_and_its_pod_bit_for_bit():
+    """BasisState.snapshots into a kept buffer, as the memory grows and shrinks: np.hstack's matrix, layout and POD."""
+    from roilqr_dist.adaptive import BasisState, SnapshotBuffer
+    from roilqr_dist.pod import pod_basis
+
+    rng = np.random.default_rng(5)
+    n, t1 = 3000, 6
+    goal, buffer = rng.standard_normal(n), SnapshotBuffer()
+    trajectories = [rng.standard_normal((t1, n)) for _ in range(4)]
+    for memory, with_goal in [
+        ((), True),
+        (tuple(trajectories[:1]), True),
+        (tuple(trajectories[:2]), False),
+        ((), True),
+    ]:
+        state, states = BasisState(memory), rng.standard_normal((t1, n))
+        g = goal if with_goal else None
+        expected = np.hstack([states.T] + ([g[:, None]] if with_goal else []) + [m.T for m in memory])
+        got = state.snapshots(states, g, buffer)
+        assert np.array_equal(got, expected) and got.strides == expected.strides
+        a, b = pod_basis(got, 0.999999), pod_basis(expected, 0.999999)
+        assert np.array_equal(a.modes, b.modes) and np.array_equal(a.eigenvalues, b.eigenvalues)
+    assert np.array_equal(BasisState().snapshots(states, goal), state.snapshots(states, goal, buffer))
