@@ -126,11 +126,14 @@ def remember(state: BasisState, trajectory: np.ndarray, max_memory: int) -> Basi
 
 
 def adapt(
-    state: BasisState, linearised_at: np.ndarray, accepted: bool, trusted: bool, max_memory: int
+    state: BasisState, linearised_at: np.ndarray, accepted: bool, trusted: bool, max_memory: int, top: int = FULL_ORDER
 ) -> tuple[BasisState, bool]:
     """The next BasisState, and whether anything changed (False: the ladder is exhausted).
 
-    ``linearised_at`` is the nominal trajectory this iteration's model was built around.
+    ``linearised_at`` is the nominal trajectory this iteration's model was built around.  ``top`` is
+    the highest rung allowed: ALL_MODES where a full-order iteration would not fit the memory budget
+    (:func:`roilqr_dist.ram.full_order_fits`; at 512² its least squares alone want terabytes), so
+    the ladder ends there and the loop stops as ``stalled`` instead of failing to allocate.
     """
     if trusted and accepted:
         return BasisState(state.memory, POD), state.level != POD
@@ -138,6 +141,6 @@ def adapt(
         remembered = remember(state, linearised_at, max_memory)
         if remembered is not state:
             return remembered, True
-    if state.level < FULL_ORDER:
+    if state.level < top:
         return BasisState(state.memory, state.level + 1), True
     return state, False

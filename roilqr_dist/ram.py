@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from .errors import ConfigError
@@ -132,6 +132,12 @@ def estimate(
         "kernels": 2 * threads * n_x,
     }
     return Estimate({k: float(v) * DOUBLE for k, v in parts.items() if v})
+
+
+def full_order_fits(n_x: int, n_u: int, horizon: int, solver: Any) -> bool:
+    """Whether one full-order iteration (the basis adaptation's last rung) fits the driver's memory budget."""
+    identity = replace(solver, basis="identity", max_modes=0)
+    return estimate(n_x, n_u, horizon, identity, "driver").total <= budget_bytes()[0]
 
 
 def declared_sizes(problem_config: Any) -> tuple[int, int, int] | None:

@@ -35,6 +35,7 @@ from .initial import initial_controls, projected_initial
 from .limits import Limits
 from .pod import pod_basis
 from .problems.base import Problem
+from .ram import full_order_fits
 from .rollouts import SIMULATOR, Gains, Nominal, PerturbSpec
 from .step import MAX_ATTEMPTS, Attempt, ReducedModel, open_loop_step, regularised_step
 from .stopping import STOP_MESSAGES, no_progress_since_check, resumed_stop
@@ -171,6 +172,7 @@ class _Run:
     step_sizes: np.ndarray
     adapting: bool
     snapshots: adaptive.SnapshotBuffer = field(default_factory=adaptive.SnapshotBuffer)
+    top_level: int = adaptive.FULL_ORDER  # ALL_MODES where a full-order iteration does not fit the memory budget
 
 
 class _Clock:
@@ -289,14 +291,14 @@ def iterate(run: _Run, work: LoopState, states: np.ndarray, cost: float):
         trusted = adaptive.is_trusted(trust, cfg.trust)
         if run.adapting:
             shrink = trusted or adaptive.is_small(predicted, cfg.tol)
-            work.basis_state, changed = adaptive.adapt(basis, states, True, shrink, cfg.memory)
+            work.basis_state, changed = adaptive.adapt(basis, states, True, shrink, cfg.memory, run.top_level)
         states, cost = accept(run, attempt.controls, work)
         controls = work.controls = attempt.controls
         clock.lap("forward")
         settled = cost / old_cost >= 1.0 - cfg.tol and not (changed and not trusted)
     else:
         if run.adapting:
-            work.basis_state, changed = adaptive.adapt(basis, states, False, False, cfg.memory)
+            work.basis_state, changed = adaptive.adapt(basis, states, False, False, cfg.memory, run.top_level)
         settled = not changed
     stop, check, pool = None, {}, backend.phase_stats()
     if settled:
@@ -354,6 +356,7 @@ def solve(
     """Run RO-ILQR (or ILQR with the identity basis) until certified, stalled, or max_iter."""
     started = time.perf_counter()
     limits = cfg.limits(problem)
+    fits = full_order_fits(problem.n_x, problem.n_u, problem.horizon, cfg)  # the adaptation's last rung
     run = _Run(
         problem=problem,
         cfg=cfg,
@@ -362,6 +365,7 @@ def solve(
         box=limits if limits.bounded else None,
         step_sizes=np.asarray(cfg.steps, dtype=float),
         adapting=cfg.adapt and cfg.basis == "pod",
+        top_level=adaptive.FULL_ORDER if fits else adaptive.ALL_MODES,
     )
     work = resume or LoopState(0, initial_controls(problem, cfg), cfg.mu_init, float("nan"))
     elapsed_before = work.seconds

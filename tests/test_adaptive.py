@@ -147,3 +147,32 @@ def test_the_kept_snapshot_buffer_gives_the_stacked_matrix_and_its_pod_bit_for_b
         a, b = pod_basis(got, 0.999999), pod_basis(expected, 0.999999)
         assert np.array_equal(a.modes, b.modes) and np.array_equal(a.eigenvalues, b.eigenvalues)
     assert np.array_equal(BasisState().snapshots(states, goal), state.snapshots(states, goal, buffer))
+
+
+def test_the_ladder_ends_below_full_order_where_that_does_not_fit_the_memory_budget(monkeypatch):
+    """A 1-mode model on KS climbs to the full-order rung; under a budget that fits POD but not full order it
+    never takes it (at 512² that rung's least squares would want terabytes), and the solve still ends."""
+    import dataclasses
+
+    from roilqr_dist import SerialBackend, ram, resolve, solve
+
+    run = resolve("kuramoto_sivashinsky", {"max_modes": 1, "max_iter": 12})
+    prob = run.build_problem()
+    sizes = (prob.n_x, prob.n_u, prob.horizon)
+    reduced = ram.estimate(*sizes, run.solver).total
+    full = ram.estimate(*sizes, dataclasses.replace(run.solver, basis="identity", max_modes=0)).total
+    assert reduced < full and ram.full_order_fits(*sizes, run.solver)
+
+    def levels():
+        with SerialBackend(prob) as backend:
+            result = solve(prob, run.solver, backend)
+        return [r.basis_level for r in result.records], result
+
+    climbed, _ = levels()
+    assert "full order" in climbed and "all modes" in climbed
+    monkeypatch.setenv(ram.ENV, repr((reduced + full) / 2 / 1e9))
+    assert not ram.full_order_fits(*sizes, run.solver)
+    capped, result = levels()
+    assert "full order" not in capped and "all modes" in capped
+    assert capped[: climbed.index("full order")] == climbed[: climbed.index("full order")]
+    assert np.isfinite(result.final_cost) and result.stop_reason
