@@ -26,9 +26,11 @@ Whatever the model says, only the full-order certificate of
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from .ram import full_order_fits
 from .riccati import BackwardResult
 
 # Levels of the escalation ladder.
@@ -144,3 +146,8 @@ def adapt(
     if state.level < top:
         return BasisState(state.memory, state.level + 1), True
     return state, False
+
+
+def top_rung(n_x: int, n_u: int, horizon: int, solver: Any) -> int:
+    """FULL_ORDER where one full-order iteration fits the memory budget, else ALL_MODES (see :func:`adapt`)."""
+    return FULL_ORDER if full_order_fits(n_x, n_u, horizon, solver) else ALL_MODES

@@ -35,15 +35,13 @@ from .initial import initial_controls, projected_initial
 from .limits import Limits
 from .pod import pod_basis
 from .problems.base import Problem
-from .ram import full_order_fits
 from .rollouts import SIMULATOR, Gains, Nominal, PerturbSpec
 from .step import MAX_ATTEMPTS, Attempt, ReducedModel, open_loop_step, regularised_step
 from .stopping import STOP_MESSAGES, no_progress_since_check, resumed_stop
 from .sysid import identify_with_holdout
 
 PHASES = ("forward", "pod", "rollouts", "identification", "backward", "line_search", "certificate")
-# One-step simulations are counted per phase of the loop.
-SIMULATION_PHASES = ("forward", "rollouts", "line_search", "certificate")
+SIMULATION_PHASES = ("forward", "rollouts", "line_search", "certificate")  # the phases that count one-step simulations
 # Re-exported: the update (roilqr_dist.step), the stop rules (.stopping) and the initial guess (.initial).
 __all__ = [
     "MAX_ATTEMPTS",
@@ -172,7 +170,7 @@ class _Run:
     step_sizes: np.ndarray
     adapting: bool
     snapshots: adaptive.SnapshotBuffer = field(default_factory=adaptive.SnapshotBuffer)
-    top_level: int = adaptive.FULL_ORDER  # ALL_MODES where a full-order iteration does not fit the memory budget
+    top_level: int = adaptive.FULL_ORDER  # the adaptation's highest rung (adaptive.top_rung)
 
 
 class _Clock:
@@ -356,7 +354,6 @@ def solve(
     """Run RO-ILQR (or ILQR with the identity basis) until certified, stalled, or max_iter."""
     started = time.perf_counter()
     limits = cfg.limits(problem)
-    fits = full_order_fits(problem.n_x, problem.n_u, problem.horizon, cfg)  # the adaptation's last rung
     run = _Run(
         problem=problem,
         cfg=cfg,
@@ -365,7 +362,7 @@ def solve(
         box=limits if limits.bounded else None,
         step_sizes=np.asarray(cfg.steps, dtype=float),
         adapting=cfg.adapt and cfg.basis == "pod",
-        top_level=adaptive.FULL_ORDER if fits else adaptive.ALL_MODES,
+        top_level=adaptive.top_rung(problem.n_x, problem.n_u, problem.horizon, cfg),
     )
     work = resume or LoopState(0, initial_controls(problem, cfg), cfg.mu_init, float("nan"))
     elapsed_before = work.seconds
