@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from .ram import full_order_fits
+from .ram import full_order_fits, remembered_that_fit
 from .riccati import BackwardResult
 
 # Levels of the escalation ladder.
@@ -148,6 +148,15 @@ def adapt(
     return state, False
 
 
-def top_rung(n_x: int, n_u: int, horizon: int, solver: Any) -> int:
-    """FULL_ORDER where one full-order iteration fits the memory budget, else ALL_MODES (see :func:`adapt`)."""
-    return FULL_ORDER if full_order_fits(n_x, n_u, horizon, solver) else ALL_MODES
+@dataclass(frozen=True)
+class Ladder:
+    """What the adaptation may use in one solve, from the memory budget (:func:`ladder`)."""
+
+    top: int  # the highest rung: FULL_ORDER, or ALL_MODES where a full-order iteration does not fit
+    memory: int  # the most trajectories it may remember: the config's ``memory``, or fewer where they do not fit
+
+
+def ladder(n_x: int, n_u: int, horizon: int, solver: Any) -> Ladder:
+    """The rungs and the memory that fit the budget (:mod:`roilqr_dist.ram`); see :func:`adapt`."""
+    top = FULL_ORDER if full_order_fits(n_x, n_u, horizon, solver) else ALL_MODES
+    return Ladder(top, remembered_that_fit(n_x, n_u, horizon, solver))

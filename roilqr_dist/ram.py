@@ -30,7 +30,15 @@ steps), the arrays of the loop alive at the same time, each counted once:
   a unit of another size keeps them while it fills a new array), plus 4 E n_x of step work;
 * identification and gains: T (p + n_u)^2 for the least squares and the
   Riccati matrices, times 4;
-* the compiled kernels: two grids per row on each thread, 2 threads n_x.
+* the compiled kernels: two grids per row on each thread, 2 threads n_x;
+* the basis adaptation's M remembered trajectories, 2 M (T + 1) n_x (each, and
+  its rows in the snapshot matrix), with p up to min(n_x, T + 2 + M (T + 1)).
+
+The check before a run takes M = 0.  During the solve the adaptation remembers
+at most :func:`remembered_that_fit` trajectories (the config's ``memory`` where
+the budget holds them), and climbs to a full-order iteration only where
+:func:`full_order_fits`: a run that passed the check stays within the budget
+whatever the ladder does (:mod:`roilqr_dist.adaptive`).
 
 It is an upper bound by design: p is taken at its largest and the
 perturbation call and the line search are counted as if alive together.
@@ -107,16 +115,26 @@ def budget_bytes() -> tuple[float, str]:
 
 
 def estimate(
-    n_x: int, n_u: int, horizon: int, solver: Any, role: str = "driver", threads: int | None = None
+    n_x: int,
+    n_u: int,
+    horizon: int,
+    solver: Any,
+    role: str = "driver",
+    threads: int | None = None,
+    remembered: int = 0,
 ) -> Estimate:
-    """Peak bytes of a solve with these sizes and solver settings (see the module docstring)."""
+    """Peak bytes of a solve with these sizes and solver settings (see the module docstring).
+
+    ``remembered``: trajectories the basis adaptation holds, each (T + 1) n_x twice (itself and its
+    rows in the snapshot matrix), and p up to the rank of the larger snapshot set.
+    """
     # imported here: rollouts imports pyarrow, and this module is imported early by config
     from .closed_loop import kept_count
     from .rollouts import pairs_per_call
 
     t, e = horizon, len(solver.steps)
     pod = solver.basis != "identity"
-    p = min(n_x, t + 2) if pod else n_x
+    p = min(n_x, t + 2 + remembered * (t + 1)) if pod else n_x
     if solver.max_modes:
         p = min(p, solver.max_modes)
     n = max(solver.pairs, p + n_u)
@@ -130,8 +148,20 @@ def estimate(
         "line search": 2 * kept_count(e, t, n_x) * (t + 1) * n_x + 4 * e * n_x,
         "identification and gains": 4 * t * (p + n_u) ** 2 if role == "driver" else 0,
         "kernels": 2 * threads * n_x,
+        "remembered trajectories": 2 * remembered * (t + 1) * n_x if pod and role == "driver" else 0,
     }
     return Estimate({k: float(v) * DOUBLE for k, v in parts.items() if v})
+
+
+def remembered_that_fit(n_x: int, n_u: int, horizon: int, solver: Any) -> int:
+    """The most trajectories (at most ``solver.memory``) the basis adaptation may remember within the budget.
+
+    Why: the check before a run counts none, and an adaptive solve on a large grid that remembered its
+    default 20 would hold 2 * 20 (T + 1) n_x more doubles and a basis of up to 20 (T + 1) more modes.
+    """
+    budget = budget_bytes()[0]
+    fits = [m for m in range(solver.memory + 1) if estimate(n_x, n_u, horizon, solver, remembered=m).total <= budget]
+    return max(fits, default=0)
 
 
 def full_order_fits(n_x: int, n_u: int, horizon: int, solver: Any) -> bool:

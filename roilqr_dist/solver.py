@@ -169,8 +169,8 @@ class _Run:
     box: Limits | None  # None: the unconstrained code path, bit for bit
     step_sizes: np.ndarray
     adapting: bool
+    ladder: adaptive.Ladder  # the adaptation's highest rung and memory within the memory budget
     snapshots: adaptive.SnapshotBuffer = field(default_factory=adaptive.SnapshotBuffer)
-    top_level: int = adaptive.FULL_ORDER  # the adaptation's highest rung (adaptive.top_rung)
 
 
 class _Clock:
@@ -289,14 +289,14 @@ def iterate(run: _Run, work: LoopState, states: np.ndarray, cost: float):
         trusted = adaptive.is_trusted(trust, cfg.trust)
         if run.adapting:
             shrink = trusted or adaptive.is_small(predicted, cfg.tol)
-            work.basis_state, changed = adaptive.adapt(basis, states, True, shrink, cfg.memory, run.top_level)
+            work.basis_state, changed = adaptive.adapt(basis, states, True, shrink, run.ladder.memory, run.ladder.top)
         states, cost = accept(run, attempt.controls, work)
         controls = work.controls = attempt.controls
         clock.lap("forward")
         settled = cost / old_cost >= 1.0 - cfg.tol and not (changed and not trusted)
     else:
         if run.adapting:
-            work.basis_state, changed = adaptive.adapt(basis, states, False, False, cfg.memory, run.top_level)
+            work.basis_state, changed = adaptive.adapt(basis, states, False, False, run.ladder.memory, run.ladder.top)
         settled = not changed
     stop, check, pool = None, {}, backend.phase_stats()
     if settled:
@@ -315,7 +315,7 @@ def iterate(run: _Run, work: LoopState, states: np.ndarray, cost: float):
             clock.lap("line_search")
             if refined.accepted:
                 if run.adapting:  # the reduced model missed where the step goes: show it the trajectory left
-                    work.basis_state = adaptive.remember(work.basis_state, states, cfg.memory)
+                    work.basis_state = adaptive.remember(work.basis_state, states, run.ladder.memory)
                 states, cost = accept(run, refined.controls, work)
                 controls = work.controls = refined.controls
                 check["refine_step"] = refined.step_size
@@ -362,7 +362,7 @@ def solve(
         box=limits if limits.bounded else None,
         step_sizes=np.asarray(cfg.steps, dtype=float),
         adapting=cfg.adapt and cfg.basis == "pod",
-        top_level=adaptive.top_rung(problem.n_x, problem.n_u, problem.horizon, cfg),
+        ladder=adaptive.ladder(problem.n_x, problem.n_u, problem.horizon, cfg),
     )
     work = resume or LoopState(0, initial_controls(problem, cfg), cfg.mu_init, float("nan"))
     elapsed_before = work.seconds

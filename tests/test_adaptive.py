@@ -176,3 +176,25 @@ def test_the_ladder_ends_below_full_order_where_that_does_not_fit_the_memory_bud
     assert "full order" not in capped and "all modes" in capped
     assert capped[: climbed.index("full order")] == climbed[: climbed.index("full order")]
     assert np.isfinite(result.final_cost) and result.stop_reason
+
+
+def test_the_memory_is_capped_where_remembered_trajectories_would_not_fit_the_budget(monkeypatch):
+    """The check before a run counts no remembered trajectories; during the solve the adaptation remembers
+    only as many as the budget holds (each (T + 1) n_x twice, and a basis up to the larger set's rank)."""
+    from roilqr_dist import SerialBackend, ram, resolve, solve
+
+    run = resolve("kuramoto_sivashinsky", {"max_modes": 1, "max_iter": 12})
+    prob = run.build_problem()
+    sizes = (prob.n_x, prob.n_u, prob.horizon)
+    peaks = [ram.estimate(*sizes, run.solver, remembered=m).total for m in range(4)]
+    assert peaks == sorted(peaks) and peaks[0] == ram.estimate(*sizes, run.solver).total
+    assert adaptive.ladder(*sizes, run.solver).memory == run.solver.memory  # the default budget holds all 20
+
+    def memories():
+        with SerialBackend(prob) as backend:
+            return [r.memory for r in solve(prob, run.solver, backend).records]
+
+    assert max(memories()) >= 3
+    monkeypatch.setenv(ram.ENV, repr((peaks[1] + peaks[2]) / 2 / 1e9))
+    assert adaptive.ladder(*sizes, run.solver) == adaptive.Ladder(adaptive.ALL_MODES, 1)
+    assert max(memories()) == 1
