@@ -93,14 +93,24 @@ def available_bytes() -> tuple[float, str]:
                     return float(line.split()[1]) * 1024, "MemAvailable"
     except OSError:
         pass
+    return physical_bytes()
+
+
+def physical_bytes() -> tuple[float, str]:
+    """This machine's physical memory, and where the figure came from."""
     try:
         return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")), "physical memory"
     except (ValueError, OSError, AttributeError):  # pragma: no cover - exotic platforms
         return math.inf, "unknown"
 
 
-def budget_bytes() -> tuple[float, str]:
-    """The budget in bytes and a few words saying where it came from."""
+def budget_bytes(stable: bool = False) -> tuple[float, str]:
+    """The budget in bytes and a few words saying where it came from.
+
+    ``stable``: of the physical memory, not of what is available now, unless ``ENV`` is set.  The
+    adaptation's limits use it: they decide the iterates, so they must not move with the load or with
+    a Ray pool's own pages, or a resumed or pooled run would leave the serial one's bits.
+    """
     text = os.environ.get(ENV)
     if text is not None:
         try:
@@ -110,7 +120,7 @@ def budget_bytes() -> tuple[float, str]:
         if not (math.isfinite(value) and value > 0):
             raise ConfigError(f"{ENV} must be a number of GB > 0, got {text!r}")
         return value * GB, f"{ENV} = {text}"
-    avail, source = available_bytes()
+    avail, source = physical_bytes() if stable else available_bytes()
     return BUDGET_FRACTION * avail, f"{BUDGET_FRACTION:.0%} of {source} {avail / GB:.3g} GB"
 
 
@@ -159,15 +169,15 @@ def remembered_that_fit(n_x: int, n_u: int, horizon: int, solver: Any) -> int:
     Why: the check before a run counts none, and an adaptive solve on a large grid that remembered its
     default 20 would hold 2 * 20 (T + 1) n_x more doubles and a basis of up to 20 (T + 1) more modes.
     """
-    budget = budget_bytes()[0]
+    budget = budget_bytes(stable=True)[0]
     fits = [m for m in range(solver.memory + 1) if estimate(n_x, n_u, horizon, solver, remembered=m).total <= budget]
     return max(fits, default=0)
 
 
 def full_order_fits(n_x: int, n_u: int, horizon: int, solver: Any) -> bool:
-    """Whether one full-order iteration (the basis adaptation's last rung) fits the driver's memory budget."""
+    """Whether one full-order iteration (the basis adaptation's last rung) fits the (stable) memory budget."""
     identity = replace(solver, basis="identity", max_modes=0)
-    return estimate(n_x, n_u, horizon, identity, "driver").total <= budget_bytes()[0]
+    return estimate(n_x, n_u, horizon, identity, "driver").total <= budget_bytes(stable=True)[0]
 
 
 def declared_sizes(problem_config: Any) -> tuple[int, int, int] | None:

@@ -334,10 +334,11 @@ def warm() -> None:
     global PARALLEL_MIN_WORK
     saved, PARALLEL_MIN_WORK = PARALLEL_MIN_WORK, 0
     try:
-        phi, states = np.eye(3, 2), np.ones((2, 3))
+        n = _TILE + 1  # more than one tile: a lift threads over tiles
+        phi, states = np.eye(n, 2), np.ones((2, n))
         for rows in (1, 2 * _ROWS):
-            project(phi, np.ones((rows, 3))), lift(phi, np.ones((rows, 2)))
-            plus, minus = np.empty((rows, 3)), np.empty((rows, 3))
+            project(phi, np.ones((rows, n))), lift(phi, np.ones((rows, 2)))
+            plus, minus = np.empty((rows, n)), np.empty((rows, n))
             antithetic_states(phi, states, np.zeros(rows, np.int64), np.ones((rows, 2)), plus, minus)
             project_half_difference(phi, plus, minus), project_deviation(phi, plus, states[0])
         squared_distances(np.ones((2, 3)), np.zeros(3)), finite_rows(np.ones((2, 3)))

@@ -132,3 +132,19 @@ def test_the_old_module_name_is_the_same_module():
     import importlib
 
     assert importlib.import_module("roilqr_dist.memory") is ram
+
+
+def test_the_adaptations_budget_is_stable_the_checks_is_what_is_available(monkeypatch):
+    """The ladder's limits decide the iterates, so their budget is of physical memory (or ROILQR_MEMORY_BUDGET_GB),
+    never of what happens to be free: a resumed or pooled run must take the serial one's path."""
+    monkeypatch.delenv(ram.ENV, raising=False)
+    physical = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    assert ram.budget_bytes(stable=True)[0] == ram.BUDGET_FRACTION * physical
+    assert ram.budget_bytes()[0] <= ram.BUDGET_FRACTION * physical  # MemAvailable, at most the physical memory
+    hog = np.ones(1 << 27)  # 1 GB touched: what is available falls, the stable budget does not
+    try:
+        assert ram.budget_bytes(stable=True)[0] == ram.BUDGET_FRACTION * physical
+    finally:
+        del hog
+    monkeypatch.setenv(ram.ENV, "2.5")
+    assert ram.budget_bytes(stable=True)[0] == ram.budget_bytes()[0] == 2.5e9

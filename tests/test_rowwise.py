@@ -128,3 +128,20 @@ def test_the_closed_loops_projection_and_finite_check_equal_their_numpy_forms(n,
     assert np.array_equal(rowwise.finite_rows(x), np.all(np.isfinite(x), axis=1))
     assert list(rowwise.finite_rows(x)) == [True, False, True, False, False, True, False]
     assert rowwise.finite_rows(x[:0]).shape == (0,)
+
+
+def test_warm_compiles_every_kernel_serial_and_threaded():
+    """prewarm (deploy images, workers) runs rowwise.warm(): afterwards no kernel compiles inside a timed rollout.
+
+    In a fresh process, so that the test's own earlier calls cannot have compiled them."""
+    import subprocess
+    import sys
+
+    names = ["_lift_par", "_lift_tiles", "_project_par", "_project_ser", "_squared_distances", "_finite_rows"]
+    code = (
+        "from roilqr_dist import rowwise; rowwise.warm(); "
+        f"print(' '.join(str(len(getattr(rowwise, k).signatures)) for k in {names!r}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=600)
+    counts = dict(zip(names, map(int, out.stdout.split()), strict=True))
+    assert all(counts.values()), counts
