@@ -334,13 +334,13 @@ def warm() -> None:
     global PARALLEL_MIN_WORK
     saved, PARALLEL_MIN_WORK = PARALLEL_MIN_WORK, 0
     try:
-        n = _TILE + 1  # more than one tile: a lift threads over tiles
-        phi, states = np.eye(n, 2), np.ones((2, n))
-        for rows in (1, 2 * _ROWS):
-            project(phi, np.ones((rows, n))), lift(phi, np.ones((rows, 2)))
-            plus, minus = np.empty((rows, n)), np.empty((rows, n))
-            antithetic_states(phi, states, np.zeros(rows, np.int64), np.ones((rows, 2)), plus, minus)
-            project_half_difference(phi, plus, minus), project_deviation(phi, plus, states[0])
+        for n in (3, _TILE + 1):  # one tile: a lift on the calling thread; more: over the threads
+            phi, states = np.eye(n, 2), np.ones((2, n))
+            for rows in (1, 2 * _ROWS):
+                project(phi, np.ones((rows, n))), lift(phi, np.ones((rows, 2)))
+                plus, minus = np.empty((rows, n)), np.empty((rows, n))
+                antithetic_states(phi, states, np.zeros(rows, np.int64), np.ones((rows, 2)), plus, minus)
+                project_half_difference(phi, plus, minus), project_deviation(phi, plus, states[0])
         squared_distances(np.ones((2, 3)), np.zeros(3)), finite_rows(np.ones((2, 3)))
     finally:
         PARALLEL_MIN_WORK = saved
