@@ -70,7 +70,7 @@ class SnapshotBuffer:
 
     Why: with two remembered trajectories the matrix is 71 MB at 512², above what
     the allocator reuses, and memory a process touches for the first time is slow
-    (docs/performance.md, *Fresh pages*): filling a fresh one took 39 ms an iteration.
+    (docs/performance.md, *Fresh pages*): np.hstack took about 40 ms a call in a 512² solve (cProfile).
     """
 
     def __init__(self) -> None:
@@ -135,7 +135,7 @@ def adapt(
     ``linearised_at`` is the nominal trajectory this iteration's model was built around.  ``top`` is
     the highest rung allowed: ALL_MODES where a full-order iteration would not fit the memory budget
     (:func:`roilqr_dist.ram.full_order_fits`; at 512² its least squares alone want terabytes), so
-    the ladder ends there and the loop stops as ``stalled`` instead of failing to allocate.
+    the ladder ends there, the loop settles and the certificate decides, instead of failing to allocate.
     """
     if trusted and accepted:
         return BasisState(state.memory, POD), state.level != POD

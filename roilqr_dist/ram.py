@@ -37,8 +37,10 @@ steps), the arrays of the loop alive at the same time, each counted once:
 The check before a run takes M = 0.  During the solve the adaptation remembers
 at most :func:`remembered_that_fit` trajectories (the config's ``memory`` where
 the budget holds them), and climbs to a full-order iteration only where
-:func:`full_order_fits`: a run that passed the check stays within the budget
-whatever the ladder does (:mod:`roilqr_dist.adaptive`).
+:func:`full_order_fits`.  Both take the stable budget (of the physical memory,
+:func:`budget_bytes`), not the check's of what is available, so that they never
+move a run's path: whatever the ladder does stays within that budget
+(:mod:`roilqr_dist.adaptive`).
 
 It is an upper bound by design: p is taken at its largest and the
 perturbation call and the line search are counted as if alive together.

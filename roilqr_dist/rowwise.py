@@ -185,11 +185,11 @@ def _lift_par(rows_t, base, alpha, phi, plus, minus, antithetic, chunks):
 def _lifted(rows_t, base, alpha, phi, plus, minus, antithetic) -> None:
     """The lift on the calling thread, or on every thread (a share of the tiles each) once worth waking them."""
     n, p = phi.shape
-    threads = get_num_threads()
-    if alpha.shape[0] * n * max(p, 1) < PARALLEL_MIN_WORK or threads < 2 or n <= _TILE:
-        _lift_tiles(rows_t, base, alpha, phi, plus, minus, antithetic, 0, (n + _TILE - 1) // _TILE)
+    threads, tiles = get_num_threads(), (n + _TILE - 1) // _TILE
+    if alpha.shape[0] * n * max(p, 1) < PARALLEL_MIN_WORK or threads < 2 or tiles < 2:
+        _lift_tiles(rows_t, base, alpha, phi, plus, minus, antithetic, 0, tiles)
     else:
-        _lift_par(rows_t, base, alpha, phi, plus, minus, antithetic, min(threads, (n + _TILE - 1) // _TILE))
+        _lift_par(rows_t, base, alpha, phi, plus, minus, antithetic, min(threads, tiles))
 
 
 def _plan(rows: int, n: int, p: int) -> tuple[bool, int]:
