@@ -26,6 +26,7 @@ PROBLEMS = [
     ("cahn_hilliard", {"N": 13, "goal": "checkerboard", "K": 30}),
     ("allen_cahn", {"dim": 3, "N": 10, "K": 10}),
     ("cahn_hilliard", {"dim": 3, "N": 6, "K": 10, "goal": "checkerboard"}),
+    ("cahn_hilliard", {"dim": 3, "N": 5, "K": 10}),  # 3-D steps padded grids: an odd N, every cell near a wrap
     # 2-D grids from kernels.FLAT_MIN_2D run as one flat loop (their wrapped ends redone): both sides of it.
     ("allen_cahn", {"N": kernels.FLAT_MIN_2D, "K": 4, "goal": "checkerboard"}),
     ("cahn_hilliard", {"N": kernels.FLAT_MIN_2D + 1, "K": 4}),

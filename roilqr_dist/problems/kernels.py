@@ -130,7 +130,10 @@ def burgers(states: np.ndarray, controls: np.ndarray, substeps: int, adv: float,
 # (-2d phi) + phi_{i-1} + phi_{i+1} + phi_{j-1} + phi_{j+1} [+ phi_{k-1} + phi_{k+1}].  Grids are
 # [N, N] or [N, N, N] views.  A loop indexes views of its neighbours with one index, which the compiler
 # vectorises (computed offsets into one flat array ran 2-4x slower); a plane's interior lines run as
-# one loop over its flat [N^2] view (:func:`_potential_plane`), short grids line by line.  -2T, -h are
+# one loop over its flat [N^2] view (:func:`_potential_plane`), short grids line by line.  3-D grids
+# step in padded [N+2]^3 scratch grids whose ghost shell holds periodic copies, so a pass is one loop
+# over all N planes with no wrapped end apart (:func:`_potential_padded`): 1.1-1.2x faster at 64^3,
+# the same bits, since every real cell sees the same neighbours in the same order.  -2T, -h are
 # picked per cell from the uint8 region mask (1: region A), which costs one byte per cell instead of
 # sixteen.  Allen-Cahn: phi' = phi + (-mu) (M dt), one pass between two buffers.  Cahn-Hilliard:
 # -mu into a work grid, then phi += lap(-mu) (-M dt), centre term -4 (-mu) (3-D: -6).
@@ -197,20 +200,6 @@ def _laplacian_lines_2d(src, dst, rate, step):
             out[j] = out[j] + lap * rate
 
 
-@njit(cache=True)
-def _edge_lines_3d(src, dst, mask, i, ta, ha, tb, hb, gamma, rate, mode):
-    """Lines (i, 0) and (i, N-1) of an [N, N, N] grid, wrapped in y: -mu (mode 0, 1) or += lap * rate (mode 2)."""
-    n = src.shape[0]
-    lo, hi = _wrap(i, n)
-    for j in (0, n - 1):
-        jm, jp = _wrap(j, n)
-        here, xm, xp, ym, yp, out, m = src[i, j], src[lo, j], src[hi, j], src[i, jm], src[i, jp], dst[i, j], mask[i, j]
-        for k in range(n):
-            km, kp = _wrap(k, n)
-            lap = _lap(here[k], xm[k], xp[k], ym[k], yp[k], here[km], here[kp], True)
-            out[k] = out[k] + lap * rate if mode == 2 else _cell(here[k], lap, m[k], ta, ha, tb, hb, gamma, rate, mode)
-
-
 @njit(cache=True, inline="always")
 def _plane_views(here, n):
     """Views of a flat [N^2] plane for its lines 1 .. N-2: the cells, and their neighbours at -N, +N, -1, +1."""
@@ -219,38 +208,37 @@ def _plane_views(here, n):
 
 
 @njit(cache=True)
-def _potential_plane(here, xm, xp, out, m, n, three, ta, ha, tb, hb, gamma, rate, mode):
-    """Lines 1 .. N-2 of a flat [N^2] plane (-mu pass) as one loop over views at +-1 and +-N; then their wrapped ends.
+def _potential_plane(here, out, m, n, ta, ha, tb, hb, gamma, rate, mode):
+    """Lines 1 .. N-2 of a flat [N^2] grid (-mu pass) as one loop over views at +-1 and +-N; then their wrapped ends.
 
-    ``xm``, ``xp``: the planes below and above (3-D, ``three``; 2-D passes ``here``, unused).  One loop
-    N^2 - 2N long instead of N - 2 loops N - 2 long: 1.3-1.6x faster on 64^3 grids and 1.1-1.2x on
-    512^2, the same bits (each wrapped end is computed twice, the second time with its wrapped neighbours).
+    One loop N^2 - 2N long instead of N - 2 loops N - 2 long: 1.1-1.2x faster at 512^2, the same bits
+    (each wrapped end is computed twice, the second time with its wrapped neighbours).
     """
     nn = n * n
     c_, ym_, yp_, km_, kp_ = _plane_views(here, n)
-    xm_, xp_, o_, m_ = xm[n : nn - n], xp[n : nn - n], out[n : nn - n], m[n : nn - n]
+    o_, m_ = out[n : nn - n], m[n : nn - n]
     for q in range(nn - 2 * n):
-        lap = _lap(c_[q], xm_[q], xp_[q], ym_[q], yp_[q], km_[q], kp_[q], three)
+        lap = _lap(c_[q], c_[q], c_[q], ym_[q], yp_[q], km_[q], kp_[q], False)
         o_[q] = _cell(c_[q], lap, m_[q], ta, ha, tb, hb, gamma, rate, mode)
     for j in range(1, n - 1):
         for q, km, kp in ((j * n, j * n + n - 1, j * n + 1), (j * n + n - 1, j * n + n - 2, j * n)):
-            lap = _lap(here[q], xm[q], xp[q], here[q - n], here[q + n], here[km], here[kp], three)
+            lap = _lap(here[q], here[q], here[q], here[q - n], here[q + n], here[km], here[kp], False)
             out[q] = _cell(here[q], lap, m[q], ta, ha, tb, hb, gamma, rate, mode)
 
 
 @njit(cache=True)
-def _laplacian_plane(here, xm, xp, out, n, three, rate, saved):
+def _laplacian_plane(here, out, n, rate, saved):
     """out += lap(here) rate as :func:`_potential_plane`; the wrapped ends' values are ``saved`` [2N] first."""
     nn = n * n
     for j in range(1, n - 1):
         saved[2 * j], saved[2 * j + 1] = out[j * n], out[j * n + n - 1]
     c_, ym_, yp_, km_, kp_ = _plane_views(here, n)
-    xm_, xp_, o_ = xm[n : nn - n], xp[n : nn - n], out[n : nn - n]
+    o_ = out[n : nn - n]
     for q in range(nn - 2 * n):
-        o_[q] = o_[q] + _lap(c_[q], xm_[q], xp_[q], ym_[q], yp_[q], km_[q], kp_[q], three) * rate
+        o_[q] = o_[q] + _lap(c_[q], c_[q], c_[q], ym_[q], yp_[q], km_[q], kp_[q], False) * rate
     for j in range(1, n - 1):
         for s, q, km, kp in ((0, j * n, j * n + n - 1, j * n + 1), (1, j * n + n - 1, j * n + n - 2, j * n)):
-            lap = _lap(here[q], xm[q], xp[q], here[q - n], here[q + n], here[km], here[kp], three)
+            lap = _lap(here[q], here[q], here[q], here[q - n], here[q + n], here[km], here[kp], False)
             out[q] = saved[2 * j + s] + lap * rate
 
 
@@ -262,7 +250,7 @@ def _potential_2d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode):
         _potential_lines_2d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode, 1)
         return
     here = src.reshape(-1)
-    _potential_plane(here, here, here, dst.reshape(-1), mask.reshape(-1), n, False, ta, ha, tb, hb, gamma, rate, mode)
+    _potential_plane(here, dst.reshape(-1), mask.reshape(-1), n, ta, ha, tb, hb, gamma, rate, mode)
     _potential_lines_2d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode, n - 1)  # lines 0 and N-1
 
 
@@ -274,33 +262,58 @@ def _laplacian_step_2d(src, dst, rate):
         _laplacian_lines_2d(src, dst, rate, 1)
         return
     here = src.reshape(-1)
-    _laplacian_plane(here, here, here, dst.reshape(-1), n, False, rate, np.empty(2 * n))
+    _laplacian_plane(here, dst.reshape(-1), n, rate, np.empty(2 * n))
     _laplacian_lines_2d(src, dst, rate, n - 1)
 
 
 @njit(cache=True)
-def _potential_3d(src, dst, mask, ta, ha, tb, hb, gamma, rate, mode):
-    """As :func:`_potential_2d` on an [N, N, N] grid (7-point Laplacian), flat plane by plane."""
-    n = src.shape[0]
-    flat_src, flat_dst, flat_mask = src.reshape(n, n * n), dst.reshape(n, n * n), mask.reshape(n, n * n)
-    for i in range(n):
-        lo, hi = _wrap(i, n)
-        here, out = flat_src[i], flat_dst[i]
-        _potential_plane(
-            here, flat_src[lo], flat_src[hi], out, flat_mask[i], n, True, ta, ha, tb, hb, gamma, rate, mode
-        )
-        _edge_lines_3d(src, dst, mask, i, ta, ha, tb, hb, gamma, rate, mode)
+def _periodic_ghosts(a, n):
+    """Fill the ghost shell of a padded [N+2]^3 grid with periodic images: line ends, then lines, then planes.
+
+    So every ghost cell, edges and corners too, copies a real one: the shell cells the flat loops compute
+    stay finite and bounded, and are written over here before anyone reads them.
+    """
+    for i in range(1, n + 1):
+        for j in range(1, n + 1):
+            a[i, j, 0] = a[i, j, n]
+            a[i, j, n + 1] = a[i, j, 1]
+        a[i, 0] = a[i, n]
+        a[i, n + 1] = a[i, 1]
+    a[0] = a[n]
+    a[n + 1] = a[1]
+
+
+@njit(cache=True, inline="always")
+def _padded_views(f, p):
+    """Views of a flat padded [P^3] grid over planes 1 .. P-2: the cells, and their neighbours at -+P^2, -+P, -+1."""
+    pp = p * p
+    lo, hi = pp, pp * (p - 1)
+    return f[lo:hi], f[: hi - pp], f[lo + pp :], f[lo - p : hi - p], f[lo + p : hi + p], f[lo - 1 : hi - 1], f[lo + 1 :]
 
 
 @njit(cache=True)
-def _laplacian_step_3d(src, dst, rate):
-    """As :func:`_laplacian_step_2d` on an [N, N, N] grid."""
-    n = src.shape[0]
-    flat_src, flat_dst, saved = src.reshape(n, n * n), dst.reshape(n, n * n), np.empty(2 * n)
-    for i in range(n):
-        lo, hi = _wrap(i, n)
-        _laplacian_plane(flat_src[i], flat_src[lo], flat_src[hi], flat_dst[i], n, True, rate, saved)
-        _edge_lines_3d(src, dst, src, i, 0.0, 0.0, 0.0, 0.0, 0.0, rate, 2)  # the mask argument unused
+def _potential_padded(a, b, mask, ta, ha, tb, hb, gamma, rate, mode):
+    """b = a + (-mu) rate (mode 0) or b = -mu (mode 1) over planes 1 .. N of padded [N+2]^3 grids, ghosts filled.
+
+    One loop over the planes' P^2 cells, the shell's lines among them (6 % more cells at N = 64), all of it
+    vectorised: the wrapped ends computed apart (6 % of the cells, scalar) cost more.
+    """
+    p = a.shape[0]
+    c_, xm, xp, ym, yp, km, kp = _padded_views(a.reshape(-1), p)
+    lo = p * p
+    o_, m_ = b.reshape(-1)[lo:], mask.reshape(-1)[lo:]
+    for q in range(lo * (p - 2)):
+        lap = _lap(c_[q], xm[q], xp[q], ym[q], yp[q], km[q], kp[q], True)
+        o_[q] = _cell(c_[q], lap, m_[q], ta, ha, tb, hb, gamma, rate, mode)
+
+
+@njit(cache=True)
+def _laplacian_padded(src, dst, rate):
+    """dst += lap(src) rate over planes 1 .. N of padded [N+2]^3 grids, ``src``'s ghosts filled."""
+    p = src.shape[0]
+    (c_, xm, xp, ym, yp, km, kp), o_ = _padded_views(src.reshape(-1), p), dst.reshape(-1)[p * p :]
+    for q in range(p * p * (p - 2)):
+        o_[q] = o_[q] + _lap(c_[q], xm[q], xp[q], ym[q], yp[q], km[q], kp[q], True) * rate
 
 
 @njit(cache=True)
@@ -323,17 +336,20 @@ def _phase_row_2d(phi0, c, mask, cahn_hilliard, substeps, gamma, rate, a, b, out
 
 @njit(cache=True)
 def _phase_row_3d(phi0, c, mask, cahn_hilliard, substeps, gamma, rate, a, b, out):
-    """As :func:`_phase_row_2d` for a row [N^3], scratch and mask [N, N, N]."""
+    """As :func:`_phase_row_2d` for a row [N^3]; scratch grids and mask padded [N+2]^3 (:func:`_periodic_ghosts`)."""
+    n = mask.shape[0] - 2
     ta, ha, tb, hb = -2.0 * c[0], -1.0 * c[1], -2.0 * c[2], -1.0 * c[3]
-    a[...] = phi0.reshape(mask.shape)
+    a[1 : n + 1, 1 : n + 1, 1 : n + 1] = phi0.reshape((n, n, n))
     for _ in range(substeps):
+        _periodic_ghosts(a, n)
         if cahn_hilliard:
-            _potential_3d(a, b, mask, ta, ha, tb, hb, gamma, 0.0, 1)
-            _laplacian_step_3d(b, a, rate)
+            _potential_padded(a, b, mask, ta, ha, tb, hb, gamma, 0.0, 1)
+            _periodic_ghosts(b, n)
+            _laplacian_padded(b, a, rate)
         else:
-            _potential_3d(a, b, mask, ta, ha, tb, hb, gamma, rate, 0)
+            _potential_padded(a, b, mask, ta, ha, tb, hb, gamma, rate, 0)
             a, b = b, a
-    out[:] = a.reshape(-1)
+    out[:] = a[1 : n + 1, 1 : n + 1, 1 : n + 1].copy().reshape(-1)
 
 
 # Batch drivers: the threaded ones split the rows into one chunk per thread (rows c, c + chunks, ...),
@@ -377,6 +393,8 @@ _PHASE = {(2, False): _phase_ser_2d, (2, True): _phase_par_2d, (3, False): _phas
 def phase_field(states, controls, mask, cahn_hilliard: bool, substeps: int, gamma: float, rate: float) -> np.ndarray:
     """One control step of a batch [B, N^dim]; ``mask`` [N]*dim uint8 region A; ``rate`` M dt (AC) or -M dt (CH)."""
     out = np.empty_like(states)
+    if mask.ndim == 3:  # the 3-D kernels step padded grids (:func:`_periodic_ghosts`); the shell's mask is unused
+        mask = np.pad(mask, 1)
     kernel = _PHASE[mask.ndim, _parallel(states, substeps)]
     kernel(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out, min(get_num_threads(), states.shape[0]))
     return out
