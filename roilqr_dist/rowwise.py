@@ -34,7 +34,9 @@ Squared distances (the cost's |x_t - g|^2, the certificate's tail sums): the
 another order than the same row in a batch.  Here each row is summed on its
 own into 8 lanes (entry j into lane j mod 8, each lane in order of j), then
 the lanes pairwise in a fixed tree: a fixed order that still runs at vector
-speed, and close to numpy's pairwise error.
+speed, and close to numpy's pairwise error.  A batch worth waking the threads
+splits its rows between them (a row on one thread, summed as anywhere else): the
+line search's 8-row batches at 512² were single-threaded memory passes.
 """
 
 from __future__ import annotations
@@ -280,38 +282,49 @@ def antithetic_states(
         _lifted(_c(rows_t, np.int64), _c(states), alpha, phi, plus, minus, True)
 
 
+@njit(cache=True, inline="always")
+def _squared_row(row, goal):
+    """|row - goal|^2 in 8 lanes (entry j into lane j mod 8, each in order of j), then the lanes in a fixed tree."""
+    n = row.shape[0]
+    whole = n - n % 8
+    a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = 0.0
+    for j in range(0, whole, 8):
+        e0, e1, e2, e3 = (
+            row[j] - goal[j],
+            row[j + 1] - goal[j + 1],
+            row[j + 2] - goal[j + 2],
+            row[j + 3] - goal[j + 3],
+        )
+        e4, e5, e6, e7 = (
+            row[j + 4] - goal[j + 4],
+            row[j + 5] - goal[j + 5],
+            row[j + 6] - goal[j + 6],
+            row[j + 7] - goal[j + 7],
+        )
+        a0 = a0 + e0 * e0
+        a1 = a1 + e1 * e1
+        a2 = a2 + e2 * e2
+        a3 = a3 + e3 * e3
+        a4 = a4 + e4 * e4
+        a5 = a5 + e5 * e5
+        a6 = a6 + e6 * e6
+        a7 = a7 + e7 * e7
+    for j in range(whole, n):
+        e = row[j] - goal[j]
+        a0 = a0 + e * e
+    return ((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7))
+
+
 @njit(cache=True)
 def _squared_distances(x, goal, out):
-    n = x.shape[1]
-    whole = n - n % 8
     for i in range(x.shape[0]):
-        row = x[i]
-        a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = 0.0
-        for j in range(0, whole, 8):
-            e0, e1, e2, e3 = (
-                row[j] - goal[j],
-                row[j + 1] - goal[j + 1],
-                row[j + 2] - goal[j + 2],
-                row[j + 3] - goal[j + 3],
-            )
-            e4, e5, e6, e7 = (
-                row[j + 4] - goal[j + 4],
-                row[j + 5] - goal[j + 5],
-                row[j + 6] - goal[j + 6],
-                row[j + 7] - goal[j + 7],
-            )
-            a0 = a0 + e0 * e0
-            a1 = a1 + e1 * e1
-            a2 = a2 + e2 * e2
-            a3 = a3 + e3 * e3
-            a4 = a4 + e4 * e4
-            a5 = a5 + e5 * e5
-            a6 = a6 + e6 * e6
-            a7 = a7 + e7 * e7
-        for j in range(whole, n):
-            e = row[j] - goal[j]
-            a0 = a0 + e * e
-        out[i] = ((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7))
+        out[i] = _squared_row(x[i], goal)
+
+
+@njit(cache=True, parallel=True)
+def _squared_par(x, goal, out):
+    for i in prange(x.shape[0]):  # a row on one thread, summed as on any other: the same bits
+        out[i] = _squared_row(x[i], goal)
 
 
 def squared_distances(x: np.ndarray, goal: np.ndarray | float = 0.0) -> np.ndarray:
@@ -321,7 +334,8 @@ def squared_distances(x: np.ndarray, goal: np.ndarray | float = 0.0) -> np.ndarr
     g = _c(np.broadcast_to(np.asarray(goal, dtype=np.float64), (x.shape[-1],)))
     out = np.empty(flat.shape[0])
     if flat.shape[0]:
-        _squared_distances(flat, g, out)
+        threaded = flat.shape[0] > 1 and flat.size >= PARALLEL_MIN_WORK and get_num_threads() > 1
+        (_squared_par if threaded else _squared_distances)(flat, g, out)
     return out.reshape(x.shape[:-1])
 
 
@@ -341,6 +355,8 @@ def warm() -> None:
                 plus, minus = np.empty((rows, n)), np.empty((rows, n))
                 antithetic_states(phi, states, np.zeros(rows, np.int64), np.ones((rows, 2)), plus, minus)
                 project_half_difference(phi, plus, minus), project_deviation(phi, plus, states[0])
-        squared_distances(np.ones((2, 3)), np.zeros(3)), finite_rows(np.ones((2, 3)))
+        for rows in (1, 2):  # one row: on the calling thread; two: over the threads
+            squared_distances(np.ones((rows, 3)), np.zeros(3))
+        finite_rows(np.ones((2, 3)))
     finally:
         PARALLEL_MIN_WORK = saved

@@ -59,6 +59,7 @@ def test_project_lift_and_norms_match_exact_sums_and_any_batch(n, p):
         assert np.array_equal(np.concatenate([rowwise.squared_distances(x[s], goal) for s in parts]), norms)
     assert np.array_equal(_threaded(rowwise.project, phi, x), proj)
     assert np.array_equal(_threaded(rowwise.lift, phi, alpha), up)
+    assert np.array_equal(_threaded(rowwise.squared_distances, x, goal), norms)  # a row per thread: the same sums
     # Shapes: leading axes of the norms, strided inputs, empty batches.
     assert np.array_equal(rowwise.squared_distances(x.reshape(1, 11, n), goal)[0], norms)
     assert np.array_equal(rowwise.squared_distances(x - goal), norms)  # the goal taken off on the fly: same bits
@@ -137,7 +138,8 @@ def test_warm_compiles_every_kernel_serial_and_threaded():
     import subprocess
     import sys
 
-    names = ["_lift_par", "_lift_tiles", "_project_par", "_project_ser", "_squared_distances", "_finite_rows"]
+    names = ["_lift_par", "_lift_tiles", "_project_par", "_project_ser", "_squared_distances", "_squared_par"]
+    names.append("_finite_rows")
     code = (
         "from roilqr_dist import rowwise; rowwise.warm(); "
         f"print(' '.join(str(len(getattr(rowwise, k).signatures)) for k in {names!r}))"
