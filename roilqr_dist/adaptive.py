@@ -56,13 +56,8 @@ class BasisState:
         Its columns are contiguous (the transpose of the rows stacked), the layout ``np.hstack``
         of the transposes gives, so BLAS sees the same operands: ``buffer`` keeps its memory.
         """
-        rows = [states] + ([goal[None, :]] if goal is not None else []) + list(self.memory)
-        out = (buffer or SnapshotBuffer()).rows(sum(r.shape[0] for r in rows), states.shape[1])
-        at = 0
-        for r in rows:
-            out[at : at + r.shape[0]] = r
-            at += r.shape[0]
-        return out.T
+        fixed = ([goal] if goal is not None else []) + list(self.memory)
+        return (buffer or SnapshotBuffer()).fill(states, fixed).T
 
 
 class SnapshotBuffer:
@@ -71,17 +66,37 @@ class SnapshotBuffer:
     Why: with two remembered trajectories the matrix is 71 MB at 512², above what
     the allocator reuses, and memory a process touches for the first time is slow
     (docs/performance.md, *Fresh pages*): np.hstack took about 40 ms a call in a 512² solve (cProfile).
+    The goal and the remembered trajectories rarely change, so their rows are written
+    again only when another array takes their place (by identity: a remembered
+    trajectory is a copy no one writes to, see :func:`roilqr_dist.closed_loop.reuse_candidate`):
+    an iteration copies its own trajectory, a third of the matrix with two remembered.
     """
 
     def __init__(self) -> None:
         self._rows = np.empty((0, 0))
+        self._held: list[tuple[int, np.ndarray]] = []  # (first row, array) of the fixed blocks written
 
     def rows(self, m: int, n: int) -> np.ndarray:
         """A C-ordered [m, n] array to write over (grown, never shrunk, as the memory grows)."""
         if self._rows.shape[1] != n or self._rows.shape[0] < m:
-            self._rows = np.empty((0, 0))  # let the old one go before the new one is touched
+            self._rows, self._held = np.empty((0, 0)), []  # let the old one go before the new one is touched
             self._rows = np.empty((m, n))
         return self._rows[:m]
+
+    def fill(self, first: np.ndarray, fixed: list[np.ndarray]) -> np.ndarray:
+        """[m, n]: the rows of ``first`` [k, n], then each of ``fixed`` ([n] or [k_i, n]) in order."""
+        blocks = [np.atleast_2d(b) for b in fixed]
+        out = self.rows(first.shape[0] + sum(b.shape[0] for b in blocks), first.shape[1])
+        out[: first.shape[0]] = first
+        held, at = dict((offset, id(a)) for offset, a in self._held), first.shape[0]
+        kept = []
+        for array, block in zip(fixed, blocks, strict=True):
+            if held.get(at) != id(array):
+                out[at : at + block.shape[0]] = block
+            kept.append((at, array))
+            at += block.shape[0]
+        self._held = kept  # holding the arrays keeps their ids from being reused by others
+        return out
 
 
 def unit_step_index(step_sizes: np.ndarray) -> int:

@@ -204,7 +204,7 @@ def cost_derivatives(problem: Problem, nominal: Nominal) -> tuple[np.ndarray, ..
     """Gradients and Hessians of J in reduced coordinates along the nominal."""
     c = problem.cost
     weights = state_weights(c, problem.horizon)
-    l_x = 2.0 * weights[:, None] * (nominal.states - problem.goal)
+    l_x = np.multiply(2.0 * weights[:, None], dx := nominal.states - problem.goal, out=dx)  # one [T+1, n_x] temporary
     l_a = nominal.project(l_x)
     l_aa = 2.0 * weights
     l_u = 2.0 * c.r * nominal.controls

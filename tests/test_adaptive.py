@@ -125,7 +125,8 @@ def test_resume_with_remembered_trajectories_is_bit_identical(tmp_path):
 
 
 def test_the_kept_snapshot_buffer_gives_the_stacked_matrix_and_its_pod_bit_for_bit():
-    """BasisState.snapshots into a kept buffer, as the memory grows and shrinks: np.hstack's matrix, layout and POD."""
+    """BasisState.snapshots into a kept buffer, as the memory grows, shifts and shrinks and the goal comes and goes:
+    np.hstack's matrix, layout and POD every time."""
     from roilqr_dist.adaptive import BasisState, SnapshotBuffer
     from roilqr_dist.pod import pod_basis
 
@@ -133,10 +134,16 @@ def test_the_kept_snapshot_buffer_gives_the_stacked_matrix_and_its_pod_bit_for_b
     n, t1 = 3000, 6
     goal, buffer = rng.standard_normal(n), SnapshotBuffer()
     trajectories = [rng.standard_normal((t1, n)) for _ in range(4)]
-    for memory, with_goal in [
+    tr = trajectories
+    for memory, with_goal in [  # kept blocks are rewritten only when another array takes their place
         ((), True),
-        (tuple(trajectories[:1]), True),
-        (tuple(trajectories[:2]), False),
+        ((tr[0],), True),
+        ((tr[0],), True),  # the goal and tr[0] where they were
+        ((tr[0], tr[1]), True),
+        ((tr[1], tr[2]), True),  # the oldest dropped: every block moves
+        ((tr[1], tr[2]), False),  # the goal gone: the memory moves up a row
+        ((tr[3], tr[2]), False),  # another trajectory where tr[1] was
+        ((tr[3], tr[2]), True),
         ((), True),
     ]:
         state, states = BasisState(memory), rng.standard_normal((t1, n))
