@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from roilqr_dist import ram
+from roilqr_dist.adaptive import LEVEL_NAMES
 from roilqr_dist.certificate import Certificate
 from roilqr_dist.config import RunConfig, from_dict
 from roilqr_dist.errors import ConfigError
@@ -72,6 +74,7 @@ def summary(run_config: RunConfig, result: SolveResult, run_info: dict[str, Any]
         "seconds": result.seconds,
         "seconds_by_phase": phase_seconds(result),
         "limits": _limits(result),
+        "adaptation": _adaptation(run_config, result),
         "records": [r.to_dict() for r in result.records],
     }
 
@@ -109,6 +112,22 @@ def certificate_from_summary(data: dict[str, Any] | None) -> Certificate | None:
         gradient=np.asarray(data["gradient"], dtype=float),
         curvature_scale=float(data.get("curvature_scale", 1.0)),  # absent in runs from before the secant scaling
     )
+
+
+def _adaptation(run_config: RunConfig, result: SolveResult) -> dict[str, Any] | None:
+    """The basis adaptation's limits (null: not adapting): its highest rung and the trajectories it may
+    remember, each capped by the memory budget where the configured ones would not fit (roilqr_dist.ram)."""
+    solver = run_config.solver
+    if result.ladder is None or not (solver.adapt and solver.basis == "pod"):
+        return None
+    budget, source = ram.budget_bytes(stable=True)
+    return {
+        "top": LEVEL_NAMES[result.ladder.top],
+        "memory": result.ladder.memory,
+        "memory_configured": solver.memory,
+        "budget_gb": budget / 1e9,
+        "budget_from": source,
+    }
 
 
 def _limits(result: SolveResult) -> dict[str, Any]:

@@ -59,6 +59,10 @@ class BasisState:
         fixed = ([goal] if goal is not None else []) + list(self.memory)
         return (buffer or SnapshotBuffer()).fill(states, fixed).T
 
+    def within(self, memory: int) -> BasisState:
+        """This state with at most ``memory`` remembered trajectories, the newest, as :func:`remember` keeps them."""
+        return self if len(self.memory) <= memory else BasisState(self.memory[len(self.memory) - memory :], self.level)
+
 
 class SnapshotBuffer:
     """The snapshot matrix's memory, kept from one iteration to the next of a solve.

@@ -43,15 +43,8 @@ from .sysid import identify_with_holdout
 PHASES = ("forward", "pod", "rollouts", "identification", "backward", "line_search", "certificate")
 SIMULATION_PHASES = ("forward", "rollouts", "line_search", "certificate")  # the phases that count one-step simulations
 # Re-exported: the update (roilqr_dist.step), the stop rules (.stopping) and the initial guess (.initial).
-__all__ = [
-    "MAX_ATTEMPTS",
-    "STOP_MESSAGES",
-    "Attempt",
-    "initial_controls",
-    "projected_initial",
-    "regularised_step",
-    "solve",
-]
+__all__ = ["MAX_ATTEMPTS", "STOP_MESSAGES", "Attempt", "initial_controls", "projected_initial"]
+__all__ += ["regularised_step", "solve"]
 
 
 @dataclass(frozen=True)
@@ -137,6 +130,7 @@ class SolveResult:
     certificate: Certificate | None = None  # the last full-order check (at the final controls when converged)
     # (wall, in-process simulator) seconds of this call's initial forward pass, which no record holds
     initial_forward: tuple[float, float] = (0.0, 0.0)
+    ladder: adaptive.Ladder | None = None  # the basis adaptation's highest rung and memory within the memory budget
 
     @property
     def iterations(self) -> int:
@@ -365,6 +359,7 @@ def solve(
         ladder=adaptive.ladder(problem.n_x, problem.n_u, problem.horizon, cfg),
     )
     work = resume or LoopState(0, initial_controls(problem, cfg), cfg.mu_init, float("nan"))
+    work.basis_state = work.basis_state.within(run.ladder.memory)  # a resume under a smaller memory budget
     elapsed_before = work.seconds
     clock = _Clock()
     states, cost = forward_pass(run, work.controls, work)
@@ -397,4 +392,5 @@ def solve(
         limits=limits,
         certificate=work.certificate,
         initial_forward=(clock.seconds["forward"], clock.simulator["forward"]),
+        ladder=run.ladder,
     )

@@ -205,3 +205,35 @@ def test_the_memory_is_capped_where_remembered_trajectories_would_not_fit_the_bu
     monkeypatch.setenv(ram.ENV, repr((peaks[1] + peaks[2]) / 2 / 1e9))
     assert adaptive.ladder(*sizes, run.solver) == adaptive.Ladder(adaptive.ALL_MODES, 1)
     assert max(memories()) == 1
+
+
+def test_a_resume_under_a_smaller_budget_keeps_the_newest_trajectories_and_the_summary_says_so(monkeypatch):
+    """A checkpoint holding more remembered trajectories than a smaller budget allows (ROILQR_MEMORY_BUDGET_GB
+    changed) keeps the newest ones from the first resumed iteration on; summary.json reports the caps."""
+    import dataclasses
+
+    from driver.results import summary
+    from roilqr_dist import SerialBackend, ram, resolve, solve
+
+    a, b, c = (np.full((2, 3), v) for v in (1.0, 2.0, 3.0))
+    state = adaptive.BasisState((a, b, c), adaptive.ALL_MODES)
+    assert state.within(5) is state and state.within(0) == adaptive.BasisState((), adaptive.ALL_MODES)
+    assert [m[0, 0] for m in state.within(2).memory] == [2.0, 3.0] and state.within(2).level == adaptive.ALL_MODES
+
+    monkeypatch.delenv(ram.ENV, raising=False)
+    run = resolve("kuramoto_sivashinsky", {"max_modes": 1, "max_iter": 8})
+    prob = run.build_problem()
+    saved = {}
+    with SerialBackend(prob) as backend:
+        solve(prob, run.solver, backend, on_iteration=lambda record, work: saved.update(work=work))
+    work = saved["work"]
+    assert len(work.basis_state.memory) >= 2
+    peaks = [ram.estimate(prob.n_x, prob.n_u, prob.horizon, run.solver, remembered=m).total for m in (1, 2)]
+    monkeypatch.setenv(ram.ENV, repr(sum(peaks) / 2 / 1e9))  # room for one
+    longer = dataclasses.replace(run.solver, max_iter=10, tol=1e-12)
+    with SerialBackend(prob) as backend:
+        resumed = solve(prob, longer, backend, resume=work)
+    assert [r.memory for r in resumed.records[8:]] and max(r.memory for r in resumed.records[8:]) <= 1
+    block = summary(dataclasses.replace(run, solver=longer), resumed, {})["adaptation"]
+    assert block["memory"] == 1 and block["memory_configured"] == run.solver.memory
+    assert block["top"] == "all modes" and ram.ENV in block["budget_from"]
