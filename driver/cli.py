@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from roilqr_dist import allocator
 from roilqr_dist.config import BASES, PRESETS, load_toml, parse_set
 from roilqr_dist.errors import ConfigError, RoilqrError
 from roilqr_dist.problems import PROBLEMS
@@ -312,7 +313,9 @@ def entry() -> None:
     handlers (Ray's, logging's) and a flush the process leaves at once; no
     thread of the command is left to join (the pools it starts are shut down).
     An exception main does not turn into an exit status ends the usual way.
+    The process keeps the memory it frees for its next arrays (:mod:`roilqr_dist.allocator`).
     """
+    allocator.keep_freed_memory()
     try:
         code = main()
     except SystemExit as exc:  # argparse: --help, a bad argument (it printed its message)

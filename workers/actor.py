@@ -28,7 +28,7 @@ import numpy as np
 import pyarrow as pa
 import ray
 
-from roilqr_dist import certificate, horizon, ram
+from roilqr_dist import allocator, certificate, horizon, ram
 from roilqr_dist.closed_loop import kept_line_search, reuse_candidate
 from roilqr_dist.policy import evaluate_episodes
 from roilqr_dist.rollouts import (
@@ -47,6 +47,7 @@ class RolloutWorkerImpl:
 
     def __init__(self, run_config: Mapping[str, Any]) -> None:
         ram.set_role("worker")  # check this worker's share of the memory estimate, not the whole solve's
+        allocator.keep_freed_memory()  # the actor's process is ours: reuse what it frees (roilqr_dist.allocator)
         self._run_config = dict(run_config)
         spec = _spec(run_config.get(horizon.VIEW_KEY))
         self._fields = None if spec is None else spec.fields
