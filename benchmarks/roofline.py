@@ -18,8 +18,8 @@ A third probe bounds what the limits cannot see, the instruction mix: **the form
 in L1** runs a kernel's own per-cell functions (``kernels._lap``, ``kernels._cell``:
 the same loads, selects and operations in the same order) over 1024 cells whose
 operands all sit in the L1 cache, neighbours at +-1 (unaligned), +-64 and +-128
-(3-D) as the kernels' are, on every thread.  No kernel that streams its grids can
-beat it; against the peak bound it tells how much of the peak that mix of loads,
+(3-D; the padded 3-D kernels' are at +-(N+2) and +-(N+2)^2), on every thread.
+No kernel that streams its grids can beat it; against the peak bound it tells how much of the peak that mix of loads,
 selects and dependent operations can reach at all.
 
 Each kernel's floating-point cost per cell and substep is counted from its formulas
@@ -33,7 +33,7 @@ Each kernel's floating-point cost per cell and substep is counted from its formu
 Memory traffic is what the batch moves: each row is copied into two scratch grids,
 stepped K substeps there, and copied out, so a cell costs 16 B from memory per
 control step (8 in, 8 out), 16 / K per substep.  That holds while a thread's two
-scratch grids (2 * 8 * n_x bytes: 4 MiB at 512^2 and 64^3) and the shared region
+scratch grids (2 * 8 * n_x bytes, 4 MiB at 512^2; padded in 3-D, 4.4 MiB at 64^3) and the shared region
 mask stay in the last-level cache, which the results record beside its size.
 
 The bandwidth bound is ``bandwidth / (16 / K)`` cell updates per second, the peak
