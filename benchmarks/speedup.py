@@ -32,7 +32,7 @@ FULL = [
     ("allen_cahn", {"N": 256}, 3),
     ("allen_cahn", {"N": 512}, 3),
     ("allen_cahn", {"dim": 3, "N": 64}, 3),
-    ("cahn_hilliard", {"dim": 3, "N": 64}, 1),  # 4-5 min a run here: one run per side
+    ("cahn_hilliard", {"dim": 3, "N": 64}, 2),  # 1-1.5 min a run here: best of 2
 ]
 QUICK = [("allen_cahn", {"N": 64}, 3)]
 SMOKE = [("allen_cahn", {"N": 16, "max_iter": 2}, 1)]
