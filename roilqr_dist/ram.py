@@ -30,7 +30,8 @@ steps), the arrays of the loop alive at the same time, each counted once:
   a unit of another size keeps them while it fills a new array), plus 4 E n_x of step work;
 * identification and gains: T (p + n_u)^2 for the least squares and the
   Riccati matrices, times 4;
-* the compiled kernels: two grids per row on each thread, 2 threads n_x;
+* the compiled kernels: two grids per row on each thread, 2 threads g, g the padded
+  grid (N + 2)^3 of a 3-D model, taken as (round(n_x^(1/3)) + 2)^3 for any n_x;
 * the basis adaptation's M remembered trajectories, 2 M (T + 1) n_x (each, and
   its rows in the snapshot matrix), with p up to min(n_x, T + 2 + M (T + 1)).
 
@@ -159,7 +160,7 @@ def estimate(
         "perturbation call": 2 * rows * n_x + 2 * n * n_x,
         "line search": 2 * kept_count(e, t, n_x) * (t + 1) * n_x + 4 * e * n_x,
         "identification and gains": 4 * t * (p + n_u) ** 2 if role == "driver" else 0,
-        "kernels": 2 * threads * n_x,
+        "kernels": 2 * threads * max(n_x, (round(n_x ** (1 / 3)) + 2) ** 3),
         "remembered trajectories": 2 * remembered * (t + 1) * n_x if pod and role == "driver" else 0,
     }
     return Estimate({k: float(v) * DOUBLE for k, v in parts.items() if v})

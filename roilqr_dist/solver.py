@@ -359,7 +359,8 @@ def solve(
         ladder=adaptive.ladder(problem.n_x, problem.n_u, problem.horizon, cfg),
     )
     work = resume or LoopState(0, initial_controls(problem, cfg), cfg.mu_init, float("nan"))
-    work.basis_state = work.basis_state.within(run.ladder.memory)  # a resume under a smaller memory budget
+    if run.adapting:  # a resume under a smaller memory budget (a replan's warm start keeps its basis)
+        work.basis_state = work.basis_state.within(run.ladder.memory)
     elapsed_before = work.seconds
     clock = _Clock()
     states, cost = forward_pass(run, work.controls, work)

@@ -237,3 +237,27 @@ def test_a_resume_under_a_smaller_budget_keeps_the_newest_trajectories_and_the_s
     block = summary(dataclasses.replace(run, solver=longer), resumed, {})["adaptation"]
     assert block["memory"] == 1 and block["memory_configured"] == run.solver.memory
     assert block["top"] == "all modes" and ram.ENV in block["budget_from"]
+
+
+def test_a_warm_start_without_adaptation_keeps_its_remembered_trajectory():
+    """A receding-horizon replan (driver.control) warm-starts solve() with the last plan's path in the memory and
+    adapt = false: the trim to the adaptation's memory cap is for adapting resumes only, so the path stays, even with
+    memory = 0, and enters the first basis."""
+    import dataclasses
+
+    from roilqr_dist import SerialBackend, resolve, solve
+    from roilqr_dist.solver import LoopState, initial_controls
+
+    run = resolve("burgers", {"max_iter": 2})
+    prob = run.build_problem()
+    cfg = dataclasses.replace(run.solver, adapt=False, memory=0)
+    with SerialBackend(prob) as backend:
+        first = solve(prob, dataclasses.replace(cfg, max_iter=1), backend)
+    runs = []
+    for memory in ((first.states,), ()):
+        warm = LoopState(0, initial_controls(prob, cfg) * 0.5, cfg.mu_init, float("nan"))
+        warm.basis_state = adaptive.BasisState(memory)
+        with SerialBackend(prob) as backend:
+            runs.append(solve(prob, cfg, backend, resume=warm).records)
+    assert [r.memory for r in runs[0]] == [1, 1] and [r.memory for r in runs[1]] == [0, 0]
+    assert runs[0][0].modes > runs[1][0].modes  # the remembered path widened the first basis

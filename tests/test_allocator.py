@@ -9,6 +9,7 @@ hands them back to the kernel; after keep_freed_memory() they stay resident.
 from __future__ import annotations
 
 import json
+import platform
 import subprocess
 import sys
 
@@ -40,7 +41,7 @@ def _probe(mode: str, env: dict | None = None) -> dict:
 
 
 def test_freed_blocks_stay_resident_after_keep_freed_memory_and_not_before():
-    if not sys.platform.startswith("linux"):  # no glibc: nothing is set, nothing to measure
+    if not (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"):  # nothing set, nothing to measure
         from roilqr_dist import allocator
 
         assert allocator.keep_freed_memory() is False
