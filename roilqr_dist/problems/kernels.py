@@ -130,10 +130,9 @@ def burgers(states: np.ndarray, controls: np.ndarray, substeps: int, adv: float,
 # (-2d phi) + phi_{i-1} + phi_{i+1} + phi_{j-1} + phi_{j+1} [+ phi_{k-1} + phi_{k+1}].  Grids are
 # [N, N] or [N, N, N] views.  A loop indexes views of its neighbours with one index, which the compiler
 # vectorises (computed offsets into one flat array ran 2-4x slower); a plane's interior lines run as
-# one loop over its flat [N^2] view (:func:`_potential_plane`), short grids line by line.  3-D grids
-# step in padded [N+2]^3 scratch grids whose ghost shell holds periodic copies, so a pass is one loop
-# over all N planes with no wrapped end apart (:func:`_potential_padded`): 1.1-1.2x faster at 64^3,
-# the same bits, since every real cell sees the same neighbours in the same order.  -2T, -h are
+# one loop over its flat [N^2] view (:func:`_potential_plane`), short grids line by line.  3-D grids step
+# in padded [N+2]^3 grids with a periodic ghost shell, a pass one loop over all N planes
+# (:func:`_potential_padded`): 1.1-1.2x at 64^3, the same bits (the same neighbours, in order).  -2T, -h are
 # picked per cell from the uint8 region mask (1: region A), which costs one byte per cell instead of
 # sixteen.  Allen-Cahn: phi' = phi + (-mu) (M dt), one pass between two buffers.  Cahn-Hilliard:
 # -mu into a work grid, then phi += lap(-mu) (-M dt), centre term -4 (-mu) (3-D: -6).
@@ -391,10 +390,10 @@ _PHASE = {(2, False): _phase_ser_2d, (2, True): _phase_par_2d, (3, False): _phas
 
 
 def phase_field(states, controls, mask, cahn_hilliard: bool, substeps: int, gamma: float, rate: float) -> np.ndarray:
-    """One control step of a batch [B, N^dim]; ``mask`` [N]*dim uint8 region A; ``rate`` M dt (AC) or -M dt (CH)."""
+    """One control step of a batch [B, N^dim]; ``mask`` uint8 region A, [N, N] or padded [N+2]^3 (the shell's
+    entries unused; the problem pads it once, since a pad per call cost 3-9 % of a one-row step at N = 8-16);
+    ``rate`` M dt (AC) or -M dt (CH)."""
     out = np.empty_like(states)
-    if mask.ndim == 3:  # the 3-D kernels step padded grids (:func:`_periodic_ghosts`); the shell's mask is unused
-        mask = np.pad(mask, 1)
     kernel = _PHASE[mask.ndim, _parallel(states, substeps)]
     kernel(states, controls, mask, cahn_hilliard, substeps, gamma, rate, out, min(get_num_threads(), states.shape[0]))
     return out

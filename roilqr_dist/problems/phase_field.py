@@ -114,7 +114,8 @@ class PhaseField(Problem):
         self.n_x, self.n_u, self.horizon = n**dim, 4, config.T
         self.x0 = np.full(self.n_x, self.X0_VALUE)
         self.cost = QuadraticCost(config.q, config.qT, config.r, 1.0)
-        self._mask = (goal > 0).astype(np.uint8)  # region A [N]*dim, for the compiled kernels
+        mask = (goal > 0).astype(np.uint8)  # region A, for the compiled kernels: 3-D ones step padded grids
+        self._mask = np.pad(mask, 1) if dim == 3 else mask  # (kernels._periodic_ghosts), the shell unused
         if dim == 3:
             return  # the 3-D numpy oracle (kernels_numpy) needs none of the 2-D block layout below
         padded_a = np.zeros((n + 2, n + 2), dtype=bool)  # region A in a padded grid; ghosts count as B
