@@ -19,8 +19,8 @@ in L1** runs a kernel's own per-cell functions (``kernels._lap``, ``kernels._cel
 the same loads, selects and operations in the same order) over 1024 cells whose
 operands all sit in the L1 cache, neighbours at +-1 (unaligned), +-64 and +-128
 (3-D; the padded 3-D kernels' are at +-(N+2) and +-(N+2)^2), on every thread.
-No kernel that streams its grids can beat it; against the peak bound it tells how much of the peak that mix of loads,
-selects and dependent operations can reach at all.
+No kernel that streams its grids can beat it; against the peak bound it tells how
+much of the peak that mix of loads, selects and dependent operations can reach at all.
 
 Each kernel's floating-point cost per cell and substep is counted from its formulas
 (:mod:`roilqr_dist.problems.kernels`; the region's -2T and -h are selected, not computed):

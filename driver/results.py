@@ -117,14 +117,13 @@ def certificate_from_summary(data: dict[str, Any] | None) -> Certificate | None:
 def _adaptation(run_config: RunConfig, result: SolveResult) -> dict[str, Any] | None:
     """The basis adaptation's limits (null: not adapting): its highest rung and the trajectories it may
     remember, each capped by the memory budget where the configured ones would not fit (roilqr_dist.ram)."""
-    solver = run_config.solver
-    if result.ladder is None or not (solver.adapt and solver.basis == "pod"):
+    if result.ladder is None:
         return None
     budget, source = ram.budget_bytes(stable=True)
     return {
         "top": LEVEL_NAMES[result.ladder.top],
         "memory": result.ladder.memory,
-        "memory_configured": solver.memory,
+        "memory_configured": run_config.solver.memory,
         "budget_gb": budget / 1e9,
         "budget_from": source,
     }

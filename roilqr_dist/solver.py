@@ -130,7 +130,7 @@ class SolveResult:
     certificate: Certificate | None = None  # the last full-order check (at the final controls when converged)
     # (wall, in-process simulator) seconds of this call's initial forward pass, which no record holds
     initial_forward: tuple[float, float] = (0.0, 0.0)
-    ladder: adaptive.Ladder | None = None  # the basis adaptation's highest rung and memory within the memory budget
+    ladder: adaptive.Ladder | None = None  # the basis adaptation's rung and memory caps (None: it did not adapt)
 
     @property
     def iterations(self) -> int:
@@ -393,5 +393,5 @@ def solve(
         limits=limits,
         certificate=work.certificate,
         initial_forward=(clock.seconds["forward"], clock.simulator["forward"]),
-        ladder=run.ladder,
+        ladder=run.ladder if run.adapting else None,
     )
