@@ -13,9 +13,9 @@ Here the order is the definition: alpha[i, k] accumulates x[i, j] Phi[j, k]
 over j = 0, 1, ..., n-1, and x[i, j] accumulates alpha[i, k] Phi[j, k] over
 k = 0, ..., p-1, each from 0.0, with ``fastmath`` off (no reassociation, no
 contraction into FMA).  Projections take rows in blocks of at most ``_ROWS``
-that share each load of Phi (one pass over the basis per block, not per row); a
-block's rows never mix, so a row's result is the same in any batch, any block
-size or position and on any thread.  Threads split the blocks (``prange``,
+(on at most four modes, two rows share each load of Phi; on more, the whole
+block); a block's rows never mix, so a row's result is the same in any batch,
+any block size or position and on any thread.  Threads split the blocks (``prange``,
 blocks made small enough that every thread gets one) once a batch holds
 PARALLEL_MIN_WORK multiply-adds, as the simulator kernels do
 (:mod:`roilqr_dist.problems.kernels`, whose thread count this shares).  A lift's
@@ -75,48 +75,63 @@ def _value(x, y, mode, r, j):
     return x[r, j] - y[0, j]
 
 
-@njit(cache=True)
-def _project_4(x, y, mode, phi, out, first, rows, w):
-    """out[first .. first+rows-1, :w] for 2-4 rows on w = 2-4 modes, its 16 sums in registers, each over j in order.
+@njit(cache=True, inline="always")
+def _mac(a, v, p0, p1, p2, p3):
+    """The four sums a + v * p, each a multiply, then an add (no FMA): one step of each sum's order."""
+    return a[0] + v * p0, a[1] + v * p1, a[2] + v * p2, a[3] + v * p3
 
-    The same operations in the same order as :func:`_project_block`'s loop, so the same bits; that loop
-    keeps its sums in memory, a load and a store each.  Rows past ``rows`` and columns past w repeat
-    the last one (read, never stored), so that one body serves every such block.
+
+@njit(cache=True)
+def _project_2(x, y, mode, phi, out, first, rows, w):
+    """out[first .. first+rows-1, :w] for 1-2 rows on w = 1-4 modes, its 8 sums in registers, each over j in order.
+
+    The same operations in the same order as :func:`_project_block`'s loop, so the same bits.  Two
+    rows, not four: 16 sums and their four basis entries outnumber AVX2's 16 registers, and the
+    spilled loop, with :func:`_value`'s mode test in its body, ran at a third of memory speed (a
+    4-pair half difference at 512²: 2.9 ms; this kernel, the mode tested once a call: 0.7-1.5 ms).
+    A second row past ``rows`` and columns past w repeat the last one (read, never stored).
     """
     n = phi.shape[0]
     c1, c2, c3 = min(1, w - 1), min(2, w - 1), min(3, w - 1)
-    r1, r2, r3 = first + min(1, rows - 1), first + min(2, rows - 1), first + min(3, rows - 1)
-    a00 = a01 = a02 = a03 = a10 = a11 = a12 = a13 = 0.0
-    a20 = a21 = a22 = a23 = a30 = a31 = a32 = a33 = 0.0
-    for j in range(n):
-        p0, p1, p2, p3 = phi[j, 0], phi[j, c1], phi[j, c2], phi[j, c3]
-        v = _value(x, y, mode, first, j)
-        a00, a01, a02, a03 = a00 + v * p0, a01 + v * p1, a02 + v * p2, a03 + v * p3
-        v = _value(x, y, mode, r1, j)
-        a10, a11, a12, a13 = a10 + v * p0, a11 + v * p1, a12 + v * p2, a13 + v * p3
-        v = _value(x, y, mode, r2, j)
-        a20, a21, a22, a23 = a20 + v * p0, a21 + v * p1, a22 + v * p2, a23 + v * p3
-        v = _value(x, y, mode, r3, j)
-        a30, a31, a32, a33 = a30 + v * p0, a31 + v * p1, a32 + v * p2, a33 + v * p3
-    sums = ((a00, a01, a02, a03), (a10, a11, a12, a13), (a20, a21, a22, a23), (a30, a31, a32, a33))
-    for r in range(rows):
-        row = sums[r]
+    r0, r1 = first, first + min(1, rows - 1)
+    a = b = (0.0, 0.0, 0.0, 0.0)
+    if mode == 0:
+        for j in range(n):
+            p0, p1, p2, p3 = phi[j, 0], phi[j, c1], phi[j, c2], phi[j, c3]
+            a = _mac(a, x[r0, j], p0, p1, p2, p3)
+            b = _mac(b, x[r1, j], p0, p1, p2, p3)
+    elif mode == 1:
+        for j in range(n):
+            p0, p1, p2, p3 = phi[j, 0], phi[j, c1], phi[j, c2], phi[j, c3]
+            a = _mac(a, (x[r0, j] - y[r0, j]) * 0.5, p0, p1, p2, p3)
+            b = _mac(b, (x[r1, j] - y[r1, j]) * 0.5, p0, p1, p2, p3)
+    else:
+        for j in range(n):
+            p0, p1, p2, p3 = phi[j, 0], phi[j, c1], phi[j, c2], phi[j, c3]
+            g = y[0, j]
+            a = _mac(a, x[r0, j] - g, p0, p1, p2, p3)
+            b = _mac(b, x[r1, j] - g, p0, p1, p2, p3)
+    for c in range(w):
+        out[r0, c] = a[c]
+    if rows == 2:
         for c in range(w):
-            out[first + r, c] = row[c]
+            out[r1, c] = b[c]
 
 
 @njit(cache=True)
 def _project_block(x, y, mode, phi, out, first, last):
     """out[r] = Phi^T v[r] (v: :func:`_value`), each sum from 0.0 over j = 0, 1, ... in order.
 
-    A block of 2-4 rows on 2-4 modes keeps its sums in registers (:func:`_project_4`: 1.3-3.7x faster,
-    measured interleaved at 262 144 states); more modes would need more passes over the rows, which cost
-    more than the loop below saves, so other blocks keep their sums in memory, here.
+    On 1-4 modes the block's rows go two at a time through :func:`_project_2`, its sums in registers
+    (1.1-2.5x faster here at 262 144 states); more modes would need more passes over the rows, which
+    cost more than the loop below saves (measured at 5-24 modes), so other blocks keep their sums in
+    memory, here.
     """
     n, p = phi.shape
     rows = last - first
-    if 2 <= rows <= 4 and 2 <= p <= 4:
-        _project_4(x, y, mode, phi, out, first, rows, p)
+    if 1 <= p <= 4:
+        for f in range(first, last, 2):
+            _project_2(x, y, mode, phi, out, f, min(2, last - f), p)
         return
     acc = np.zeros((rows, p))
     for j in range(n):

@@ -92,6 +92,30 @@ def test_a_closed_loop_row_has_the_same_bits_alone_or_in_a_batch():
         assert np.array_equal(rowwise.lift(phi, np.ones((1, p))), rowwise.lift(phi, np.ones((4, p)))[:1])
 
 
+@pytest.mark.parametrize("p", [0, 1, 2, 3, 4, 5])
+def test_every_projection_path_sums_in_the_defined_order(p):
+    """alpha[i, k] is 0.0 + v[i, 0] Phi[0, k] + v[i, 1] Phi[1, k] + ... left to right: numpy's sequential
+    ``cumsum`` of the same products gives those bits, for each of the register kernel's row and mode counts
+    (1-4 modes, 1-2 rows a call, repeated rows and columns never stored) and the in-memory loop (5 modes)."""
+    rng = np.random.default_rng(p)
+    n = 1001
+    phi, x, y, x_bar = (rng.standard_normal(s) for s in ((n, p), (5, n), (5, n), (n,)))
+
+    def ordered(v):
+        out = np.zeros((v.shape[0], p))
+        for i, k in np.ndindex(out.shape):
+            out[i, k] = np.cumsum(v[i] * phi[:, k])[-1]
+        return out
+
+    for rows in range(1, 6):
+        for fn in (rowwise.project, lambda phi, x: _threaded(rowwise.project, phi, x)):
+            assert np.array_equal(fn(phi, x[:rows]), ordered(x[:rows]))
+        assert np.array_equal(rowwise.project_half_difference(phi, x[:rows], y[:rows]), ordered((x - y)[:rows] * 0.5))
+        assert np.array_equal(rowwise.project_deviation(phi, x[:rows], x_bar), ordered(x[:rows] - x_bar))
+        got = _threaded(rowwise.project_deviation, phi, x[:rows], x_bar)
+        assert np.array_equal(got, ordered(x[:rows] - x_bar))
+
+
 @pytest.mark.parametrize("n,p", [(9, 2), (8193, 1), (300, 4), (20000, 5)])
 def test_the_fused_perturbation_passes_equal_the_unfused_ones_bit_for_bit(n, p):
     """xbar +/- Phi alpha and Phi^T (x+ - x-) / 2 in one pass: the bits of lift-then-add and of project."""
