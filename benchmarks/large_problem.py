@@ -15,13 +15,15 @@ Three parts, in one run, each solve through the public API (``driver.api.run``):
 * **n256**: ``allen_cahn`` N = 256, serial, compiled and numpy side by side.
 
     python benchmarks/large_problem.py                     # everything (tens of minutes on 2 loaded cores)
-    python benchmarks/large_problem.py --parts defaults n256
+    python benchmarks/large_problem.py --parts defaults n256   # the other parts kept from the last full run
     python benchmarks/large_problem.py --smoke --out /tmp/x
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
+import json
 import os
 import resource
 import sys
@@ -185,11 +187,39 @@ def part_kernels(cases, repeats: int) -> list[dict[str, Any]]:
     return rows
 
 
+def carry_parts(data: dict[str, Any], out: Path, ran: list[str]) -> None:
+    """Keep the parts this run leaves out from the results file it replaces, each with when and where it was
+    measured: a run of some parts must not erase the others' committed figures."""
+    now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    data["measured"] = {part: {"at": now, "machine": data["machine"]} for part in ran}
+    path = Path(out) / "large_problem.json"
+    if set(ran) == set(PARTS) or not path.exists():
+        return
+    old = json.loads(path.read_text())
+    for part in PARTS:
+        if part not in ran and old.get(part):
+            data[part] = old[part]
+            data["measured"][part] = old.get("measured", {}).get(part) or {
+                "at": "an earlier run",
+                "machine": old["machine"],
+            }
+            data["measured"][part]["carried"] = True
+
+
+def provenance(data: dict[str, Any], part: str) -> list[str]:
+    """A line under a carried-over part's heading: it was not measured in this run."""
+    got = data.get("measured", {}).get(part)
+    if not got or not got.get("carried"):
+        return []
+    return [f"*Kept from the run of {got['at']} (this run left the part out).* " + c.machine_line(got["machine"])]
+
+
 def markdown(data: dict[str, Any]) -> str:
     parts = ["# Large problems and whole-solve kernel comparison", c.machine_line(data["machine"])]
     if data.get("large"):
         parts += [
             "## 262 144 states, serial and on Ray workers",
+            *provenance(data, "large"),
             (
                 "Each solve writes what `roilqr run` writes (a checkpoint per iteration, results, plots) to a "
                 "temporary directory. Solver = the RO-ILQR loop's wall time (checkpoints included); wall = the whole "
@@ -246,6 +276,7 @@ def markdown(data: dict[str, Any]) -> str:
         if data.get(key):
             parts += [
                 f"## {title}: compiled vs numpy kernels",
+                *provenance(data, key),
                 f"Best of {data[key][0]['repeats']} (interleaved); same result = identical final cost and iterations "
                 "(the kernels are bit-identical).",
                 c.table(
@@ -305,6 +336,7 @@ def main(argv: list[str] | None = None) -> int:
             data["defaults"] = part_kernels([(name, {}) for name in DEFAULTS], args.repeats)
         if "n256" in args.parts:
             data["n256"] = part_kernels([("allen_cahn", {"N": 256})], 1)
+        carry_parts(data, args.out, args.parts)
     paths = c.write_results(args.out, "large_problem", data, markdown(data))
     print(f"wrote {paths[0]} and {paths[1]}")
     return 0

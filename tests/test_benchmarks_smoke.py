@@ -104,6 +104,26 @@ def test_large_problem_smoke(tmp_path):
     assert data["defaults"][0]["same_result"] and data["defaults"][0]["speedup"] > 0
 
 
+def test_a_run_of_some_large_problem_parts_keeps_the_others(tmp_path):
+    """``--parts defaults`` replaces the defaults and keeps the committed large-problem rows, marked as kept."""
+    import large_problem as lp  # noqa: PLC0415 - from benchmarks/, on the path above
+
+    earlier = {"machine": {"cpu": "old", "cores": 2, "memory_gb": 1, "python": "3", "numpy": "2"}, "large": [{"x": 1}]}
+    earlier |= {"defaults": [{"old": True}], "n256": [{"y": 2}]}
+    (tmp_path / "large_problem.json").write_text(json.dumps(earlier))
+    data = {"machine": {**earlier["machine"], "cpu": "new"}, "defaults": [{"new": True}]}
+    lp.carry_parts(data, tmp_path, ["defaults"])
+    assert data["large"] == [{"x": 1}] and data["n256"] == [{"y": 2}] and data["defaults"] == [{"new": True}]
+    assert data["measured"]["large"]["carried"] and not data["measured"]["defaults"].get("carried")
+    measured = data["measured"]
+    assert measured["large"]["machine"]["cpu"] == "old" and measured["defaults"]["machine"]["cpu"] == "new"
+    assert lp.provenance(data, "large")[0].startswith("*Kept from the run of an earlier run")
+    assert not lp.provenance(data, "defaults")
+    full = {"machine": data["machine"]}
+    lp.carry_parts(full, tmp_path, list(lp.PARTS))  # a full run keeps nothing
+    assert "large" not in full
+
+
 @pytest.mark.ray
 def test_scaling_smoke(tmp_path):
     env = {
