@@ -88,7 +88,7 @@ def _project_2(x, y, mode, phi, out, first, rows, w):
     The same operations in the same order as :func:`_project_block`'s loop, so the same bits.  Two
     rows, not four: 16 sums and their four basis entries outnumber AVX2's 16 registers, and the
     spilled loop, with :func:`_value`'s mode test in its body, ran at a third of memory speed (a
-    4-pair half difference at 512²: 2.9 ms; this kernel, the mode tested once a call: 0.7-1.5 ms).
+    4-pair half difference at 512² took 2.9 ms in a solve; this kernel, the mode tested once a call, 1.7 ms).
     A second row past ``rows`` and columns past w repeat the last one (read, never stored).
     """
     n = phi.shape[0]
@@ -123,7 +123,7 @@ def _project_block(x, y, mode, phi, out, first, last):
     """out[r] = Phi^T v[r] (v: :func:`_value`), each sum from 0.0 over j = 0, 1, ... in order.
 
     On 1-4 modes the block's rows go two at a time through :func:`_project_2`, its sums in registers
-    (1.1-2.5x faster here at 262 144 states); more modes would need more passes over the rows, which
+    (1.2-2.8x faster here at 262 144 states); more modes would need more passes over the rows, which
     cost more than the loop below saves (measured at 5-24 modes), so other blocks keep their sums in
     memory, here.
     """
