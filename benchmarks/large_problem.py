@@ -15,14 +15,13 @@ Three parts, in one run, each solve through the public API (``driver.api.run``):
 * **n256**: ``allen_cahn`` N = 256, serial, compiled and numpy side by side.
 
     python benchmarks/large_problem.py                     # everything (tens of minutes on 2 loaded cores)
-    python benchmarks/large_problem.py --parts defaults n256   # the other parts kept from the last full run
+    python benchmarks/large_problem.py --parts defaults n256   # the other parts kept from the results in --out
     python benchmarks/large_problem.py --smoke --out /tmp/x
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 import resource
@@ -187,23 +186,36 @@ def part_kernels(cases, repeats: int) -> list[dict[str, Any]]:
     return rows
 
 
-def carry_parts(data: dict[str, Any], out: Path, ran: list[str]) -> None:
-    """Keep the parts this run leaves out from the results file it replaces, each with when and where it was
-    measured: a run of some parts must not erase the others' committed figures."""
-    now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
-    data["measured"] = {part: {"at": now, "machine": data["machine"]} for part in ran}
+def earlier_parts(out: Path, ran: list[str]) -> dict[str, Any]:
+    """The committed parts this run leaves out, read from the results in ``out`` before anything runs (a bad
+    file stops the run in one line, not after tens of minutes).  A smoke run's results are never carried."""
     path = Path(out) / "large_problem.json"
     if set(ran) == set(PARTS) or not path.exists():
-        return
-    old = json.loads(path.read_text())
+        return {}
+    try:
+        old = json.loads(path.read_text())
+        machine, smoke = old["machine"], old.get("settings", {}).get("smoke", False)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise SystemExit(
+            f"{path}: not a large_problem results file ({type(exc).__name__}: {exc}); the parts this run leaves out "
+            "would be lost: run every part, or restore the file"
+        ) from None
+    if smoke:
+        print(f"{path} holds a smoke run: only the parts run now are written", flush=True)
+        return {}
+    kept = {}
     for part in PARTS:
         if part not in ran and old.get(part):
-            data[part] = old[part]
-            data["measured"][part] = old.get("measured", {}).get(part) or {
-                "at": "an earlier run",
-                "machine": old["machine"],
-            }
-            data["measured"][part]["carried"] = True
+            earlier = old.get("measured", {}).get(part) or {"at": machine.get("started", "an earlier run")}
+            kept[part] = (old[part], {"machine": machine, **earlier, "carried": True})
+    return kept
+
+
+def carry_parts(data: dict[str, Any], ran: list[str], kept: dict[str, Any]) -> None:
+    """Each part's provenance (when, on what), and the ``kept`` parts (:func:`earlier_parts`) beside the new."""
+    data["measured"] = {part: {"at": data["machine"]["started"], "machine": data["machine"]} for part in ran}
+    for part, (rows, measured) in kept.items():
+        data[part], data["measured"][part] = rows, measured
 
 
 def provenance(data: dict[str, Any], part: str) -> list[str]:
@@ -211,7 +223,7 @@ def provenance(data: dict[str, Any], part: str) -> list[str]:
     got = data.get("measured", {}).get(part)
     if not got or not got.get("carried"):
         return []
-    return [f"*Kept from the run of {got['at']} (this run left the part out).* " + c.machine_line(got["machine"])]
+    return [f"*Kept from the run started {got['at']} (this run left the part out).* " + c.machine_line(got["machine"])]
 
 
 def markdown(data: dict[str, Any]) -> str:
@@ -326,6 +338,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": c.machine(),
         "settings": vars(args) | {"out": str(args.out)},
     }
+    kept = {} if args.smoke else earlier_parts(args.out, args.parts)
     if args.smoke:
         data["large"] = part_large(SMOKE_LARGE, ["serial"], args.workers)
         data["defaults"] = part_kernels([("burgers", {"n_nodes": 20, "T": 5, "max_iter": 2})], 1)
@@ -336,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
             data["defaults"] = part_kernels([(name, {}) for name in DEFAULTS], args.repeats)
         if "n256" in args.parts:
             data["n256"] = part_kernels([("allen_cahn", {"N": 256})], 1)
-        carry_parts(data, args.out, args.parts)
+        carry_parts(data, args.parts, kept)
     paths = c.write_results(args.out, "large_problem", data, markdown(data))
     print(f"wrote {paths[0]} and {paths[1]}")
     return 0

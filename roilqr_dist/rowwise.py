@@ -58,7 +58,7 @@ __all__ = [
 ]
 
 PARALLEL_MIN_WORK = 1 << 20  # multiply-adds below which a batch stays on the calling thread
-_ROWS = 4  # rows that share one pass over the basis
+_ROWS = 4  # rows a block holds (on 5+ modes they share one pass over the basis; on 1-4, pairs do)
 _TILE = 512  # states per tile of the lift (its transposed basis tile and sums stay in L1)
 
 

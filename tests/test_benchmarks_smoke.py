@@ -105,23 +105,31 @@ def test_large_problem_smoke(tmp_path):
 
 
 def test_a_run_of_some_large_problem_parts_keeps_the_others(tmp_path):
-    """``--parts defaults`` replaces the defaults and keeps the committed large-problem rows, marked as kept."""
+    """``--parts defaults`` replaces the defaults and keeps the committed large-problem rows, marked as kept;
+    a smoke run's rows are never kept, and a file that is not a results file stops the run before it starts."""
     import large_problem as lp  # noqa: PLC0415 - from benchmarks/, on the path above
 
-    earlier = {"machine": {"cpu": "old", "cores": 2, "memory_gb": 1, "python": "3", "numpy": "2"}, "large": [{"x": 1}]}
-    earlier |= {"defaults": [{"old": True}], "n256": [{"y": 2}]}
-    (tmp_path / "large_problem.json").write_text(json.dumps(earlier))
-    data = {"machine": {**earlier["machine"], "cpu": "new"}, "defaults": [{"new": True}]}
-    lp.carry_parts(data, tmp_path, ["defaults"])
+    machine = {"cpu": "old", "cores": 2, "memory_gb": 1, "python": "3", "numpy": "2", "started": "2026-01-02T03:04"}
+    earlier = {"machine": machine, "large": [{"x": 1}], "defaults": [{"old": True}], "n256": [{"y": 2}]}
+    path = tmp_path / "large_problem.json"
+    path.write_text(json.dumps(earlier))
+    kept = lp.earlier_parts(tmp_path, ["defaults"])
+    data = {"machine": {**machine, "cpu": "new", "started": "2026-02-03T04:05"}, "defaults": [{"new": True}]}
+    lp.carry_parts(data, ["defaults"], kept)
     assert data["large"] == [{"x": 1}] and data["n256"] == [{"y": 2}] and data["defaults"] == [{"new": True}]
-    assert data["measured"]["large"]["carried"] and not data["measured"]["defaults"].get("carried")
     measured = data["measured"]
+    assert measured["large"]["carried"] and not measured["defaults"].get("carried")
     assert measured["large"]["machine"]["cpu"] == "old" and measured["defaults"]["machine"]["cpu"] == "new"
-    assert lp.provenance(data, "large")[0].startswith("*Kept from the run of an earlier run")
+    assert measured["large"]["at"] == "2026-01-02T03:04" and measured["defaults"]["at"] == "2026-02-03T04:05"
+    assert lp.provenance(data, "large")[0].startswith("*Kept from the run started 2026-01-02T03:04")
     assert not lp.provenance(data, "defaults")
-    full = {"machine": data["machine"]}
-    lp.carry_parts(full, tmp_path, list(lp.PARTS))  # a full run keeps nothing
-    assert "large" not in full
+    assert lp.earlier_parts(tmp_path, list(lp.PARTS)) == {}  # a full run keeps nothing
+    path.write_text(json.dumps({**earlier, "settings": {"smoke": True}}))
+    assert lp.earlier_parts(tmp_path, ["defaults"]) == {}  # smoke rows are not the committed figures
+    for bad in ("<<<<<<< HEAD", json.dumps({"large": []})):
+        path.write_text(bad)
+        with pytest.raises(SystemExit, match="not a large_problem results file"):
+            lp.earlier_parts(tmp_path, ["defaults"])
 
 
 @pytest.mark.ray
