@@ -124,7 +124,7 @@ def _project_block(x, y, mode, phi, out, first, last):
 
     On 1-4 modes the block's rows go two at a time through :func:`_project_2`, its sums in registers
     (1.2-2.8x faster here at 262 144 states); more modes would need more passes over the rows, which
-    cost more than the loop below saves (measured at 5-24 modes), so other blocks keep their sums in
+    cost more than the loop below saves (measured at 5-24 modes: ahead at 5 only), so other blocks keep their sums in
     memory, here.
     """
     n, p = phi.shape
