@@ -348,7 +348,7 @@ def _phase_row_3d(phi0, c, mask, cahn_hilliard, substeps, gamma, rate, a, b, out
         else:
             _potential_padded(a, b, mask, ta, ha, tb, hb, gamma, rate, 0)
             a, b = b, a
-    out[:] = a[1 : n + 1, 1 : n + 1, 1 : n + 1].copy().reshape(-1)
+    out.reshape((n, n, n))[...] = a[1 : n + 1, 1 : n + 1, 1 : n + 1]  # one copy, no temporary row
 
 
 # Batch drivers: the threaded ones split the rows into one chunk per thread (rows c, c + chunks, ...),
