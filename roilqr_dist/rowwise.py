@@ -298,12 +298,15 @@ def antithetic_states(
 
 
 @njit(cache=True, inline="always")
-def _squared_row(row, goal):
-    """|row - goal|^2 in 8 lanes (entry j into lane j mod 8, each in order of j), then the lanes in a fixed tree."""
+def _squared_row(row, goal, dest, copy):
+    """|row - goal|^2 in 8 lanes (entry j into lane j mod 8, each in order of j), then the lanes in a fixed tree;
+    ``copy``: the row is also written into ``dest`` on the way (the same sums)."""
     n = row.shape[0]
     whole = n - n % 8
     a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = 0.0
     for j in range(0, whole, 8):
+        if copy:
+            dest[j : j + 8] = row[j : j + 8]
         e0, e1, e2, e3 = (
             row[j] - goal[j],
             row[j + 1] - goal[j + 1],
@@ -325,32 +328,47 @@ def _squared_row(row, goal):
         a6 = a6 + e6 * e6
         a7 = a7 + e7 * e7
     for j in range(whole, n):
+        if copy:
+            dest[j] = row[j]
         e = row[j] - goal[j]
         a0 = a0 + e * e
     return ((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7))
 
 
 @njit(cache=True)
-def _squared_distances(x, goal, out):
+def _squared_distances(x, goal, out, into, slot, at):
     for i in range(x.shape[0]):
-        out[i] = _squared_row(x[i], goal)
+        out[i] = _squared_row(x[i], goal, into[max(slot[i], 0), at], slot[i] >= 0)
 
 
 @njit(cache=True, parallel=True)
-def _squared_par(x, goal, out):
+def _squared_par(x, goal, out, into, slot, at):
     for i in prange(x.shape[0]):  # a row on one thread, summed as on any other: the same bits
-        out[i] = _squared_row(x[i], goal)
+        out[i] = _squared_row(x[i], goal, into[max(slot[i], 0), at], slot[i] >= 0)
 
 
-def squared_distances(x: np.ndarray, goal: np.ndarray | float = 0.0) -> np.ndarray:
-    """|x_i - goal|^2 over the last axis of ``x`` [..., n] (``goal`` [n] or a scalar): shape [...]."""
+def squared_distances(
+    x: np.ndarray, goal: np.ndarray | float = 0.0, into: np.ndarray | None = None, slots: np.ndarray | None = None,
+    at: int = 0,
+) -> np.ndarray:  # fmt: skip
+    """|x_i - goal|^2 over the last axis of ``x`` [..., n] (``goal`` [n] or a scalar): shape [...].
+
+    ``into`` [K, T, n] (C-ordered), for rows x [B, n]: row i is also copied to ``into[slots[i], at]`` (where
+    slots[i] >= 0; ``slots`` None: row i to slot i) in the same pass, which the line search's states need anyway
+    (at 512² a separate copy of its 4 kept rows read them again: 1.7 ms a step).
+    """
     x = np.asarray(x, dtype=np.float64)
     flat = _c(x.reshape(-1, x.shape[-1]))
     g = _c(np.broadcast_to(np.asarray(goal, dtype=np.float64), (x.shape[-1],)))
     out = np.empty(flat.shape[0])
+    if into is None:  # a dummy row, never written
+        into, slots, at = np.empty((1, 1, 1)), np.full(flat.shape[0], -1, dtype=np.int64), 0
+    elif into.ndim != 3 or not into.flags.c_contiguous or into.shape[2] != flat.shape[1]:
+        raise ValueError(f"into must be a C-ordered [K, T, {flat.shape[1]}] array, got {into.shape}")
+    slots = np.arange(flat.shape[0]) if slots is None else slots
     if flat.shape[0]:
         threaded = flat.shape[0] > 1 and flat.size >= PARALLEL_MIN_WORK and get_num_threads() > 1
-        (_squared_par if threaded else _squared_distances)(flat, g, out)
+        (_squared_par if threaded else _squared_distances)(flat, g, out, into, _c(slots, np.int64), at)
     return out.reshape(x.shape[:-1])
 
 

@@ -63,6 +63,13 @@ def test_project_lift_and_norms_match_exact_sums_and_any_batch(n, p):
     # Shapes: leading axes of the norms, strided inputs, empty batches.
     assert np.array_equal(rowwise.squared_distances(x.reshape(1, 11, n), goal)[0], norms)
     assert np.array_equal(rowwise.squared_distances(x - goal), norms)  # the goal taken off on the fly: same bits
+    # Copied into a [K, T, n] array on the way (the line search's kept states): the same sums, the rows exact.
+    for slots in (None, np.array([-1, 2, -1, -1, 0, -1, -1, -1, -1, -1, 1])):
+        for fn in (rowwise.squared_distances, lambda *a: _threaded(rowwise.squared_distances, *a)):
+            into = np.zeros((11 if slots is None else 3, 3, n))
+            assert np.array_equal(fn(x, goal, into, slots, 1), norms)
+            kept = np.arange(11) if slots is None else np.array([4, 10, 1])
+            assert np.array_equal(into[:, 1], x[kept]) and not into[:, 0].any() and not into[:, 2].any()
     assert np.array_equal(rowwise.project(phi, x[::2]), proj[::2])
     assert rowwise.project(phi, x[:0]).shape == (0, p) and rowwise.lift(phi, alpha[:0]).shape == (0, n)
 
@@ -88,6 +95,9 @@ def test_a_closed_loop_row_has_the_same_bits_alone_or_in_a_batch():
         for e in range(steps.size):
             c, a, s = closed_loop_candidates(problem, nominal, gains, steps[e : e + 1], return_states=True)
             assert c[0] == costs[e] and np.array_equal(a[0], applied[e]) and np.array_equal(s[0], traj[e])
+        keep = np.array([1, 3])  # only some candidates' states kept (written as they are costed): the same bits
+        c, a, s = closed_loop_candidates(problem, nominal, gains, steps, return_states=True, keep=keep)
+        assert np.array_equal(c, costs) and np.array_equal(a, applied) and np.array_equal(s, traj[keep])
         assert np.array_equal(project_rows(phi, states[:1]), project_rows(phi, states)[:1])
         assert np.array_equal(rowwise.lift(phi, np.ones((1, p))), rowwise.lift(phi, np.ones((4, p)))[:1])
 
