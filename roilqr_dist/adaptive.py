@@ -94,7 +94,7 @@ class SnapshotBuffer:
     def fill(self, first: np.ndarray, fixed: list[np.ndarray]) -> np.ndarray:
         """[m, n]: the rows of ``first`` [k, n], then each of ``fixed`` ([n] or [k_i, n]) in order."""
         blocks = [np.atleast_2d(b) for b in fixed]
-        # room for two trajectories more (what fits at 512², see ram.py): one allocation where the memory is 0-2
+        # room for two trajectories more: one allocation in a solve that remembers at most two (the 512² profile's)
         out = self.rows(first.shape[0] + sum(b.shape[0] for b in blocks), first.shape[1], 2 * first.shape[0])
         out[: first.shape[0]] = first
         held, at = dict((offset, id(a)) for offset, a in self._held), first.shape[0]

@@ -81,7 +81,8 @@ def closed_loop(
     states = np.empty((kept, horizon + 1, problem.n_x)) if out is None else out
     controls = np.empty((e, horizon, problem.n_u))
     squared = np.empty((e, horizon + 1))  # |x_t - g|^2 of each row, the states kept copied in the same pass
-    squared[:, 0] = _costed(x, problem.goal, states, keep, 0)
+    slots = _slots(states, keep, e, (kept, horizon + 1, problem.n_x))
+    squared[:, 0] = _costed(x, problem.goal, states, keep, slots, 0)
     alive = np.ones(e, dtype=bool)
     with np.errstate(all="ignore"):
         for t in range(horizon):
@@ -98,29 +99,33 @@ def closed_loop(
                 )
             if noise is not None:
                 x = x + noise[:, t]
-            squared[:, t + 1] = _costed(x, problem.goal, states, keep, t + 1)
+            squared[:, t + 1] = _costed(x, problem.goal, states, keep, slots, t + 1)
             alive &= _finite_rows(x, squared[:, t + 1]) & np.all(np.isfinite(u), axis=1)
             if not alive.all():
                 x = np.where(alive[:, None], x, problem.x0)  # a dead row stops; keep the others finite
-                squared[:, t + 1] = _costed(x, problem.goal, states, keep, t + 1)
+                squared[:, t + 1] = _costed(x, problem.goal, states, keep, slots, t + 1)
     costs = cost_of_distances(problem.cost, squared, controls)  # the bits of trajectory_cost(states)
     costs[~alive] = np.inf
     return costs, controls, states
 
 
-def _slots(keep: np.ndarray, rows: int) -> np.ndarray:
-    """Where each of ``rows`` rows goes among the kept states: its place in ``keep``, or -1."""
+def _slots(states: np.ndarray, keep: np.ndarray | None, rows: int, shape: tuple) -> np.ndarray | None:
+    """Where each of ``rows`` rows goes among the kept ``states``: its place in ``keep`` (None: all), or -1; None
+    where :func:`_costed` must copy apart (a caller's array not C-ordered float64 of ``shape``, a row kept twice)."""
+    if not (states.shape == shape and states.dtype == np.float64 and states.flags.c_contiguous):
+        return None
     slots = np.full(rows, -1, dtype=np.int64)
-    slots[np.asarray(keep, dtype=np.int64)] = np.arange(len(keep))
-    return slots
+    slots[np.arange(rows) if keep is None else np.asarray(keep, dtype=np.int64)] = np.arange(shape[0])
+    return slots if np.count_nonzero(slots >= 0) == shape[0] else None
 
 
-def _costed(x: np.ndarray, goal: np.ndarray, states: np.ndarray, keep: np.ndarray | None, t: int) -> np.ndarray:
-    """|x_i - g|^2 of each row, the rows ``keep`` (None: all) written to ``states[:, t]`` in the same pass."""
-    if not states.flags.c_contiguous:  # a caller's own array: copied apart
+def _costed(x: np.ndarray, goal: np.ndarray, states: np.ndarray, keep, slots, t: int) -> np.ndarray:
+    """|x_i - g|^2 of each row, the rows ``keep`` (None: all) written to ``states[:, t]``: in the same pass where
+    ``slots`` are given (:func:`_slots`), else copied apart."""
+    if slots is None:
         states[:, t] = x if keep is None else x[keep]
         return _rowwise().squared_distances(x, goal)
-    return _rowwise().squared_distances(x, goal, states, None if keep is None else _slots(keep, x.shape[0]), t)
+    return _rowwise().squared_distances(x, goal, states, slots, t)
 
 
 def _finite_rows(x: np.ndarray, squared: np.ndarray) -> np.ndarray:

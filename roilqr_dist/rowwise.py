@@ -361,11 +361,15 @@ def squared_distances(
     flat = _c(x.reshape(-1, x.shape[-1]))
     g = _c(np.broadcast_to(np.asarray(goal, dtype=np.float64), (x.shape[-1],)))
     out = np.empty(flat.shape[0])
-    if into is None:  # a dummy row, never written
+    if into is not None:  # numba checks no bounds: every write is checked here
+        slots = _c(np.arange(flat.shape[0]) if slots is None else slots, np.int64)
+        ok = into.ndim == 3 and into.dtype == np.float64 and into.flags.c_contiguous and into.flags.writeable
+        if not (ok and into.shape[2] == flat.shape[1] and 0 <= at < into.shape[1] and slots.shape == out.shape):
+            raise ValueError(f"into: a writable C-ordered float64 [K, > {at}, {flat.shape[1]}] array, slots [B]")
+        if slots.size and not -1 <= slots.min() <= slots.max() < into.shape[0]:
+            raise ValueError(f"slots must lie in -1 .. {into.shape[0] - 1}")
+    if into is None or not (slots >= 0).any():  # a dummy row, never written
         into, slots, at = np.empty((1, 1, 1)), np.full(flat.shape[0], -1, dtype=np.int64), 0
-    elif into.ndim != 3 or not into.flags.c_contiguous or into.shape[2] != flat.shape[1]:
-        raise ValueError(f"into must be a C-ordered [K, T, {flat.shape[1]}] array, got {into.shape}")
-    slots = np.arange(flat.shape[0]) if slots is None else slots
     if flat.shape[0]:
         threaded = flat.shape[0] > 1 and flat.size >= PARALLEL_MIN_WORK and get_num_threads() > 1
         (_squared_par if threaded else _squared_distances)(flat, g, out, into, _c(slots, np.int64), at)

@@ -70,6 +70,11 @@ def test_project_lift_and_norms_match_exact_sums_and_any_batch(n, p):
             assert np.array_equal(fn(x, goal, into, slots, 1), norms)
             kept = np.arange(11) if slots is None else np.array([4, 10, 1])
             assert np.array_equal(into[:, 1], x[kept]) and not into[:, 0].any() and not into[:, 2].any()
+    bad = [(np.zeros((2, 3, n)), None, 1), (np.zeros((11, 3, n)), None, 3), (np.zeros((11, 3, n + 1)), None, 0)]
+    bad += [(np.zeros((11, 3, n), np.float32), None, 0), (np.zeros((3, 3, n)), np.full(11, 3), 0)]
+    for into, slots, at in bad:
+        with pytest.raises(ValueError):  # numba checks no bounds: a write out of ``into`` is refused first
+            rowwise.squared_distances(x, goal, into, slots, at)
     assert np.array_equal(rowwise.project(phi, x[::2]), proj[::2])
     assert rowwise.project(phi, x[:0]).shape == (0, p) and rowwise.lift(phi, alpha[:0]).shape == (0, n)
 
@@ -95,9 +100,9 @@ def test_a_closed_loop_row_has_the_same_bits_alone_or_in_a_batch():
         for e in range(steps.size):
             c, a, s = closed_loop_candidates(problem, nominal, gains, steps[e : e + 1], return_states=True)
             assert c[0] == costs[e] and np.array_equal(a[0], applied[e]) and np.array_equal(s[0], traj[e])
-        keep = np.array([1, 3])  # only some candidates' states kept (written as they are costed): the same bits
-        c, a, s = closed_loop_candidates(problem, nominal, gains, steps, return_states=True, keep=keep)
-        assert np.array_equal(c, costs) and np.array_equal(a, applied) and np.array_equal(s, traj[keep])
+        for keep in ([1, 3], [3, 3], []):  # some candidates' states kept (written as they are costed): the same bits
+            c, a, s = closed_loop_candidates(problem, nominal, gains, steps, True, keep=np.array(keep, dtype=int))
+            assert np.array_equal(c, costs) and np.array_equal(a, applied) and np.array_equal(s, traj[keep])
         assert np.array_equal(project_rows(phi, states[:1]), project_rows(phi, states)[:1])
         assert np.array_equal(rowwise.lift(phi, np.ones((1, p))), rowwise.lift(phi, np.ones((4, p)))[:1])
 
@@ -175,9 +180,14 @@ def test_warm_compiles_every_kernel_serial_and_threaded():
     names = ["_lift_par", "_lift_tiles", "_project_par", "_project_ser", "_squared_distances", "_squared_par"]
     names.append("_finite_rows")
     code = (
-        "from roilqr_dist import rowwise; rowwise.warm(); "
-        f"print(' '.join(str(len(getattr(rowwise, k).signatures)) for k in {names!r}))"
+        "import numpy as np; from roilqr_dist import rowwise; rowwise.warm(); "
+        f"c = lambda: print(' '.join(str(len(getattr(rowwise, k).signatures)) for k in {names!r})); c(); "
+        # the line search's calls (kept rows copied on the way), serial and threaded: no further machine code
+        "x = np.ones((2, 3)); rowwise.squared_distances(x, 0.0, np.zeros((2, 2, 3)), None, 1); "
+        "rowwise.PARALLEL_MIN_WORK = 0; "
+        "rowwise.squared_distances(x, 0.0, np.zeros((1, 2, 3)), np.array([0, -1]), 1); c()"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=600)
-    counts = dict(zip(names, map(int, out.stdout.split()), strict=True))
-    assert all(counts.values()), counts
+    warmed, after = out.stdout.splitlines()
+    counts = dict(zip(names, map(int, warmed.split()), strict=True))
+    assert all(counts.values()) and after == warmed, (counts, after)
