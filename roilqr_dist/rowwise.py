@@ -369,10 +369,10 @@ def squared_distances(
         if slots.size and not -1 <= slots.min() <= slots.max() < into.shape[0]:
             raise ValueError(f"slots must lie in -1 .. {into.shape[0] - 1}")
     if into is None or not (slots >= 0).any():  # a dummy row, never written
-        into, slots, at = np.empty((1, 1, 1)), np.full(flat.shape[0], -1, dtype=np.int64), 0
+        into, slots, at = np.empty((1, 1, 1)), _c(np.full(flat.shape[0], -1), np.int64), 0
     if flat.shape[0]:
         threaded = flat.shape[0] > 1 and flat.size >= PARALLEL_MIN_WORK and get_num_threads() > 1
-        (_squared_par if threaded else _squared_distances)(flat, g, out, into, _c(slots, np.int64), at)
+        (_squared_par if threaded else _squared_distances)(flat, g, out, into, slots, at)  # slots read-only: one code
     return out.reshape(x.shape[:-1])
 
 
