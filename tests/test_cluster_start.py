@@ -92,3 +92,42 @@ def test_two_missed_waits_are_one_line_and_leave_nothing_running():
     assert "\n" not in report["error"]
     assert report["left"] == [], report
     assert not report["tmpdir"]
+
+
+MONITOR_SCRIPT = textwrap.dedent(
+    """
+    import json, os
+    import ray
+    from ray._private import ray_constants, worker
+    from workers import cluster
+
+    shutdown = cluster.connect(None, 1)
+    processes = worker._global_node.all_processes
+    (info,) = processes[ray_constants.PROCESS_TYPE_MONITOR]
+    (raylet,) = processes[ray_constants.PROCESS_TYPE_RAYLET]
+    monitor, seen, real = info.process, {}, ray.shutdown
+    def ray_shutdown(*args, **kwargs):  # what Ray's own shutdown finds when it starts
+        seen["monitor_exit_code"] = monitor.poll()
+        seen["raylet_alive"] = raylet.process.poll() is None
+        return real(*args, **kwargs)
+    cluster.ray.shutdown = ray_shutdown
+    seen["answer"] = ray.get(ray.remote(lambda: 6 * 7).remote())
+    shutdown()
+    seen["monitor_pid_left"] = os.path.exists(f"/proc/{monitor.pid}")
+    print(json.dumps(seen))
+    """
+)
+
+
+def test_the_embedded_shutdown_kills_the_autoscaler_monitor_before_ray_waits_on_it():
+    # Ray's shutdown stops the GCS and then gives the monitor a 1 s grace period that it never uses
+    # (its SIGTERM handler reports to the stopped GCS); connect's shutdown kills it first instead.
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
+    env.update(RAY_USAGE_STATS_ENABLED="0", RAY_AUTH_MODE="disabled")
+    proc = subprocess.run([sys.executable, "-c", MONITOR_SCRIPT], capture_output=True, text=True, timeout=180, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    seen = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert seen["answer"] == 42
+    assert seen["monitor_exit_code"] == -9, seen  # killed and reaped before ray.shutdown began
+    assert seen["raylet_alive"], seen  # the rest of the cluster is left to Ray's own graceful order
+    assert not seen["monitor_pid_left"], seen  # reaped: no zombie

@@ -131,6 +131,36 @@ def _noop() -> None:
     pass
 
 
+def _stop_monitor() -> None:
+    """Kill the embedded head's autoscaler monitor outright, before ``ray.shutdown``.
+
+    Why: ``ray.shutdown`` stops the GCS first and then sends the monitor SIGTERM;
+    the monitor's handler reports its own termination to the GCS that is already
+    gone, so it never exits in time and Ray waits out its fixed 1 s grace period
+    before SIGKILL -- 1.0 of the 1.2 s that every embedded run's shutdown took
+    here.  An embedded cluster is one node that never scales and is discarded
+    whole, so its monitor holds nothing to save.  Ray's own kill then finds the
+    process gone and skips it.  Private attributes of Ray: anything unexpected
+    leaves the monitor to ``ray.shutdown`` as before.
+    """
+    try:
+        from ray._private import ray_constants, worker
+
+        node = worker._global_node
+        infos = list(node.all_processes.get(ray_constants.PROCESS_TYPE_MONITOR, ())) if node is not None else []
+    except Exception:  # noqa: BLE001 - another Ray version's internals: its own shutdown handles it
+        return
+    for info in infos:
+        process = getattr(info, "process", None)
+        if process is None or process.poll() is not None:
+            continue
+        try:
+            process.kill()
+            process.wait(timeout=1.0)  # reaped, not left a zombie
+        except Exception:  # noqa: BLE001 - left to ray.shutdown's own kill
+            pass
+
+
 def connect(
     address: str | None = None, num_cpus: int | None = None, *, log_to_driver: bool = False
 ) -> Callable[[], None]:
@@ -165,6 +195,7 @@ def connect(
             raise
 
         def shutdown() -> None:
+            _stop_monitor()
             ray.shutdown()
             if previous is None:
                 os.environ.pop("RAY_TMPDIR", None)
