@@ -52,10 +52,16 @@ def _style() -> Iterator[None]:
         yield
 
 
+# zlib level of the PNGs: 1 instead of Pillow's 6 drew the four plots of a burgers run 6-8 % faster here (best
+# 0.78 s against 0.84 s, median 0.98 s against 1.04 s, 15 alternating rounds in one process), for files 13 %
+# larger (306 KB against 270 KB for the four); the pixels are the same.
+PNG_COMPRESS_LEVEL = 1
+
+
 def _save(fig: Figure, path: Path) -> Path:
     """Render to PNG bytes and hand them to the one atomic writer."""
     buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=DPI)
+    fig.savefig(buffer, format="png", dpi=DPI, pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
     return write_bytes(path, buffer.getvalue())
 
 

@@ -283,3 +283,23 @@ def test_the_simulator_time_is_split_out_of_the_phases_and_matches_the_models_ow
     assert split["simulator"] == pytest.approx(total, rel=1e-9)  # every step of the solve, that one included
     assert sum(split.values()) == pytest.approx(result.seconds, rel=1e-9)  # a partition of the solver's time
     assert min(split.values()) >= 0.0
+
+
+def test_the_fast_png_level_keeps_every_pixel(burgers_run, tmp_path, monkeypatch):
+    from PIL import Image
+
+    from driver import plots
+
+    out, *_ = burgers_run
+    files = artifacts.load(out)
+    pixels, sizes = {}, {}
+    for level in (6, plots.PNG_COMPRESS_LEVEL):
+        monkeypatch.setattr(plots, "PNG_COMPRESS_LEVEL", level)
+        path = tmp_path / f"state-{level}.png"
+        plots.state(files, path)
+        with Image.open(path) as image:
+            pixels[level] = np.asarray(image).copy()
+        sizes[level] = path.stat().st_size
+    assert plots.PNG_COMPRESS_LEVEL == 1 and pixels[1].shape == pixels[6].shape
+    np.testing.assert_array_equal(pixels[1], pixels[6])  # lossless at either level
+    assert sizes[6] < sizes[1]  # the level did reach the encoder: level 6 compresses harder
