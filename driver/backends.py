@@ -118,7 +118,7 @@ def preload_in_background(modules: Sequence[str]) -> threading.Thread:
 
 
 def close_in_background(close: Callable[[], None]) -> Callable[[], None]:
-    """Start ``close`` (an embedded cluster's shutdown: about 1.5 s here) in a thread; return the join.
+    """Start ``close`` (an embedded cluster's shutdown: 0.3-0.6 s here) in a thread; return the join.
 
     A run's results and plots need no Ray, so they are written while the cluster
     stops; the join re-raises what ``close`` raised.  A serial run's close does

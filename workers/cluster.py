@@ -9,7 +9,9 @@ Ray configures it: ``RAY_AUTH_MODE`` and the token (``RAY_AUTH_TOKEN``,
 cluster with token authentication stays protected.
 
 Either way :func:`connect` returns a function that shuts down only what it
-started: nothing when Ray was already connected.
+started: nothing when Ray was already connected.  An embedded cluster's
+shutdown kills Ray's autoscaler monitor before ``ray.shutdown``, which would
+otherwise wait a second for it (:func:`_stop_monitor`).
 """
 
 from __future__ import annotations
@@ -134,11 +136,11 @@ def _noop() -> None:
 def _stop_monitor() -> None:
     """Kill the embedded head's autoscaler monitor outright, before ``ray.shutdown``.
 
-    Why: ``ray.shutdown`` stops the GCS first and then sends the monitor SIGTERM;
-    the monitor's handler reports its own termination to the GCS that is already
-    gone, so it never exits in time and Ray waits out its fixed 1 s grace period
-    before SIGKILL -- 1.0 of the 1.2 s that every embedded run's shutdown took
-    here.  An embedded cluster is one node that never scales and is discarded
+    Why: ``ray.shutdown`` stops the raylet, then the GCS, then sends the monitor
+    SIGTERM; the monitor's handler reports its own termination to the GCS that is
+    already gone, so it never exits in time and Ray waits out its fixed 1 s grace
+    period before SIGKILL -- 1.0 s of the 1.2-1.5 s that an embedded run's
+    shutdown took here.  An embedded cluster is one node that never scales and is discarded
     whole, so its monitor holds nothing to save.  Ray's own kill then finds the
     process gone and skips it.  Private attributes of Ray: anything unexpected
     leaves the monitor to ``ray.shutdown`` as before.
@@ -151,12 +153,11 @@ def _stop_monitor() -> None:
     except Exception:  # noqa: BLE001 - another Ray version's internals: its own shutdown handles it
         return
     for info in infos:
-        process = getattr(info, "process", None)
-        if process is None or process.poll() is not None:
-            continue
         try:
-            process.kill()
-            process.wait(timeout=1.0)  # reaped, not left a zombie
+            process = info.process
+            if process.poll() is None:
+                process.kill()
+                process.wait(timeout=1.0)  # reaped, not left a zombie
         except Exception:  # noqa: BLE001 - left to ray.shutdown's own kill
             pass
 
