@@ -303,3 +303,42 @@ def test_the_fast_png_level_keeps_every_pixel(burgers_run, tmp_path, monkeypatch
     assert plots.PNG_COMPRESS_LEVEL == 1 and pixels[1].shape == pixels[6].shape
     np.testing.assert_array_equal(pixels[1], pixels[6])  # lossless at either level
     assert sizes[6] < sizes[1]  # the level did reach the encoder: level 6 compresses harder
+
+
+def _savefig(fig, path):
+    """matplotlib's own savefig at the plots' dpi and PNG level: the reference for plots._save's one draw."""
+    from driver import plots
+
+    fig.savefig(path, format="png", dpi=plots.DPI, pil_kwargs={"compress_level": plots.PNG_COMPRESS_LEVEL})
+    return path
+
+
+@pytest.mark.parametrize("case", ["burgers", "allen_cahn 2-D", "allen_cahn 3-D"])
+def test_one_draw_writes_the_bytes_savefig_writes(case, burgers_run, tmp_path, monkeypatch):
+    # plots._save skips savefig's layout pre-draw; every figure of a 1-, 2- and 3-D run and the
+    # evaluation plot (constrained layout, colorbars, log axes, box plots) must come out byte for byte the same
+    from driver import plots
+
+    if case == "burgers":
+        out = burgers_run[0]
+    else:
+        out = tmp_path / "run"
+        grid = ["N=12"] if case == "allen_cahn 2-D" else ["dim=3", "N=6"]
+        args = ["run", "allen_cahn", *[a for g in grid for a in ("--set", g)], "--set", "max_iter=2"]
+        assert main([*args, "--backend", "serial", "--quiet", "--output", str(out)]) == 0
+    files = artifacts.load(out)
+    rng = np.random.default_rng(0)
+    evaluation = {"cost_closed_loop": rng.gamma(4.0, size=40), "cost_open_loop": rng.gamma(6.0, size=40)}
+    figures = {
+        "convergence": lambda p: plots.convergence(files, p),
+        "state": lambda p: plots.state(files, p),
+        "modes": lambda p: plots.modes(files, p),
+        "controls": lambda p: plots.controls(files, p),
+        "evaluation": lambda p: plots.evaluation(evaluation, p, "burgers"),
+    }
+    for name, draw in figures.items():
+        ours = draw(tmp_path / f"{name}-ours.png")
+        with monkeypatch.context() as m:
+            m.setattr(plots, "_save", _savefig)
+            reference = draw(tmp_path / f"{name}-savefig.png")
+        assert ours.read_bytes() == reference.read_bytes(), name
