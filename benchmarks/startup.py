@@ -11,8 +11,17 @@ load hits both alike:
   ``workers.cluster.connect``, ``WorkerPool`` start, solve, close + shutdown,
   results and plots), so the difference to *bare* can be attributed.
 
+Warm cache, as a user's second run has it: the children run with Python's
+bytecode cache on (``PYTHONDONTWRITEBYTECODE`` is dropped from their
+environment: this sandbox sets it, and then every process, Ray's workers
+included, compiled the package from source, which a bare ``import ray`` of
+pip-compiled files never pays), and one untimed run of each tree fills its
+bytecode and numba caches first.  ``--bytecode off`` measures the other case:
+the package's ``__pycache__`` is removed before each run and none is written.
+
     python benchmarks/startup.py              # 3 rounds; writes benchmarks/results/startup.{json,md}
     python benchmarks/startup.py --rounds 1 --out /tmp/x
+    python benchmarks/startup.py --bytecode off --out /tmp/y   # the package compiled in every process
 """
 
 from __future__ import annotations
@@ -25,6 +34,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 import _common as c
@@ -76,9 +86,26 @@ print(json.dumps({n: b - a for n, a, b in zip(names, t[:-1], t[1:])}))
 """
 
 
-def _timed(argv: list[str], tmp: str, cwd: str = str(c.ROOT)) -> tuple[float, dict[str, float]]:
+PACKAGES = ("roilqr_dist", "workers", "driver")
+
+
+def _without_bytecode(tree: str) -> None:
+    """Remove the package's compiled bytecode (``*.pyc``; numba's cache beside it stays): compiled again."""
+    for package in PACKAGES:
+        for compiled in Path(tree, package).rglob("__pycache__/*.pyc"):
+            compiled.unlink(missing_ok=True)
+
+
+def _timed(argv: list[str], tmp: str, cwd: str = str(c.ROOT), cached: bool = True) -> tuple[float, dict[str, float]]:
+    env = c.subprocess_env(tmp)
+    if cached:  # Python's bytecode cache on, as a user's runs have it
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+    else:  # every process compiles the package from source (site-packages keep pip's compiled files)
+        env["PYTHONDONTWRITEBYTECODE"] = "1"
+        for tree in {cwd, str(c.ROOT)}:
+            _without_bytecode(tree)
     started = time.perf_counter()
-    proc = subprocess.run(argv, env=c.subprocess_env(tmp), cwd=cwd, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(argv, env=env, cwd=cwd, capture_output=True, text=True, timeout=300)
     wall = time.perf_counter() - started
     if proc.returncode != 0:
         raise SystemExit(f"{argv[:4]} failed (rc {proc.returncode}):\n{proc.stderr[-3000:]}")
@@ -86,31 +113,34 @@ def _timed(argv: list[str], tmp: str, cwd: str = str(c.ROOT)) -> tuple[float, di
     return wall, (json.loads(lines[-1]) if lines else {})
 
 
-def _cli(tmp: str, name: str, bare_wall: float, cwd: str = str(c.ROOT)) -> dict[str, float]:
+def _cli(tmp: str, name: str, bare_wall: float, cwd: str = str(c.ROOT), cached: bool = True) -> dict[str, float]:
     """``python -m driver run burgers`` of the tree at ``cwd``: process wall, its solve, and the rest above bare."""
     out = os.path.join(tmp, name)
-    wall, _ = _timed([sys.executable, "-m", "driver", "run", "burgers", "--quiet", "--output", out], tmp, cwd)
+    argv = [sys.executable, "-m", "driver", "run", "burgers", "--quiet", "--output", out]
+    wall, _ = _timed(argv, tmp, cwd, cached)
     with open(os.path.join(out, "summary.json")) as fh:
         solver = json.load(fh)["seconds"]  # the solve itself (solver wall time)
     return {"wall": wall, "solve": solver, "above_bare_and_solve": wall - solver - bare_wall}
 
 
-def measure(rounds: int, baseline: str | None = None) -> dict[str, Any]:
+def measure(rounds: int, baseline: str | None = None, cached: bool = True) -> dict[str, Any]:
     runs: dict[str, list[dict[str, float]]] = {"bare": [], "cli": [], "steps": []}
     if baseline:
         runs["baseline_cli"] = []
-        with tempfile.TemporaryDirectory(prefix="rqs-", dir="/tmp") as tmp:
-            _cli(tmp, "warm", 0.0, baseline)  # its own numba cache, filled before the timed rounds
+    with tempfile.TemporaryDirectory(prefix="rqs-", dir="/tmp") as tmp:  # untimed: each tree's caches filled first
+        for i, tree in enumerate(filter(None, [str(c.ROOT), baseline])):
+            _cli(tmp, f"warm-{i}", 0.0, tree, cached)  # numba's cache and (if cached) the bytecode
     for _ in range(rounds):
         with tempfile.TemporaryDirectory(prefix="rqs-", dir="/tmp") as tmp:
-            bare_wall, parts = _timed([sys.executable, "-c", BARE], tmp)
+            bare_wall, parts = _timed([sys.executable, "-c", BARE], tmp, cached=cached)
             runs["bare"].append({"wall": bare_wall, **parts})
-            runs["cli"].append(_cli(tmp, "cli", bare_wall))
+            runs["cli"].append(_cli(tmp, "cli", bare_wall, cached=cached))
             if baseline:
-                runs["baseline_cli"].append(_cli(tmp, "baseline", bare_wall, baseline))
-            wall, parts = _timed([sys.executable, "-c", STEPS, os.path.join(tmp, "steps")], tmp)
+                runs["baseline_cli"].append(_cli(tmp, "baseline", bare_wall, baseline, cached))
+            wall, parts = _timed([sys.executable, "-c", STEPS, os.path.join(tmp, "steps")], tmp, cached=cached)
             runs["steps"].append({"wall": wall, **parts})
-    return {k: {key: statistics.median(r[key] for r in v) for key in v[0]} for k, v in runs.items()}
+    medians = {k: {key: statistics.median(r[key] for r in v) for key in v[0]} for k, v in runs.items()}
+    return {"median": medians, "per_round": runs}
 
 
 def markdown(data: dict[str, Any]) -> str:
@@ -144,8 +174,8 @@ def markdown(data: dict[str, Any]) -> str:
             "# Cold start of the embedded cluster",
             c.machine_line(data["machine"]),
             f"Median of {data['rounds']} rounds; each line a fresh process (process wall, incl. interpreter start), "
-            "measured "
-            "alternately in one run. CLI minus bare = what roilqr adds on top of Ray's own start.",
+            "measured alternately in one run, after one untimed run of each tree. CLI minus bare = what roilqr "
+            f"adds on top of Ray's own start. Python's bytecode cache: {data.get('bytecode', 'as inherited')}.",
             c.table(["what", "wall s", "breakdown (s)"], rows),
             f"CLI - bare = {m['cli']['wall'] - m['bare']['wall']:.2f} s; CLI - (bare + its own solve) = "
             f"{m['cli']['above_bare_and_solve']:.2f} s (median of the rounds' differences; each round's bare run "
@@ -174,12 +204,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--baseline", metavar="DIR", help="also time the CLI of another tree (a git worktree of another commit)"
     )
+    parser.add_argument(
+        "--bytecode",
+        choices=("cached", "off"),
+        default="cached",
+        help="cached (default): the children write and use __pycache__, as a user's runs do; "
+        "off: the package's __pycache__ is removed before each run and none is written",
+    )
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
-    data = {"benchmark": "startup", "machine": c.machine(), "rounds": args.rounds}
+    cached = args.bytecode == "cached"
+    data = {
+        "benchmark": "startup",
+        "machine": c.machine(),
+        "rounds": args.rounds,
+        "bytecode": "cached" if cached else "off (the package compiled from source in every process)",
+    }
     if args.baseline:
         data["baseline"] = {"tree": args.baseline, "commit": _commit(args.baseline)}
-    data["median"] = measure(args.rounds, args.baseline)
+    data.update(measure(args.rounds, args.baseline, cached))
     data["machine"]["load_average_at_end"] = c.load_average()
     paths = c.write_results(args.out, "startup", data, markdown(data))
     print(markdown(data))
