@@ -17,7 +17,8 @@ environment: this sandbox sets it, and then every process, Ray's workers
 included, compiled the package from source, which a bare ``import ray`` of
 pip-compiled files never pays), and one untimed run of each tree fills its
 bytecode and numba caches first.  ``--bytecode off`` measures the other case:
-the package's ``__pycache__`` is removed before each run and none is written.
+the package's ``*.pyc`` are removed before each run and none are written (its
+results go to ``benchmarks/results/quick/`` unless ``--out`` says otherwise).
 
     python benchmarks/startup.py              # 3 rounds; writes benchmarks/results/startup.{json,md}
     python benchmarks/startup.py --rounds 1 --out /tmp/x
@@ -209,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
         choices=("cached", "off"),
         default="cached",
         help="cached (default): the children write and use __pycache__, as a user's runs do; "
-        "off: the package's __pycache__ is removed before each run and none is written",
+        "off: the package's *.pyc are removed before each run and none are written "
+        "(results to benchmarks/results/quick/ unless --out is given)",
     )
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
@@ -224,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
         data["baseline"] = {"tree": args.baseline, "commit": _commit(args.baseline)}
     data.update(measure(args.rounds, args.baseline, cached))
     data["machine"]["load_average_at_end"] = c.load_average()
-    paths = c.write_results(args.out, "startup", data, markdown(data))
+    paths = c.write_results(args.out, "startup", data, markdown(data), quick=None if cached else True)
     print(markdown(data))
     print(f"wrote {paths[0]} and {paths[1]}")
     return 0
