@@ -315,9 +315,9 @@ def _savefig(fig, path):
 
 @pytest.mark.parametrize("case", ["burgers", "allen_cahn 2-D", "allen_cahn 3-D"])
 def test_one_draw_writes_the_bytes_savefig_writes(case, burgers_run, tmp_path, monkeypatch):
-    # plots._save skips savefig's layout pre-draw; every figure of a 1-, 2- and 3-D run and the
-    # evaluation plot (constrained layout, colorbars, log axes, box plots) must come out byte for byte the same
-    from driver import plots
+    # plots._save skips savefig's layout pre-draw; every figure of a 1-, 2- and 3-D run, the evaluation
+    # and the sweep plots (constrained layout, colorbars, log axes, box plots) must come out byte for byte the same
+    from driver import plots, sweep_plots
 
     if case == "burgers":
         out = burgers_run[0]
@@ -329,7 +329,14 @@ def test_one_draw_writes_the_bytes_savefig_writes(case, burgers_run, tmp_path, m
     files = artifacts.load(out)
     rng = np.random.default_rng(0)
     evaluation = {"cost_closed_loop": rng.gamma(4.0, size=40), "cost_open_loop": rng.gamma(6.0, size=40)}
+    histories = {(nu, seed): list(20.0 * np.exp(-rng.random(6).cumsum())) for nu in (0.01, 0.02) for seed in range(3)}
+    sweep = [
+        {"point": {"nu": nu}, "seed": seed, "costs": costs, "final_cost": costs[-1]}
+        for (nu, seed), costs in histories.items()
+    ]
     figures = {
+        "sweep convergence": lambda p: sweep_plots.convergence(sweep, "burgers", p),
+        "sweep final costs": lambda p: sweep_plots.final_costs(sweep, ["nu"], "burgers", p),
         "convergence": lambda p: plots.convergence(files, p),
         "state": lambda p: plots.state(files, p),
         "modes": lambda p: plots.modes(files, p),
@@ -340,5 +347,6 @@ def test_one_draw_writes_the_bytes_savefig_writes(case, burgers_run, tmp_path, m
         ours = draw(tmp_path / f"{name}-ours.png")
         with monkeypatch.context() as m:
             m.setattr(plots, "_save", _savefig)
+            m.setattr(sweep_plots, "_save", _savefig)
             reference = draw(tmp_path / f"{name}-savefig.png")
         assert ours.read_bytes() == reference.read_bytes(), name
