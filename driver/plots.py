@@ -67,8 +67,8 @@ def _save(fig: Figure, path: Path) -> Path:
     disabled, only to run the constrained layout, then for real with the layout off.
     ``Figure.draw`` runs the layout itself before drawing its artists, so one draw at
     the same dpi and face colour writes the same bytes (tests/test_artifacts.py
-    compares them with savefig's) in 15-20 % less time: about 0.7 s against 0.86 s
-    for a burgers run's four plots here, which the CLI waits for at its end.
+    compares them with savefig's) in about a tenth less time: a median 0.93 s against
+    1.03 s for a burgers run's four plots here, which the CLI waits for at its end.
     """
     fig.set_dpi(DPI)
     for prop in ("facecolor", "edgecolor"):  # what savefig takes from the rc while it saves
