@@ -18,7 +18,7 @@ included, compiled the package from source, which a bare ``import ray`` of
 pip-compiled files never pays), and one untimed run of each tree fills its
 bytecode and numba caches first.  ``--bytecode off`` measures the other case:
 the package's ``*.pyc`` are removed before each run and none are written (its
-results go to ``benchmarks/results/quick/`` unless ``--out`` says otherwise).
+results go to ``benchmarks/results/quick/`` unless ``--out`` names another folder).
 
     python benchmarks/startup.py              # 3 rounds; writes benchmarks/results/startup.{json,md}
     python benchmarks/startup.py --rounds 1 --out /tmp/x
@@ -211,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
         default="cached",
         help="cached (default): the children write and use __pycache__, as a user's runs do; "
         "off: the package's *.pyc are removed before each run and none are written "
-        "(results to benchmarks/results/quick/ unless --out is given)",
+        "(results to benchmarks/results/quick/ unless --out names another folder)",
     )
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
@@ -220,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
         "benchmark": "startup",
         "machine": c.machine(),
         "rounds": args.rounds,
+        "tree": {"commit": _commit(str(c.ROOT))},
         "bytecode": "cached" if cached else "off (the package compiled from source in every process)",
     }
     if args.baseline:

@@ -69,7 +69,14 @@ def _save(fig: Figure, path: Path) -> Path:
     the same dpi and face colour writes the same bytes (tests/test_artifacts.py
     compares them with savefig's) in about a tenth less time: a median 0.93 s against
     1.03 s for a burgers run's four plots here, which the CLI waits for at its end.
+    A user's rc that crops (``savefig.bbox: tight``) or makes the background
+    transparent gets savefig itself, as before.
     """
+    buffer = io.BytesIO()
+    pil_kwargs = {"compress_level": PNG_COMPRESS_LEVEL}
+    if matplotlib.rcParams["savefig.bbox"] is not None or matplotlib.rcParams["savefig.transparent"]:
+        fig.savefig(buffer, format="png", dpi=DPI, pil_kwargs=pil_kwargs)
+        return write_bytes(path, buffer.getvalue())
     fig.set_dpi(DPI)
     for prop in ("facecolor", "edgecolor"):  # what savefig takes from the rc while it saves
         color = matplotlib.rcParams[f"savefig.{prop}"]
@@ -77,15 +84,7 @@ def _save(fig: Figure, path: Path) -> Path:
             getattr(fig, f"set_{prop}")(color)
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
-    buffer = io.BytesIO()
-    matplotlib.image.imsave(
-        buffer,
-        canvas.buffer_rgba(),
-        format="png",
-        origin="upper",
-        dpi=DPI,
-        pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL},
-    )
+    matplotlib.image.imsave(buffer, canvas.buffer_rgba(), format="png", origin="upper", dpi=DPI, pil_kwargs=pil_kwargs)
     return write_bytes(path, buffer.getvalue())
 
 

@@ -350,3 +350,36 @@ def test_one_draw_writes_the_bytes_savefig_writes(case, burgers_run, tmp_path, m
             m.setattr(sweep_plots, "_save", _savefig)
             reference = draw(tmp_path / f"{name}-savefig.png")
         assert ours.read_bytes() == reference.read_bytes(), name
+
+
+@pytest.mark.parametrize(
+    "user_rc",
+    [{"figure.facecolor": "0.8", "figure.edgecolor": "red"}, {"savefig.bbox": "tight"}, {"savefig.transparent": True}],
+    ids=["figure colours", "bbox tight", "transparent"],
+)
+def test_one_draw_matches_savefig_under_a_users_rc(user_rc, burgers_run, tmp_path, monkeypatch):
+    # savefig reads the rc: the face colour it paints over the figure's own, the crop, transparency; _save must follow
+    import matplotlib
+    from matplotlib.figure import Figure
+
+    from driver import plots
+
+    files = artifacts.load(burgers_run[0])
+
+    def tight(path):  # a tight_layout figure, as control_io.control_plot draws
+        with plots._style():
+            fig = Figure(figsize=(6, 3))
+            left, right = fig.subplots(1, 2)
+            left.errorbar([0, 1], [2.0, 3.0], yerr=[0.5, 0.2], fmt="o", capsize=4)
+            right.plot([0, 1, 2], [1, 4, 9], label="x")
+            right.legend()
+            fig.tight_layout()
+            return plots._save(fig, path)
+
+    with matplotlib.rc_context(user_rc):
+        for name, draw in {"convergence": lambda p: plots.convergence(files, p), "tight": tight}.items():
+            ours = draw(tmp_path / f"{name}-ours.png")
+            with monkeypatch.context() as m:
+                m.setattr(plots, "_save", _savefig)
+                reference = draw(tmp_path / f"{name}-savefig.png")
+            assert ours.read_bytes() == reference.read_bytes(), name
