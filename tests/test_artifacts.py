@@ -313,6 +313,19 @@ def _savefig(fig, path):
     return path
 
 
+def _assert_savefig_bytes(figures, tmp_path, monkeypatch):
+    """Each figure drawn by plots._save and again by savefig (``_save`` swapped where it is used): the same file."""
+    from driver import plots, sweep_plots
+
+    for name, draw in figures.items():
+        ours = draw(tmp_path / f"{name}-ours.png")
+        with monkeypatch.context() as m:
+            for module in (plots, sweep_plots):
+                m.setattr(module, "_save", _savefig)
+            reference = draw(tmp_path / f"{name}-savefig.png")
+        assert ours.read_bytes() == reference.read_bytes(), name
+
+
 @pytest.mark.parametrize("case", ["burgers", "allen_cahn 2-D", "allen_cahn 3-D"])
 def test_one_draw_writes_the_bytes_savefig_writes(case, burgers_run, tmp_path, monkeypatch):
     # plots._save skips savefig's layout pre-draw; every figure of a 1-, 2- and 3-D run, the evaluation
@@ -343,13 +356,7 @@ def test_one_draw_writes_the_bytes_savefig_writes(case, burgers_run, tmp_path, m
         "controls": lambda p: plots.controls(files, p),
         "evaluation": lambda p: plots.evaluation(evaluation, p, "burgers"),
     }
-    for name, draw in figures.items():
-        ours = draw(tmp_path / f"{name}-ours.png")
-        with monkeypatch.context() as m:
-            m.setattr(plots, "_save", _savefig)
-            m.setattr(sweep_plots, "_save", _savefig)
-            reference = draw(tmp_path / f"{name}-savefig.png")
-        assert ours.read_bytes() == reference.read_bytes(), name
+    _assert_savefig_bytes(figures, tmp_path, monkeypatch)
 
 
 @pytest.mark.parametrize(
@@ -377,9 +384,5 @@ def test_one_draw_matches_savefig_under_a_users_rc(user_rc, burgers_run, tmp_pat
             return plots._save(fig, path)
 
     with matplotlib.rc_context(user_rc):
-        for name, draw in {"convergence": lambda p: plots.convergence(files, p), "tight": tight}.items():
-            ours = draw(tmp_path / f"{name}-ours.png")
-            with monkeypatch.context() as m:
-                m.setattr(plots, "_save", _savefig)
-                reference = draw(tmp_path / f"{name}-savefig.png")
-            assert ours.read_bytes() == reference.read_bytes(), name
+        figures = {"convergence": lambda p: plots.convergence(files, p), "tight": tight}
+        _assert_savefig_bytes(figures, tmp_path, monkeypatch)
