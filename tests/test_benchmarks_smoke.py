@@ -268,3 +268,47 @@ def test_roofline_smoke(tmp_path):
         # Not asserted here: ratio_to_peak_bound <= 1. It is a timing, and at smoke sizes on a 2-core machine it
         # read 1.5-1.6 (speed is reported by the full benchmark, never asserted; results/roofline.md).
         assert r["ratio_to_peak_bound"] > 0
+
+
+@pytest.mark.slow
+def test_reduction_bound_smoke(tmp_path):
+    """The ratio splits exactly into its two factors; every iteration identifies from p + n_u + h pairs a step
+    (n + n_u + h at full order), the fact the identification bound rests on; the unstable count is the symbol's."""
+    data = run_script("reduction_bound.py", tmp_path)
+    s = data["settings"]
+    n, n_u, h = s["n"], s["n_u"], s["holdout"]
+    # Independent truth for the closed form: the growing Fourier modes of -d2/dx2 - d4/dx4 on a fine grid.
+    k = 2 * np.pi * np.fft.rfftfreq(4096, d=s["L"] / 4096)[1:]
+    assert s["unstable_directions"] == 2 * int(np.sum(k**2 - k**4 > 0)) == 30  # L = 32 pi
+    (result,) = data["results"]
+    full = result["full_order"]
+    assert all(pairs == n + n_u + h and p == n for _, _, p, pairs in full["trace"])
+    assert full["one_step_simulations"] == sum(full["simulations"].values()) == full["trace"][-1][0]
+    for row in result["reduced"]:
+        run, cmp_ = row["run"], row["against_full_order"]
+        assert all(pairs == p + n_u + h for _, _, p, pairs in run["trace"])
+        assert cmp_["common_cost"] == max(full["final_cost"], run["final_cost"])
+        ro, fo = cmp_["reduced"], cmp_["full_order"]
+        assert cmp_["ratio"] == pytest.approx(cmp_["per_iteration_factor"] * cmp_["iteration_factor"], rel=1e-12)
+        assert cmp_["ratio"] == pytest.approx(fo["one_step_simulations"] / ro["one_step_simulations"], rel=1e-12)
+        assert cmp_["identification_bound"] == pytest.approx((n + n_u + h) / (ro["mean_modes"] + n_u + h))
+        # Both runs' traces reach the common cost at the counted iteration and not before.
+        for r, at in ((full, fo), (run, ro)):
+            costs = [cost for _, cost, _, _ in r["trace"]]
+            assert costs[at["iterations"] - 1] <= cmp_["common_cost"] * (1 + 1e-12)
+            assert all(cost > cmp_["common_cost"] * (1 + 1e-12) for cost in costs[: at["iterations"] - 1])
+
+
+@pytest.mark.slow
+def test_kernel_variants_smoke(tmp_path):
+    """The unchanged copy is the package's kernel, bit for bit; FMA contraction moves only rounding; dropping the
+    region select changes the answer (so the variant really is different code)."""
+    data = run_script("kernel_variants.py", tmp_path, timeout=300)
+    assert {r["problem"] for r in data["results"]} == {"cahn_hilliard", "allen_cahn"}
+    for r in data["results"]:
+        v = r["variants"]
+        assert r["reference_equals_package"] and v["reference"]["max_relative_difference"] == 0.0
+        assert v["reference"]["speedup"] == 1.0
+        assert v["contract"]["max_relative_difference"] < 1e-12  # 0 where the CPU has no FMA
+        assert v["no select"]["max_relative_difference"] > 1e-3 and v["both"]["max_relative_difference"] > 1e-3
+        assert all(x["speedup"] > 0 and x["mcell_per_s"] > 0 for x in v.values())
