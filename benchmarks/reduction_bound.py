@@ -1,8 +1,9 @@
-"""Where the reduced model's saving ends: Kuramoto-Sivashinsky n = 256, adaptive RO-ILQR against full order.
+"""Where the reduced model's saving ends: Kuramoto-Sivashinsky n = 256 to 1024, adaptive RO-ILQR against full order.
 
 Issue 16 asks RO-ILQR for 10x fewer one-step simulations than full-order ILQR
 on KS n = 256, certificate included.  This benchmark measures why the loop
-gives about half that, by splitting the ratio into its two factors:
+gives about half that at n = 256, and what it gives on a finer grid of the
+same domain, by splitting the ratio into its two factors:
 
     ratio = (full order's simulations per iteration / RO-ILQR's)
             x (full order's iterations / RO-ILQR's),       both to the common cost
@@ -13,15 +14,16 @@ then spends the same line search (one rollout of T steps per candidate) and,
 near the end, the same certificate (n_u T (T + 1) / 2 one-sided rows) on both
 sides.  So even with no line search, no certificate and equal iterations the
 ratio is at most (n + n_u + h) / (p + n_u + h): the identification bound.  It
-reaches 10 only for p <= (n + n_u + h) / 10 - n_u - h, about 21 here.  The
-rows with ``max_modes`` caps measure what a basis that small costs in
-iterations.  The closed-form line gives the number of linearly unstable real
-directions of KS at its goal 0, 2 #{j >= 1: 2 pi j / L < 1}: the directions
-growing over the horizon, which a reduced model of the controlled dynamics
-has to carry.
+reaches 10 only for p <= (n + n_u + h) / 10 - n_u - h, about 21 at n = 256.
+The rows with ``max_modes`` caps (at the first size) measure what a basis that
+small costs in iterations.  On a finer grid of the same domain the reduced
+model's p stays where the dynamics put it while full order's grows with n.
+The closed-form line gives the number of linearly unstable real directions of
+KS at its goal 0, 2 #{j >= 1: 2 pi j / L < 1}, about the size of basis the default
+reaches.
 
-    python benchmarks/reduction_bound.py          # n = 256, both guesses (~4 min on 2 cores)
-    python benchmarks/reduction_bound.py --smoke  # n = 32, T = 8, one cap, into benchmarks/results/quick/
+    python benchmarks/reduction_bound.py          # n = 256 (both guesses, caps), 512, 1024 (~15 min on 2 cores)
+    python benchmarks/reduction_bound.py --smoke  # n = 32 and 48, T = 8, one cap, into benchmarks/results/quick/
 """
 
 from __future__ import annotations
@@ -91,7 +93,7 @@ def compare(full: dict[str, Any], reduced: dict[str, Any], n: int, n_u: int, hol
     return out
 
 
-def run_init(n: int, init: str, caps: list[int], extra: dict[str, Any]) -> dict[str, Any]:
+def run_case(n: int, init: str, caps: list[int], extra: dict[str, Any]) -> dict[str, Any]:
     base = {"n": n, "init": init, **extra}
     full = traced({**base, "basis": "identity"})
     print(f"n={n} {init} full order {full['seconds']:6.1f} s {full['one_step_simulations']:7d} sims", flush=True)
@@ -105,7 +107,7 @@ def run_init(n: int, init: str, caps: list[int], extra: dict[str, Any]) -> dict[
             f"{reduced['one_step_simulations']:7d} sims cost {reduced['final_cost']:.6f} {reduced['stop_reason']}",
             flush=True,
         )
-    return {"init": init, "full_order": full, "reduced": runs}
+    return {"n": n, "init": init, "full_order": full, "reduced": runs}
 
 
 def markdown(data: dict[str, Any]) -> str:
@@ -114,7 +116,7 @@ def markdown(data: dict[str, Any]) -> str:
     for r in data["results"]:
         full = r["full_order"]
         rows.append(
-            [r["init"], "full-order ILQR", f"{full['final_cost']:.6f}", full["iterations"], s["n"]]
+            [r["n"], r["init"], "full-order ILQR", f"{full['final_cost']:.6f}", full["iterations"], r["n"]]
             + [full["one_step_simulations"], _phases(full), full["stop_reason"]]
             + ["-"] * 5
         )
@@ -123,6 +125,7 @@ def markdown(data: dict[str, Any]) -> str:
             ro = cmp_["reduced"] if cmp_ else None
             rows.append(
                 [
+                    r["n"],
                     r["init"],
                     f"RO-ILQR, max_modes = {row['max_modes']}" if row["max_modes"] else "adaptive RO-ILQR (default)",
                     f"{run['final_cost']:.6f}",
@@ -139,7 +142,7 @@ def markdown(data: dict[str, Any]) -> str:
                 ]
             )
     header = [
-        "guess", "method", "final cost", "iterations", "mean p", "one-step sims",
+        "n", "guess", "method", "final cost", "iterations", "mean p", "one-step sims",
         "rollouts / line search / certificate", "stop", "common cost", "FO / RO sims to it",
         "per-iteration factor", "iteration factor", "identification bound",
     ]  # fmt: skip
@@ -147,13 +150,15 @@ def markdown(data: dict[str, Any]) -> str:
         [
             "# Where the reduced model's saving ends (Kuramoto-Sivashinsky)",
             c.machine_line(data["machine"]),
-            f"Serial backend, seed 0; defaults of `kuramoto_sivashinsky` except n = {s['n']} (L = {s['L']:.4f}, "
+            f"Serial backend, seed 0; defaults of `kuramoto_sivashinsky` except n (L = {s['L']:.4f}, "
             f"n_u = {s['n_u']}, T = {s['T']}, held-back pairs h = {s['holdout']}). Each RO-ILQR row is compared "
             "with the full-order run of its guess at the higher of the two final costs.",
             c.table(header, rows),
             "FO / RO sims to the common cost = per-iteration factor x iteration factor. Identification bound = "
             "(n + n_u + h) / (mean p + n_u + h): the ratio with no line search, no certificate and equal iterations. "
-            f"10x at equal iterations needs p <= {s['p_for_10x']:.1f}.",
+            "10x at equal iterations needs p <= "
+            + ", ".join(f"{p:.1f} at n = {n}" for n, p in s["p_for_10x"].items())
+            + f". Max_modes caps run at n = {s['sizes'][0]} only.",
             f"Linearly unstable real directions of KS at the goal 0 on this L (closed form, "
             f"2 #{{j >= 1: 2 pi j / L < 1}}): **{s['unstable_directions']}**.",
         ]
@@ -167,33 +172,34 @@ def _phases(run: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--smoke", action="store_true", help="n = 32, T = 8, one guess, one cap; into results/quick/")
-    parser.add_argument("--n", type=int, default=256)
+    parser.add_argument("--smoke", action="store_true", help="n = 32, 48, T = 8, one guess, one cap; into quick/")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[256, 512, 1024], help="grid sizes n")
     parser.add_argument("--inits", nargs="+", default=["random", "zeros"], choices=["random", "zeros"])
-    parser.add_argument("--caps", type=int, nargs="*", default=[20, 16, 12], help="max_modes caps to run")
+    parser.add_argument("--caps", type=int, nargs="*", default=[20, 16, 12], help="max_modes caps (first size)")
     c.add_out_argument(parser)
     args = parser.parse_args(argv)
-    n, inits, caps = (32, ["random"], [6]) if args.smoke else (args.n, args.inits, args.caps)
+    sizes, inits, caps = ([32, 48], ["random"], [6]) if args.smoke else (args.sizes, args.inits, args.caps)
     extra = {"T": 8} if args.smoke else {}
-    run_config = _runs.api.resolve_run("kuramoto_sivashinsky", set={"n": n, **extra}, backend="serial")
+    run_config = _runs.api.resolve_run("kuramoto_sivashinsky", set={"n": sizes[0], **extra}, backend="serial")
     problem, solver = run_config.build_problem(), run_config.solver
     n_u, horizon, holdout, length = problem.n_u, problem.horizon, solver.holdout, problem.config.L
     data: dict[str, Any] = {
         "benchmark": "reduction_bound",
         "machine": c.machine(),
         "settings": {
-            "n": n, "inits": inits, "caps": caps, "smoke": args.smoke, "n_u": n_u, "T": horizon,
+            "sizes": sizes, "inits": inits, "caps": caps, "smoke": args.smoke, "n_u": n_u, "T": horizon,
             "extra": extra, "holdout": holdout, "L": length, "unstable_directions": unstable_directions(length),
-            "p_for_10x": (n + n_u + holdout) / 10 - n_u - holdout,
+            "p_for_10x": {n: (n + n_u + holdout) / 10 - n_u - holdout for n in sizes},
         },
         "results": [],
     }  # fmt: skip
     _runs.warm_up()
-    for init in inits:
-        result = run_init(n, init, caps, extra)
-        for row in result["reduced"]:
-            row["against_full_order"] = compare(result["full_order"], row["run"], n, n_u, holdout)
-        data["results"].append(result)
+    for n in sizes:
+        for init in inits:
+            result = run_case(n, init, caps if n == sizes[0] else [], extra)
+            for row in result["reduced"]:
+                row["against_full_order"] = compare(result["full_order"], row["run"], n, n_u, holdout)
+            data["results"].append(result)
     paths = c.write_results(args.out, "reduction_bound", data, markdown(data))
     print(f"wrote {paths[0]} and {paths[1]}")
     return 0

@@ -276,27 +276,29 @@ def test_reduction_bound_smoke(tmp_path):
     (n + n_u + h at full order), the fact the identification bound rests on; the unstable count is the symbol's."""
     data = run_script("reduction_bound.py", tmp_path)
     s = data["settings"]
-    n, n_u, h = s["n"], s["n_u"], s["holdout"]
+    n_u, h = s["n_u"], s["holdout"]
     # Independent truth for the closed form: the growing Fourier modes of -d2/dx2 - d4/dx4 on a fine grid.
     k = 2 * np.pi * np.fft.rfftfreq(4096, d=s["L"] / 4096)[1:]
     assert s["unstable_directions"] == 2 * int(np.sum(k**2 - k**4 > 0)) == 30  # L = 32 pi
-    (result,) = data["results"]
-    full = result["full_order"]
-    assert all(pairs == n + n_u + h and p == n for _, _, p, pairs in full["trace"])
-    assert full["one_step_simulations"] == sum(full["simulations"].values()) == full["trace"][-1][0]
-    for row in result["reduced"]:
-        run, cmp_ = row["run"], row["against_full_order"]
-        assert all(pairs == p + n_u + h for _, _, p, pairs in run["trace"])
-        assert cmp_["common_cost"] == max(full["final_cost"], run["final_cost"])
-        ro, fo = cmp_["reduced"], cmp_["full_order"]
-        assert cmp_["ratio"] == pytest.approx(cmp_["per_iteration_factor"] * cmp_["iteration_factor"], rel=1e-12)
-        assert cmp_["ratio"] == pytest.approx(fo["one_step_simulations"] / ro["one_step_simulations"], rel=1e-12)
-        assert cmp_["identification_bound"] == pytest.approx((n + n_u + h) / (ro["mean_modes"] + n_u + h))
-        # Both runs' traces reach the common cost at the counted iteration and not before.
-        for r, at in ((full, fo), (run, ro)):
-            costs = [cost for _, cost, _, _ in r["trace"]]
-            assert costs[at["iterations"] - 1] <= cmp_["common_cost"] * (1 + 1e-12)
-            assert all(cost > cmp_["common_cost"] * (1 + 1e-12) for cost in costs[: at["iterations"] - 1])
+    assert [r["n"] for r in data["results"]] == s["sizes"] == [32, 48]
+    for result in data["results"]:
+        n, full = result["n"], result["full_order"]
+        assert [row["max_modes"] for row in result["reduced"]] == ([0, *s["caps"]] if n == s["sizes"][0] else [0])
+        assert all(pairs == n + n_u + h and p == n for _, _, p, pairs in full["trace"])
+        assert full["one_step_simulations"] == sum(full["simulations"].values()) == full["trace"][-1][0]
+        for row in result["reduced"]:
+            run, cmp_ = row["run"], row["against_full_order"]
+            assert all(pairs == p + n_u + h for _, _, p, pairs in run["trace"])
+            assert cmp_["common_cost"] == max(full["final_cost"], run["final_cost"])
+            ro, fo = cmp_["reduced"], cmp_["full_order"]
+            assert cmp_["ratio"] == pytest.approx(cmp_["per_iteration_factor"] * cmp_["iteration_factor"], rel=1e-12)
+            assert cmp_["ratio"] == pytest.approx(fo["one_step_simulations"] / ro["one_step_simulations"], rel=1e-12)
+            assert cmp_["identification_bound"] == pytest.approx((n + n_u + h) / (ro["mean_modes"] + n_u + h))
+            # Both runs' traces reach the common cost at the counted iteration and not before.
+            for r, at in ((full, fo), (run, ro)):
+                costs = [cost for _, cost, _, _ in r["trace"]]
+                assert costs[at["iterations"] - 1] <= cmp_["common_cost"] * (1 + 1e-12)
+                assert all(cost > cmp_["common_cost"] * (1 + 1e-12) for cost in costs[: at["iterations"] - 1])
 
 
 @pytest.mark.slow
