@@ -45,6 +45,8 @@ def variant_source(contract: bool, no_select: bool) -> str:
     text = SOURCE.read_text()
     flags = ', fastmath={"contract"}' if contract else ""
     out = text.replace("@njit(cache=True", "@njit(cache=False" + flags)
+    if text.count("@njit(") != text.count("@njit(cache=True"):
+        raise SystemExit("kernel_variants: every @njit of kernels.py must start with cache=True for the rewrite")
     if no_select:
         if SELECT[0] not in out:
             raise SystemExit("kernel_variants: the region select of _neg_mu is not where this script expects it")
@@ -53,6 +55,7 @@ def variant_source(contract: bool, no_select: bool) -> str:
 
 
 def load(name: str, source: str, folder: Path):
+    """Import ``source`` as a fresh module from ``folder`` (its own numba dispatchers, compiled on first call)."""
     path = folder / f"kernels_{name.replace(' ', '_')}.py"
     path.write_text(source)
     spec = importlib.util.spec_from_file_location(path.stem, path)
@@ -62,6 +65,7 @@ def load(name: str, source: str, folder: Path):
 
 
 def measure(problem_name: str, n: int, batch: int, rounds: int, modules: dict[str, Any]) -> dict[str, Any]:
+    """One 3-D batch through every variant, alternating each round; best times and differences from the package."""
     problem = resolve(problem_name, {"dim": 3, "N": n}).build_problem()
     cfg = problem.config
     ch = problem_name == "cahn_hilliard"
@@ -104,6 +108,7 @@ def measure(problem_name: str, n: int, batch: int, rounds: int, modules: dict[st
 
 
 def markdown(data: dict[str, Any]) -> str:
+    """One row per problem and variant."""
     rows = [
         [f"{r['problem']} {r['N']}³", r["batch"], name, f"{v['mcell_per_s']:.0f}", f"**{v['speedup']:.2f}x**",
          f"{v['max_relative_difference']:.1e}"]
@@ -146,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                 + ", ".join(f"{k} {v['speedup']:.2f}x" for k, v in row["variants"].items()),
                 flush=True,
             )
-    paths = c.write_results(args.out, "kernel_variants", data, markdown(data))
+    paths = c.write_results(args.out, "kernel_variants", data, markdown(data), quick=args.smoke)
     print(f"wrote {paths[0]} and {paths[1]}")
     return 0
 

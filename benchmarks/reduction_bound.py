@@ -10,19 +10,20 @@ same domain, by splitting the ratio into its two factors:
 
 An iteration identifies its model from p + n_u + h antithetic pairs per step
 (2 T (p + n_u + h) simulations; h the held-back pairs; p = n at full order),
-then spends the same line search (one rollout of T steps per candidate) and,
-near the end, the same certificate (n_u T (T + 1) / 2 one-sided rows) on both
-sides.  So even with no line search, no certificate and equal iterations the
-ratio is at most (n + n_u + h) / (p + n_u + h): the identification bound.  It
+then pays the same per iteration for the line search (one rollout of T steps
+per candidate) and, near the end, the same per check for the certificate (n_u T
+one-sided rows, n_u T (T + 1) / 2 one-step simulations) on both sides.  So
+even with no line search, no certificate and equal iterations the ratio is at
+most (n + n_u + h) / (p + n_u + h): the identification bound.  It
 reaches 10 only for p <= (n + n_u + h) / 10 - n_u - h, about 21 at n = 256.
 The rows with ``max_modes`` caps (at the first size) measure what a basis that
 small costs in iterations.  On a finer grid of the same domain the reduced
 model's p stays where the dynamics put it while full order's grows with n.
 The closed-form line gives the number of linearly unstable real directions of
-KS at its goal 0, 2 #{j >= 1: 2 pi j / L < 1}, about the size of basis the default
-reaches.
+KS at its goal 0, 2 #{j >= 1: 2 pi j / L < 1}, for scale beside the mean p (the
+controlled trajectory need not stay near 0: a comparison, not a derivation of p).
 
-    python benchmarks/reduction_bound.py          # n = 256 (both guesses, caps), 512, 1024 (~15 min on 2 cores)
+    python benchmarks/reduction_bound.py          # n = 256 (both guesses, caps), 512, 1024 (~17 min on 2 cores)
     python benchmarks/reduction_bound.py --smoke  # n = 32 and 48, T = 8, one cap, into benchmarks/results/quick/
 """
 
@@ -82,6 +83,7 @@ def unstable_directions(length: float) -> int:
 
 
 def compare(full: dict[str, Any], reduced: dict[str, Any], n: int, n_u: int, holdout: int) -> dict[str, Any]:
+    """Both runs at the common cost, the higher of their final costs (so both reach it), and the ratio's factors."""
     target = max(full["final_cost"], reduced["final_cost"])
     fo, ro = to_cost(full, target), to_cost(reduced, target)
     out: dict[str, Any] = {"common_cost": target, "full_order": fo, "reduced": ro}
@@ -111,13 +113,14 @@ def run_case(n: int, init: str, caps: list[int], extra: dict[str, Any]) -> dict[
 
 
 def markdown(data: dict[str, Any]) -> str:
+    """One row per run, the full-order run of each size and guess first, then the bound and the closed form."""
     s = data["settings"]
     rows = []
     for r in data["results"]:
         full = r["full_order"]
         rows.append(
             [r["n"], r["init"], "full-order ILQR", f"{full['final_cost']:.6f}", full["iterations"], r["n"]]
-            + [full["one_step_simulations"], _phases(full), full["stop_reason"]]
+            + [full["one_step_simulations"], _phases(full), full["stop_reason"] + _certified(full)]
             + ["-"] * 5
         )
         for row in r["reduced"]:
@@ -133,7 +136,7 @@ def markdown(data: dict[str, Any]) -> str:
                     f"{ro['mean_modes']:.1f}" if ro else "-",
                     run["one_step_simulations"],
                     _phases(run),
-                    run["stop_reason"] + (" (certified)" if run["certified"] else ""),
+                    run["stop_reason"] + _certified(run),
                     f"{cmp_['common_cost']:.6f}" if cmp_ else "-",
                     f"**{cmp_['ratio']:.1f}x**" if cmp_ and "ratio" in cmp_ else "-",
                     f"{cmp_['per_iteration_factor']:.2f}" if cmp_ and "ratio" in cmp_ else "-",
@@ -163,6 +166,10 @@ def markdown(data: dict[str, Any]) -> str:
             f"2 #{{j >= 1: 2 pi j / L < 1}}): **{s['unstable_directions']}**.",
         ]
     )
+
+
+def _certified(run: dict[str, Any]) -> str:
+    return " (certified)" if run["certified"] else ""
 
 
 def _phases(run: dict[str, Any]) -> str:
@@ -200,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
             for row in result["reduced"]:
                 row["against_full_order"] = compare(result["full_order"], row["run"], n, n_u, holdout)
             data["results"].append(result)
-    paths = c.write_results(args.out, "reduction_bound", data, markdown(data))
+    paths = c.write_results(args.out, "reduction_bound", data, markdown(data), quick=args.smoke)
     print(f"wrote {paths[0]} and {paths[1]}")
     return 0
 

@@ -305,6 +305,15 @@ def test_reduction_bound_smoke(tmp_path):
 def test_kernel_variants_smoke(tmp_path):
     """The unchanged copy is the package's kernel, bit for bit; FMA contraction moves only rounding; dropping the
     region select changes the answer (so the variant really is different code)."""
+    import kernel_variants  # from benchmarks/, on the path
+
+    # The rewrite really reaches every kernel: no njit left cached, each contracted variant's one fastmath.
+    package = kernel_variants.SOURCE.read_text()
+    for contract, no_select in kernel_variants.VARIANTS.values():
+        text = kernel_variants.variant_source(contract, no_select)
+        assert "@njit(cache=True" not in text and text.count("@njit(") == package.count("@njit(")
+        assert text.count('fastmath={"contract"}') == (package.count("@njit(") if contract else 0)
+        assert (kernel_variants.SELECT[0] in text) != no_select
     data = run_script("kernel_variants.py", tmp_path, timeout=300)
     assert {r["problem"] for r in data["results"]} == {"cahn_hilliard", "allen_cahn"}
     for r in data["results"]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import signal
 import time
 
@@ -247,12 +248,17 @@ def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cl
     _assert_same(result, ref)
     hung_lines = [r.getMessage() for r in caplog.records if "is hung" in r.getMessage()]
     assert len(hung_lines) == 1 and f"worker {stopped[0]['wid']} (pid {stopped[0]['pid']}" in hung_lines[0]
+    # Declared hung promptly once its deadline passed, whatever the load: the test's wait ends 0.5 s after the
+    # deadline and the next phase checks (6.5 s against a 6 s timeout, beside CI's floors step).
+    (ran,) = [float(x) for x in re.findall(r"ran ([0-9.]+) s", hung_lines[0])]
+    assert timeout - 0.05 <= ran <= 1.5 * timeout + 2.0, (ran, timeout)  # logged to 0.1 s
     # Documented bound: the worker timeout, the replacement's start (as the pool measured it) and a few seconds.
     # (The test's own wait, at most the timeout, is part of that bound: it stands for a solve that outlasts it.)
     # The few seconds scale with the machine's speed at the time, measured by the undisturbed solve: the
     # stopped unit's work is redone and the replacement's first calls are slow on a loaded machine. Quiet, the
     # solves took 4.7 s and 11.3 s (timeout 6 s, start 0.8 s); beside the floors step of a fresh-clone CI,
-    # 12.1 s and 32.6 s (start 1.6 s), past a fixed 8 s. A pool that never declares the worker hung never ends.
+    # 12.1 s and 32.6 s (start 1.6 s), past a fixed 8 s. A pool that never declares the worker hung never ends, and
+    # one that declares it late fails the check of the hung line's time above.
     slack = 8.0 + undisturbed
     assert disturbed - undisturbed <= timeout + replacement_start + slack, (disturbed, undisturbed, waited)
 
