@@ -256,10 +256,12 @@ def test_sigstopped_worker_is_declared_hung_replaced_and_the_run_finishes(ray_cl
     # (The test's own wait, at most the timeout, is part of that bound: it stands for a solve that outlasts it.)
     # The few seconds scale with the machine's speed at the time, measured by the undisturbed solve: the
     # stopped unit's work is redone and the replacement's first calls are slow on a loaded machine. Quiet, the
-    # solves took 4.7 s and 11.3 s (timeout 6 s, start 0.8 s); beside the floors step of a fresh-clone CI,
-    # 12.1 s and 32.6 s (start 1.6 s), past a fixed 8 s. A pool that never declares the worker hung never ends, and
-    # one that declares it late fails the check of the hung line's time above.
-    slack = 8.0 + undisturbed
+    # solves took 4.7 s and 11.3 s (timeout 6 s, start 0.8 s; 13.0 s with an empty numba cache: no compile on
+    # this path). Beside the floors step of two fresh-clone CIs, 12.1 s and 32.6 s, then 8.4 s and 32.5 s: 12.9 s
+    # and 16.4 s beyond the timeout and the start, up to 2.0x the undisturbed solve, as the load moved between
+    # the two. A pool that never declares the worker hung never ends, and one that declares it late fails the
+    # check of the hung line's time above, which does not depend on the load.
+    slack = 8.0 + 2.0 * undisturbed
     assert disturbed - undisturbed <= timeout + replacement_start + slack, (disturbed, undisturbed, waited)
 
 
