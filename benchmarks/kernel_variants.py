@@ -2,8 +2,8 @@
 
 The roofline table puts cahn_hilliard 64^3 at 0.70 of its peak bound, and the
 kernel's own formula run from L1 (no memory traffic at all) at 0.78: what is
-left is the instruction mix.  Issue 18 asks 2x per one-step simulation against
-77efbba, which measured 1.39-1.54x, so the kernel would need about 1.3-1.45x
+left is the instruction mix.  Against 77efbba (docs/performance.md) the kernel
+is 1.39-1.54x faster per one-step simulation; 2x would need about 1.3-1.45x
 more.  This benchmark compiles variants of ``roilqr_dist/problems/kernels.py``
 (copied into a temporary directory and rewritten, the package untouched) and
 times them alternating with the unchanged copy on the same batch:
@@ -67,15 +67,13 @@ def load(name: str, source: str, folder: Path):
 def measure(problem_name: str, n: int, batch: int, rounds: int, modules: dict[str, Any]) -> dict[str, Any]:
     """One 3-D batch through every variant, alternating each round; best times and differences from the package."""
     problem = resolve(problem_name, {"dim": 3, "N": n}).build_problem()
-    cfg = problem.config
-    ch = problem_name == "cahn_hilliard"
-    rate = -(cfg.M * cfg.dt) if ch else cfg.M * cfg.dt
+    arguments = problem.kernel_arguments()
     rng = np.random.default_rng(0)
     states = problem.x0[None] + 0.01 * rng.standard_normal((batch, problem.n_x))
     controls = 0.1 * rng.standard_normal((batch, problem.n_u))
 
     def call(module):
-        return module.phase_field(states, controls, problem._mask, ch, cfg.K, float(cfg.gamma), rate)
+        return module.phase_field(states, controls, *arguments)
 
     package = problem.step(states, controls)
     outputs = {name: call(m) for name, m in modules.items()}  # also compiles each variant
@@ -86,13 +84,13 @@ def measure(problem_name: str, n: int, batch: int, rounds: int, modules: dict[st
             call(module)
             times[name].append(time.perf_counter() - started)
     best = {name: min(t) for name, t in times.items()}
-    cells = batch * problem.n_x * cfg.K
+    cells = batch * problem.n_x * problem.config.K
     scale = float(np.max(np.abs(package)))
     return {
         "problem": problem_name,
         "N": n,
         "batch": batch,
-        "K": cfg.K,
+        "K": problem.config.K,
         "reference_equals_package": bool(np.array_equal(outputs["reference"], package)),
         "variants": {
             name: {

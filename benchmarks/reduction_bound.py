@@ -1,9 +1,9 @@
 """Where the reduced model's saving ends: Kuramoto-Sivashinsky n = 256 to 1024, adaptive RO-ILQR against full order.
 
-Issue 16 asks RO-ILQR for 10x fewer one-step simulations than full-order ILQR
-on KS n = 256, certificate included.  This benchmark measures why the loop
-gives about half that at n = 256, and what it gives on a finer grid of the
-same domain, by splitting the ratio into its two factors:
+How many times fewer one-step simulations than full-order ILQR does RO-ILQR
+need on KS, certificate included?  At n = 256 3.5-5.4x, short of 10x; this
+benchmark measures why, and what a finer grid of the same domain gives, by
+splitting the ratio into its two factors:
 
     ratio = (full order's simulations per iteration / RO-ILQR's)
             x (full order's iterations / RO-ILQR's),       both to the common cost
@@ -35,6 +35,8 @@ import sys
 import time
 from typing import Any
 
+from robustness import first_at_or_below
+
 import _common as c
 import _runs
 
@@ -63,18 +65,19 @@ def traced(overrides: dict[str, Any]) -> dict[str, Any]:
 
 def to_cost(run: dict[str, Any], target: float) -> dict[str, Any] | None:
     """Simulations, iterations and mean pairs per step up to the first iteration at or below ``target``."""
-    for i, (sims, cost, _, _) in enumerate(run["trace"]):
-        if cost <= target * (1 + 1e-12):
-            pairs = [row[3] for row in run["trace"][: i + 1]]
-            modes = [row[2] for row in run["trace"][: i + 1]]
-            return {
-                "one_step_simulations": sims,
-                "iterations": i + 1,
-                "per_iteration": sims / (i + 1),
-                "mean_pairs": sum(pairs) / len(pairs),
-                "mean_modes": sum(modes) / len(modes),
-            }
-    return None
+    i = first_at_or_below([cost for _, cost, _, _ in run["trace"]], target)
+    if i is None:
+        return None
+    sims = run["trace"][i][0]
+    pairs = [row[3] for row in run["trace"][: i + 1]]
+    modes = [row[2] for row in run["trace"][: i + 1]]
+    return {
+        "one_step_simulations": sims,
+        "iterations": i + 1,
+        "per_iteration": sims / (i + 1),
+        "mean_pairs": sum(pairs) / len(pairs),
+        "mean_modes": sum(modes) / len(modes),
+    }
 
 
 def unstable_directions(length: float) -> int:
@@ -126,6 +129,7 @@ def markdown(data: dict[str, Any]) -> str:
         for row in r["reduced"]:
             run, cmp_ = row["run"], row["against_full_order"]
             ro = cmp_["reduced"] if cmp_ else None
+            measured = bool(cmp_) and "ratio" in cmp_
             rows.append(
                 [
                     r["n"],
@@ -138,10 +142,10 @@ def markdown(data: dict[str, Any]) -> str:
                     _phases(run),
                     run["stop_reason"] + _certified(run),
                     f"{cmp_['common_cost']:.6f}" if cmp_ else "-",
-                    f"**{cmp_['ratio']:.1f}x**" if cmp_ and "ratio" in cmp_ else "-",
-                    f"{cmp_['per_iteration_factor']:.2f}" if cmp_ and "ratio" in cmp_ else "-",
-                    f"{cmp_['iteration_factor']:.2f}" if cmp_ and "ratio" in cmp_ else "-",
-                    f"{cmp_['identification_bound']:.1f}" if cmp_ and "ratio" in cmp_ else "-",
+                    f"**{cmp_['ratio']:.1f}x**" if measured else "-",
+                    f"{cmp_['per_iteration_factor']:.2f}" if measured else "-",
+                    f"{cmp_['iteration_factor']:.2f}" if measured else "-",
+                    f"{cmp_['identification_bound']:.1f}" if measured else "-",
                 ]
             )
     header = [

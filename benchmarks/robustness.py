@@ -57,11 +57,17 @@ def traced_lbfgs(overrides: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def first_at_or_below(costs, target: float) -> int | None:
+    """Index of the first cost at or below ``target`` (1e-12 relative: the common cost is one run's own), or None."""
+    return next((i for i, cost in enumerate(costs) if cost <= target * (1 + 1e-12)), None)
+
+
 def first_reaching(trace, target: float) -> dict[str, Any] | None:
-    for seconds, sims, cost in trace:
-        if cost <= target * (1 + 1e-12):
-            return {"seconds": seconds, "one_step_simulations": sims, "cost": cost}
-    return None
+    i = first_at_or_below([cost for _, _, cost in trace], target)
+    if i is None:
+        return None
+    seconds, sims, cost = trace[i]
+    return {"seconds": seconds, "one_step_simulations": sims, "cost": cost}
 
 
 METHODS = {

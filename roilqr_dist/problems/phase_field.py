@@ -135,9 +135,17 @@ class PhaseField(Problem):
 
         states = np.ascontiguousarray(states, dtype=float)
         controls = np.ascontiguousarray(controls, dtype=float)
+        return kernels.phase_field(states, controls, *self.kernel_arguments())
+
+    def kernel_arguments(self) -> tuple:
+        """What ``kernels.phase_field`` takes after the batch: region mask, Cahn-Hilliard?, K, gamma, rate.
+
+        One place for them, so that a benchmark timing other builds of the kernel calls them as ``step`` does.
+        """
+        cfg = self.config
         ch = isinstance(self, CahnHilliard)
         rate = -(cfg.M * cfg.dt) if ch else cfg.M * cfg.dt
-        return kernels.phase_field(states, controls, self._mask, ch, cfg.K, float(cfg.gamma), rate)
+        return self._mask, ch, cfg.K, float(cfg.gamma), rate
 
     def step_numpy(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
         """The numpy formulas (the oracle of the compiled kernels)."""
